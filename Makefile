@@ -1,0 +1,42 @@
+# Two set-up commands (see README): `make demo` and `make test`.
+PYTHON ?= python3.11
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+STAMP   = $(VENV)/.installed
+DEVSTAMP= $(VENV)/.installed-dev
+DURATION ?= 60
+
+.PHONY: demo test bench clean install-service
+
+$(PY):
+	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e .
+	touch $@
+
+$(DEVSTAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $@ $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/companion demo --duration $(DURATION) --endpoint udpout:127.0.0.1:14550 --log-dir ./logs
+
+test: $(DEVSTAMP)
+	$(PY) -m pytest -q
+
+clean:
+	rm -rf $(VENV) logs .pytest_cache
+
+# On the vehicle (as root): a venv under /opt, the unit, the service user, an example config.
+PREFIX ?= /opt/gps-ins-companion
+install-service:
+	$(PYTHON) -m venv $(PREFIX)
+	$(PREFIX)/bin/pip install --quiet .
+	install -D -m 0644 systemd/gps-ins-companion.service /etc/systemd/system/gps-ins-companion.service
+	install -D -m 0644 systemd/gps-ins-companion.sysusers /usr/lib/sysusers.d/gps-ins-companion.conf
+	test -e /etc/gps-ins-companion/config.toml || install -D -m 0640 systemd/config.example.toml /etc/gps-ins-companion/config.toml
+	systemd-sysusers /usr/lib/sysusers.d/gps-ins-companion.conf
+	systemctl daemon-reload
+	@echo "edit /etc/gps-ins-companion/config.toml, then: systemctl enable --now gps-ins-companion"

@@ -1,0 +1,3 @@
+"""The companion daemon: configuration, CLI, life cycle, recorder. Nothing runs at import."""
+
+__version__ = "0.1.0"

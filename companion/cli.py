@@ -1,0 +1,173 @@
+"""``companion`` command line: ``demo`` (simulated vehicle) and ``run`` (the vehicle)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+
+from companion.config import (
+    DEFAULT_CONFIG_PATH,
+    Config,
+    ConfigError,
+    GpsConfig,
+    ImuConfig,
+    LogConfig,
+    MavlinkConfig,
+    SimConfig,
+    check_devices,
+    load_config,
+)
+
+EXIT_CONFIG = 2  # bad configuration or missing device: do not restart in a loop
+EXIT_RUNTIME = 1
+
+
+def _parse_origin(text: str) -> list[float]:
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT_M, got {text!r}") from None
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT_M, got {text!r}")
+    return parts
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion", description="GPS/INS companion navigation daemon")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="run the daemon on the simulated vehicle")
+    d.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds to run (default 60)")
+    d.add_argument("--scenario", default="tennis_court", help="tennis_court (default), car_drive, static")
+    d.add_argument("--origin", type=_parse_origin, default=None, metavar="LAT,LON,ALT_M",
+                   help="start point of the simulated trajectory (default 37.5665,126.9780,30)")
+    d.add_argument("--endpoint", action="append", default=None, metavar="URL",
+                   help="pymavlink connection string, repeatable (default udpout:127.0.0.1:14550)")
+    d.add_argument("--log-dir", default="./logs", help="where the MCAP log goes (default ./logs)")
+    d.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
+    d.add_argument("--seed", type=int, default=0, help="simulator random seed")
+    d.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="IMU sample rate (default 100)")
+    d.add_argument("--gps-rate", type=float, default=5.0, metavar="HZ", help="simulated GPS rate (default 5)")
+
+    r = sub.add_parser("run", help="run the daemon on the devices named in a TOML config")
+    r.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help=f"config file (default {DEFAULT_CONFIG_PATH})")
+    r.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    r.add_argument("--check", action="store_true", help="validate the config and devices, then exit")
+    return p
+
+
+def _demo_config(args) -> Config:
+    base = Config()
+    origin = args.origin if args.origin is not None else SimConfig().origin
+    return dataclasses.replace(
+        base,
+        imu=dataclasses.replace(ImuConfig(), backend="sim", sample_rate_hz=args.imu_rate),
+        gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=115200),
+        mavlink=dataclasses.replace(MavlinkConfig(), endpoints=args.endpoint or ["udpout:127.0.0.1:14550"]),
+        log=LogConfig(enabled=not args.no_log, dir=args.log_dir),
+        sim=SimConfig(scenario=args.scenario, origin=origin, seed=args.seed, gps_rate_hz=args.gps_rate),
+    )
+
+
+def _make_sim(cfg: Config):
+    from drivers.sim.vehicle import SimVehicle
+
+    return SimVehicle(
+        scenario=cfg.sim.scenario,
+        origin=tuple(cfg.sim.origin),
+        imu_rate_hz=cfg.imu.sample_rate_hz,
+        gps_rate_hz=cfg.sim.gps_rate_hz,
+        seed=cfg.sim.seed,
+        mounting=cfg.imu.mounting,
+        declination_deg=cfg.fusion.declination_deg,
+    )
+
+
+def _install_signals(daemon) -> None:
+    def handler(signum, frame):
+        daemon.stop()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def _print_status(line: str) -> None:
+    print(line, flush=True)
+
+
+def _print_summary(s) -> None:
+    print("--- summary ---")
+    print(f"ran {s.duration_s:.1f} s; navigator phase at end: {s.nav_phase}")
+    print(f"samples: imu {s.imu_samples}, mag {s.mag_samples}, gps fixes {s.gps_fixes}, dropped {s.dropped_samples}")
+    if s.duration_s > 0:
+        rates = ", ".join(f"{k} {v} ({v / s.duration_s:.1f} Hz)" for k, v in sorted(s.sent.items()))
+        print(f"MAVLink sent: {rates}")
+    if s.rms_pos_err_m is not None:
+        print(f"error vs simulator truth: horizontal RMS {s.rms_pos_err_m:.2f} m, max {s.max_pos_err_m:.2f} m; "
+              f"attitude max {s.max_att_err_deg:.2f} deg")
+    if s.log_path is not None:
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(s.log_counts.items()))
+        print(f"log: {s.log_path} ({counts})")
+
+
+def _run_daemon(cfg: Config, duration, sim=None) -> int:
+    from companion.daemon import Daemon
+
+    daemon = Daemon(cfg, sim_vehicle=sim, status_out=_print_status)
+    _install_signals(daemon)
+    summary = daemon.run(duration_s=duration)
+    _print_summary(summary)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        if args.command == "demo":
+            cfg = _demo_config(args)
+            from drivers.sim.trajectory import SCENARIOS
+
+            if cfg.sim.scenario not in SCENARIOS:
+                raise ConfigError("--scenario", f"unknown scenario {cfg.sim.scenario!r} (known: {', '.join(sorted(SCENARIOS))})")
+            sim = _make_sim(cfg)
+            sim.start()
+            try:
+                return _run_daemon(cfg, args.duration, sim)
+            finally:
+                sim.stop()
+        if args.command == "run":
+            cfg = load_config(args.config)
+            sim = None
+            if cfg.imu.backend == "sim" or cfg.gps.backend == "sim":
+                if not (cfg.imu.backend == "sim" and cfg.gps.backend == "sim"):
+                    raise ConfigError("imu.backend", "the simulated vehicle provides both sensors: set imu.backend and gps.backend to \"sim\" together")
+                sim = _make_sim(cfg)
+            else:
+                check_devices(cfg)
+            if args.check:
+                print(f"config {args.config}: OK")
+                return 0
+            if sim is not None:
+                sim.start()
+            try:
+                return _run_daemon(cfg, args.duration, sim)
+            finally:
+                if sim is not None:
+                    sim.stop()
+    except ConfigError as exc:
+        print(f"companion: config error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except OSError as exc:
+        print(f"companion: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

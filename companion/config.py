@@ -1,0 +1,235 @@
+"""TOML configuration, versioned and validated.
+
+Every error names the key and the reason in one line (``ConfigError``), so that
+``companion run --config FILE`` can exit with that line instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+CONFIG_VERSION = 1
+DEFAULT_CONFIG_PATH = Path("/etc/gps-ins-companion/config.toml")
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with the dotted key it concerns."""
+
+    def __init__(self, key: str, reason: str):
+        super().__init__(f"{key}: {reason}" if key else reason)
+        self.key = key
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    backend: str = "i2c"  # "i2c" (Linux /dev/i2c-N through smbus2) or "sim"
+    bus: str = "/dev/i2c-1"  # device path, or a bus number as a string ("1")
+    address: int = 0x68  # MPU-9150 I2C address (0x68 with AD0 low, 0x69 high)
+    accel_range_g: int = 2  # +-2/4/8/16 g (the paper uses +-2 g)
+    gyro_range_dps: int = 250  # +-250/500/1000/2000 deg/s (the paper uses +-250)
+    dlpf_cfg: int = 3  # CONFIG.DLPF_CFG 0..6 (3: ~44 Hz accel / 42 Hz gyro bandwidth)
+    sample_rate_hz: float = 100.0  # the paper processes at 100 Hz; up to 1000
+    mag_rate_hz: float = 50.0  # AK8975 single-measurement trigger rate
+    mounting: str = "chip_up_x_forward"  # see fusion.frames.MOUNTINGS
+
+
+@dataclass(frozen=True)
+class GpsConfig:
+    backend: str = "serial"  # "serial" (NMEA over a UART or USB port) or "sim"
+    port: str = "/dev/ttyAMA0"
+    baudrate: int = 9600
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    profile: str = "paper"  # "paper": Kwon 2015 equation by equation
+    declination_deg: float = 0.0  # magnetic declination, east positive (configured value)
+    calibration_s: float = 3.0  # rest period at start-up used for bias calibration
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    endpoints: list[str] = field(default_factory=lambda: ["udpout:127.0.0.1:14550"])
+    system_id: int = 1  # the vehicle's system id (the autopilot's)
+    component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+    gps_id: int = 0  # zero-based GPS slot on the autopilot (ArduPilot drops a mismatch)
+    attitude_rate_hz: float = 10.0
+    gps_input_rate_hz: float = 5.0
+    heartbeat_rate_hz: float = 1.0
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    enabled: bool = True
+    dir: str = "/var/lib/gps-ins-companion/logs"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    scenario: str = "tennis_court"
+    origin: list[float] = field(default_factory=lambda: [37.5665, 126.9780, 30.0])
+    seed: int = 0
+    gps_rate_hz: float = 5.0
+
+
+@dataclass(frozen=True)
+class Config:
+    version: int = CONFIG_VERSION
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    gps: GpsConfig = field(default_factory=GpsConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+_CHOICES: dict[str, tuple] = {
+    "imu.backend": ("i2c", "sim"),
+    "gps.backend": ("serial", "sim"),
+    "fusion.profile": ("paper",),
+    "imu.accel_range_g": (2, 4, 8, 16),
+    "imu.gyro_range_dps": (250, 500, 1000, 2000),
+}
+_RANGES: dict[str, tuple[float, float]] = {
+    "imu.address": (0x03, 0x77),
+    "imu.dlpf_cfg": (0, 6),
+    "imu.sample_rate_hz": (4.0, 1000.0),
+    "imu.mag_rate_hz": (1.0, 100.0),
+    "gps.baudrate": (1200, 921600),
+    "fusion.declination_deg": (-180.0, 180.0),
+    "fusion.calibration_s": (0.5, 60.0),
+    "mavlink.system_id": (1, 255),
+    "mavlink.component_id": (1, 255),
+    "mavlink.gps_id": (0, 9),
+    "mavlink.attitude_rate_hz": (0.1, 100.0),
+    "mavlink.gps_input_rate_hz": (1.0, 20.0),
+    "mavlink.heartbeat_rate_hz": (0.1, 10.0),
+    "sim.gps_rate_hz": (1.0, 10.0),
+}
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(key: str, value, tp):
+    """Check ``value`` against the annotated type ``tp``; return the value to store."""
+    origin = typing.get_origin(tp)
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(key, f"expected a list of {_type_name(item_tp)}, got {value!r}")
+        return [_coerce(f"{key}[{i}]", v, item_tp) for i, v in enumerate(value)]
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {tp!r} for {key}")  # programming error
+
+
+def _build(cls, data: dict, prefix: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            dotted = f"{prefix}{key}"
+            raise ConfigError(dotted, f"unknown key (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        dotted = f"{prefix}{f.name}"
+        tp = hints[f.name]
+        value = data[f.name]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(dotted, f"expected a [{dotted}] table, got {value!r}")
+            kwargs[f.name] = _build(tp, value, dotted + ".")
+            continue
+        value = _coerce(dotted, value, tp)
+        if dotted in _CHOICES and value not in _CHOICES[dotted]:
+            choices = ", ".join(repr(c) for c in _CHOICES[dotted])
+            raise ConfigError(dotted, f"{value!r} is not one of {choices}")
+        if dotted in _RANGES:
+            lo, hi = _RANGES[dotted]
+            if not lo <= value <= hi:
+                raise ConfigError(dotted, f"{value!r} is outside [{lo}, {hi}]")
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def _check_semantics(cfg: Config) -> None:
+    from fusion.frames import MOUNTINGS
+
+    if cfg.version != CONFIG_VERSION:
+        raise ConfigError("version", f"this daemon reads config version {CONFIG_VERSION}, got {cfg.version}")
+    if cfg.imu.mounting not in MOUNTINGS:
+        raise ConfigError("imu.mounting", f"unknown mounting {cfg.imu.mounting!r} (known: {', '.join(sorted(MOUNTINGS))})")
+    if len(cfg.sim.origin) != 3:
+        raise ConfigError("sim.origin", "expected [lat_deg, lon_deg, alt_msl_m]")
+    lat, lon, _ = cfg.sim.origin
+    if not (-90 < lat < 90 and -180 <= lon <= 180):
+        raise ConfigError("sim.origin", f"latitude/longitude out of range: {cfg.sim.origin!r}")
+    if not cfg.mavlink.endpoints:
+        raise ConfigError("mavlink.endpoints", "at least one endpoint is required")
+    for i, url in enumerate(cfg.mavlink.endpoints):
+        if not url.strip():
+            raise ConfigError(f"mavlink.endpoints[{i}]", "empty endpoint")
+
+
+def config_from_dict(data: dict) -> Config:
+    """Build and validate a Config from parsed TOML."""
+    if "version" not in data:
+        raise ConfigError("version", f"missing (this daemon reads version = {CONFIG_VERSION})")
+    cfg = _build(Config, data, "")
+    _check_semantics(cfg)
+    return cfg
+
+
+def load_config(path: str | os.PathLike) -> Config:
+    """Read, parse and validate a TOML config file; raises ConfigError naming the key."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError("", f"config file {p} does not exist") from None
+    except OSError as exc:
+        raise ConfigError("", f"cannot read config file {p}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError("", f"{p}: not valid TOML: {exc}") from None
+    return config_from_dict(data)
+
+
+def check_devices(cfg: Config) -> None:
+    """Fail early, naming the key, when a configured device node does not exist."""
+    if cfg.imu.backend == "i2c":
+        path = cfg.imu.bus if cfg.imu.bus.startswith("/") else f"/dev/i2c-{cfg.imu.bus}"
+        if not os.path.exists(path):
+            raise ConfigError("imu.bus", f"I2C device {path} does not exist (is i2c-dev loaded and the bus enabled?)")
+    if cfg.gps.backend == "serial" and not os.path.exists(cfg.gps.port):
+        raise ConfigError("gps.port", f"serial device {cfg.gps.port} does not exist")
+
+
+def replace(cfg, **changes):
+    """dataclasses.replace, re-exported for callers building configs in code."""
+    return dataclasses.replace(cfg, **changes)

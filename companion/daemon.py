@@ -1,0 +1,339 @@
+"""The one place where drivers, fusion, the MAVLink bridge and the recorder are wired.
+
+Threads: one per sensor source (the driver's own ``run`` loop) pushing typed samples into
+one queue; the fusion loop (the caller's thread) drains it in arrival order, feeds the
+navigator, ticks the bridge, and records everything. The simulated vehicle, when used, is
+just another set of devices: an smbus2-shaped bus and a pseudo-terminal that the same
+drivers open.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from companion.config import Config
+from drivers.gps_time import utc_to_gps_week_ms
+from drivers.samples import GpsFix, GpsFixType, ImuSample, MagSample
+from fusion.frames import mounting_matrix
+
+log = logging.getLogger("companion")
+
+QUEUE_MAX_SAMPLES = 20_000  # ~20 s at 1 kHz: the fusion loop never falls that far behind
+LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge anyway
+STATUS_PERIOD_NS = 1_000_000_000
+TRUTH_PERIOD_NS = 50_000_000  # simulator truth recorded at 20 Hz (demo only)
+
+
+@dataclass
+class RunSummary:
+    duration_s: float = 0.0
+    imu_samples: int = 0
+    mag_samples: int = 0
+    gps_fixes: int = 0
+    dropped_samples: int = 0
+    sent: dict[str, int] = field(default_factory=dict)
+    log_path: Path | None = None
+    log_counts: dict[str, int] = field(default_factory=dict)
+    max_pos_err_m: float | None = None
+    rms_pos_err_m: float | None = None
+    max_att_err_deg: float | None = None
+    nav_phase: str = ""
+
+
+def quat_angle_deg(q1, q2) -> float:
+    """Angle of the rotation between two unit quaternions, degrees."""
+    d = abs(float(np.dot(np.asarray(q1, float), np.asarray(q2, float))))
+    return math.degrees(2.0 * math.acos(min(1.0, d)))
+
+
+def horizontal_error_m(lat_deg, lon_deg, lat_ref_deg, lon_ref_deg) -> float:
+    from fusion.geodesy import geodetic_to_ned
+
+    n, e, _ = geodetic_to_ned(lat_deg, lon_deg, 0.0, lat_ref_deg, lon_ref_deg, 0.0)
+    return math.hypot(n, e)
+
+
+class Daemon:
+    """Drivers -> fusion -> bridge + recorder, for a duration or until stopped."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        sim_vehicle=None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        status_out=None,
+        endpoints_override: list[str] | None = None,
+        notifier=None,
+    ):
+        self.cfg = cfg
+        self.sim = sim_vehicle
+        self.clock_ns = clock_ns
+        self.status_out = status_out
+        self.endpoint_urls = endpoints_override or list(cfg.mavlink.endpoints)
+        self.stop_event = threading.Event()
+        self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX_SAMPLES)
+        self.dropped = 0
+        self._threads: list[threading.Thread] = []
+        self._mount = mounting_matrix(cfg.imu.mounting)
+        self.summary = RunSummary()
+        if notifier is None:
+            from companion.sdnotify import Notifier
+
+            notifier = Notifier()
+        self.notifier = notifier
+
+    # -- construction -------------------------------------------------------------------
+    def _make_imu(self):
+        from drivers.mpu9150 import Mpu9150Config, Mpu9150Driver
+
+        icfg = self.cfg.imu
+        if self.sim is not None:
+            bus = self.sim.i2c_bus
+        else:
+            from drivers.i2c import open_smbus
+
+            bus = open_smbus(icfg.bus)
+        dcfg = Mpu9150Config(
+            address=icfg.address,
+            accel_range_g=icfg.accel_range_g,
+            gyro_range_dps=icfg.gyro_range_dps,
+            dlpf_cfg=icfg.dlpf_cfg,
+            sample_rate_hz=icfg.sample_rate_hz,
+            mag_rate_hz=icfg.mag_rate_hz,
+        )
+        return Mpu9150Driver(bus, dcfg, clock_ns=self.clock_ns)
+
+    def _make_gps(self):
+        from drivers.gps_serial import GpsSerialSource
+
+        port = self.sim.gps_port_path if self.sim is not None else self.cfg.gps.port
+        return GpsSerialSource(port, baudrate=self.cfg.gps.baudrate, clock_ns=self.clock_ns)
+
+    def _make_navigator(self):
+        from fusion.navigator import PaperNavigator, PaperSettings
+
+        f = self.cfg.fusion
+        return PaperNavigator(
+            PaperSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg)
+        )
+
+    def _make_bridge(self):
+        from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
+
+        m = self.cfg.mavlink
+        eps = [
+            MavlinkEndpoint(url, source_system=m.system_id, source_component=m.component_id)
+            for url in self.endpoint_urls
+        ]
+        return MavlinkBridge(
+            eps,
+            gps_id=m.gps_id,
+            attitude_rate_hz=m.attitude_rate_hz,
+            gps_input_rate_hz=m.gps_input_rate_hz,
+            heartbeat_rate_hz=m.heartbeat_rate_hz,
+        )
+
+    def _make_recorder(self):
+        if not self.cfg.log.enabled:
+            return None
+        from companion.recorder import McapRecorder
+
+        d = Path(self.cfg.log.dir)
+        d.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        return McapRecorder(d / f"companion-{stamp}.mcap")
+
+    # -- plumbing -----------------------------------------------------------------------
+    def _emit(self, sample) -> None:
+        try:
+            self.queue.put_nowait(sample)
+        except queue.Full:
+            self.dropped += 1
+
+    def _start_source(self, name: str, source) -> None:
+        def target():
+            try:
+                source.run(self.stop_event, self._emit)
+            except Exception:  # a source must never take the daemon down silently
+                log.exception("%s source stopped with an error", name)
+
+        t = threading.Thread(target=target, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    # -- the loop -----------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> RunSummary:
+        imu = self._make_imu()
+        imu.open()
+        gps = self._make_gps()
+        nav = self._make_navigator()
+        bridge = self._make_bridge()
+        rec = self._make_recorder()
+        self.summary.log_path = rec.final_path if rec is not None else None
+
+        t_start = self.clock_ns()
+        t_end = None if duration_s is None else t_start + int(duration_s * 1e9)
+        self._start_source("imu", imu)
+        self._start_source("gps", gps)
+
+        next_status = t_start + STATUS_PERIOD_NS
+        notifier = self.notifier
+        ready_sent = False
+        # WATCHDOG=1 from this loop (not a side thread), at half the configured interval.
+        wd_period_ns = notifier.watchdog_usec * 500 if notifier.watchdog_usec else 0
+        next_wd = t_start
+        next_truth = t_start
+        last_sent: dict[str, int] = {}
+        pos_err_sq, pos_err_n = 0.0, 0
+        max_pos, max_att = 0.0, 0.0
+        mount = self._mount
+        s = self.summary
+        try:
+            while not self.stop_event.is_set():
+                now = self.clock_ns()
+                if t_end is not None and now >= t_end:
+                    break
+                try:
+                    item = self.queue.get(timeout=LOOP_WAIT_S)
+                except queue.Empty:
+                    item = None
+                while item is not None:
+                    recv_ns = self.clock_ns()
+                    if isinstance(item, ImuSample):
+                        s.imu_samples += 1
+                        nav.on_imu(
+                            item.t_mono_ns,
+                            mount @ np.asarray(item.accel_m_s2),
+                            mount @ np.asarray(item.gyro_rad_s),
+                        )
+                        if rec:
+                            rec.write_imu(item, recv_ns)
+                    elif isinstance(item, MagSample):
+                        s.mag_samples += 1
+                        nav.on_mag(item.t_mono_ns, mount @ np.asarray(item.mag_ut))
+                        if rec:
+                            rec.write_mag(item, recv_ns)
+                    elif isinstance(item, GpsFix):
+                        s.gps_fixes += 1
+                        nav.on_gps(item)
+                        if rec:
+                            rec.write_gps(item, recv_ns)
+                    try:
+                        item = self.queue.get_nowait()
+                    except queue.Empty:
+                        item = None
+
+                now = self.clock_ns()
+                if not ready_sent and s.imu_samples > 0 and s.gps_fixes > 0:
+                    ready_sent = True
+                    notifier.ready("sensors delivering; calibrating")
+                if wd_period_ns and now >= next_wd:
+                    next_wd = now + wd_period_ns
+                    notifier.watchdog()
+                est = nav.estimate()
+                time_boot_ms = (now - t_start) // 1_000_000
+                sent = bridge.tick(now, est, time_boot_ms)
+                for name, fields in sent:
+                    s.sent[name] = s.sent.get(name, 0) + 1
+                    if rec:
+                        rec.write_mavlink(name, fields, now)
+                if est is not None and any(n == "GPS_INPUT" for n, _ in sent) and rec:
+                    rec.write_state(est, now)
+
+                if self.sim is not None and now >= next_truth:
+                    next_truth += TRUTH_PERIOD_NS
+                    truth = self.sim.truth_at(now)
+                    if rec:
+                        rec.write_truth(self._truth_record(truth, now, time_boot_ms), now)
+                    if est is not None:
+                        perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
+                        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
+                        if nav.status.phase == "navigating":
+                            pos_err_sq += perr * perr
+                            pos_err_n += 1
+                            max_pos = max(max_pos, perr)
+                            max_att = max(max_att, aerr)
+
+                if now >= next_status:
+                    next_status += STATUS_PERIOD_NS
+                    line = self._status_line(now, t_start, est, nav, s, last_sent)
+                    last_sent = dict(s.sent)
+                    if self.status_out is not None:
+                        self.status_out(line)
+                    notifier.status(line)
+        finally:
+            notifier.stopping()
+            self.stop_event.set()
+            for t in self._threads:
+                t.join(timeout=2.0)
+            s.duration_s = (self.clock_ns() - t_start) / 1e9
+            s.dropped_samples = self.dropped
+            s.nav_phase = nav.status.phase
+            if pos_err_n:
+                s.rms_pos_err_m = math.sqrt(pos_err_sq / pos_err_n)
+                s.max_pos_err_m = max_pos
+                s.max_att_err_deg = max_att
+            for ep in bridge.endpoints:
+                ep.close()
+            if rec is not None:
+                rec.close()
+                from companion.recorder import read_mcap_counts
+
+                s.log_counts = read_mcap_counts(rec.final_path)
+        return s
+
+    def _truth_record(self, truth, now_ns: int, time_boot_ms: int) -> dict:
+        week, week_ms = (0, 0)
+        utc = self.sim.utc_at(now_ns) if hasattr(self.sim, "utc_at") else None
+        if utc is not None:
+            week, week_ms = utc_to_gps_week_ms(utc)
+        return {
+            "t_mono_ns": now_ns,
+            "time_boot_ms": time_boot_ms,
+            "gps_week": week,
+            "gps_week_ms": week_ms,
+            "lat_deg": truth.lat_deg,
+            "lon_deg": truth.lon_deg,
+            "alt_msl_m": truth.alt_msl_m,
+            "roll_rad": truth.roll_rad,
+            "pitch_rad": truth.pitch_rad,
+            "yaw_rad": truth.yaw_rad,
+            "quat_wxyz": [float(v) for v in truth.quat_wxyz],
+            "vel_ned_m_s": [float(v) for v in truth.vel_ned_m_s],
+        }
+
+    def _status_line(self, now, t_start, est, nav, s, last_sent) -> str:
+        rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
+        parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}"]
+        if est is not None:
+            fix = GpsFixType(est.fix_type).name if est.fix_type in GpsFixType._value2member_map_ else est.fix_type
+            parts.append(f"fix={fix}")
+            parts.append(f"sats={est.satellites if est.satellites is not None else '-'}")
+        else:
+            parts.append("fix=-")
+        parts.append(f"GPS_INPUT={rate['GPS_INPUT']}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
+        if est is not None:
+            parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/{math.degrees(est.yaw_rad):+6.1f}deg")
+            if self.sim is not None:
+                truth = self.sim.truth_at(now)
+                perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
+                aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
+                parts.append(f"err pos={perr:.2f}m att={aerr:.2f}deg")
+        if self.dropped:
+            parts.append(f"dropped={self.dropped}")
+        return " ".join(parts)

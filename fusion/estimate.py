@@ -1,0 +1,51 @@
+"""The fused navigation estimate handed from fusion to the bridge and the recorder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+
+
+@dataclass(frozen=True, slots=True)
+class NavEstimate:
+    """State of the navigator at ``t_mono_ns`` (host monotonic clock of the samples).
+
+    Position is geodetic WGS-84 with altitude above mean sea level; velocity is NED;
+    attitude is body FRD -> NED. Accuracies are 1-sigma from the filter covariance.
+    """
+
+    t_mono_ns: int
+    lat_deg: float
+    lon_deg: float
+    alt_msl_m: float
+    vel_ned_m_s: tuple[float, float, float]
+    quat_wxyz: tuple[float, float, float, float]
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float  # true heading, (-pi, pi], 0 = north, positive clockwise seen from above
+    rate_body_rad_s: tuple[float, float, float]  # bias-corrected angular rate, body FRD
+    pos_std_ned_m: tuple[float, float, float]
+    vel_std_ned_m_s: tuple[float, float, float]
+    fix_type: int  # MAVLink GPS_FIX_TYPE the estimate can vouch for (lowered in dead reckoning)
+    satellites: int | None
+    hdop: float | None
+    vdop: float | None
+    time_utc: datetime | None  # UTC of this estimate, carried from the last GPS fix time
+    heading_valid: bool
+    attitude_valid: bool
+    dead_reckoning: bool  # no GPS fix fused recently
+    profile: str  # "paper" or "robust"
+
+    @property
+    def h_acc_m(self) -> float:
+        n, e, _ = self.pos_std_ned_m
+        return float((n * n + e * e) ** 0.5)
+
+    @property
+    def v_acc_m(self) -> float:
+        return float(self.pos_std_ned_m[2])
+
+    @property
+    def s_acc_m_s(self) -> float:
+        n, e, d = self.vel_std_ned_m_s
+        return float((n * n + e * e + d * d) ** 0.5)

@@ -1,0 +1,66 @@
+"""Configuration: a bad config exits with one line naming the key, never a traceback."""
+
+import subprocess
+
+import pytest
+
+from companion.config import Config, ConfigError, config_from_dict, load_config
+from conftest import REPO, companion_cmd
+
+
+def _run_with(tmp_path, text, *extra):
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(text)
+    return subprocess.run(companion_cmd("run", "--config", str(cfg), *extra), cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("version = 1\n[imu]\nbus = '/dev/i2c-99'\n[gps]\nport = '/dev/ttyNOPE'\n", "imu.bus"),
+        ("version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='serial'\nport = '/dev/ttyNOPE'\n", "imu.backend"),
+        ("version = 1\n[imu]\nsample_rte_hz = 100\n", "imu.sample_rte_hz"),
+        ("version = 1\n[imu]\nsample_rate_hz = 'fast'\n", "imu.sample_rate_hz"),
+        ("version = 1\n[gps]\nbaudrate = 9600.5\n", "gps.baudrate"),
+        ("version = 1\n[imu]\naccel_range_g = 3\n", "imu.accel_range_g"),
+        ("version = 1\n[mavlink]\nendpoints = []\n", "mavlink.endpoints"),
+        ("version = 7\n", "version"),
+        ("[imu]\n", "version"),
+        ("version = 1\n[imu\n", "not valid TOML"),
+        ("version = 1\nimu = 3\n", "imu"),
+    ],
+)
+def test_bad_config_exits_with_one_line_naming_the_key(tmp_path, text, key):
+    r = _run_with(tmp_path, text, "--check")
+    assert r.returncode == 2, r
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    assert key in lines[0]
+
+
+def test_missing_config_file(tmp_path):
+    r = subprocess.run(companion_cmd("run", "--config", str(tmp_path / "nope.toml")), cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_example_config_parses_and_defaults_are_the_paper_set_up():
+    cfg = load_config(REPO / "systemd" / "config.example.toml")
+    assert cfg.imu.accel_range_g == 2 and cfg.imu.gyro_range_dps == 250  # the paper's ranges
+    assert cfg.imu.sample_rate_hz == 100.0
+    assert cfg.mavlink.component_id == 191
+
+
+def test_types_are_checked_not_coerced():
+    with pytest.raises(ConfigError) as ei:
+        config_from_dict({"version": 1, "log": {"enabled": "yes"}})
+    assert ei.value.key == "log.enabled"
+    assert config_from_dict({"version": 1, "imu": {"sample_rate_hz": 200}}).imu.sample_rate_hz == 200.0
+    assert isinstance(config_from_dict({"version": 1}), Config)
+
+
+def test_sim_config_check_passes(tmp_path):
+    r = _run_with(tmp_path, "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='sim'\n", "--check")
+    assert r.returncode == 0, r.stderr
