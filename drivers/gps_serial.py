@@ -1,0 +1,179 @@
+"""NMEA GPS over a serial port (pyserial): lines -> pynmeagps -> ``NmeaFixAssembler``.
+
+The only module that imports pyserial. ``run()`` survives the device vanishing (USB
+unplug, pty closed): it closes the port, counts it, and reopens the same path with
+backoff (0.1 s doubling to 2 s) until it is back. Configure a stable path (udev's
+``/dev/serial/by-id/...``) so a replugged device is found again.
+
+Timestamps: a fix's ``t_mono_ns`` is the host monotonic time at which the first byte of
+the epoch's first sentence arrived (the closest host event to the measurement; output
+latency and transmission time of the receiver are not removed). A read returns as soon
+as one byte is available, so the first byte of a burst is stamped when it arrives.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import serial
+
+from drivers.errors import DeviceNotFound
+from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
+from drivers.samples import GpsFix
+
+READ_TIMEOUT_S = 0.05
+REOPEN_BACKOFF_INITIAL_S = 0.1
+REOPEN_BACKOFF_MAX_S = 2.0
+MAX_LINE_BYTES = 256  # NMEA allows 82; longer "lines" are noise
+READ_CHUNK_MAX_BYTES = 4096
+
+
+@dataclass
+class GpsSourceStats:
+    lines: int = 0
+    rejected: int = 0  # malformed lines, bad checksums, noise
+    comments: int = 0  # gpsd-style '#' lines
+    fixes: int = 0
+    disconnects: int = 0  # the open port failed under us
+    open_failures: int = 0
+    opens: int = 0
+
+
+class GpsSerialSource:
+    """Read NMEA from ``port`` and emit ``GpsFix`` objects."""
+
+    def __init__(
+        self,
+        port: str,
+        baudrate: int = 9600,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        read_timeout_s: float = READ_TIMEOUT_S,
+    ):
+        self.port = port
+        self.baudrate = baudrate
+        self.clock_ns = clock_ns
+        self.read_timeout_s = read_timeout_s
+        self.assembler = NmeaFixAssembler()
+        self.stats = GpsSourceStats()
+        self._ser: serial.Serial | None = None
+        self._buf = bytearray()
+        self._line_t0_ns: int | None = None
+
+    @property
+    def is_open(self) -> bool:
+        return self._ser is not None
+
+    def open(self) -> None:
+        """Open the port. Raises ``DeviceNotFound`` when it cannot be opened."""
+        self.close()
+        try:
+            self._ser = serial.Serial(self.port, self.baudrate, timeout=self.read_timeout_s)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            self.stats.open_failures += 1
+            raise DeviceNotFound(f"cannot open GPS port {self.port}: {exc}") from exc
+        self.stats.opens += 1
+        self._buf.clear()
+        self._line_t0_ns = None
+        self.assembler.reset()
+
+    def close(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except (serial.SerialException, OSError):
+                pass
+
+    def poll(self) -> list[GpsFix]:
+        """Read what is available (waiting at most the read timeout) and return new fixes.
+        Raises ``serial.SerialException``/``OSError`` when the device is gone."""
+        if self._ser is None:
+            raise serial.SerialException("port not open")
+        ser = self._ser
+        waiting = ser.in_waiting
+        data = ser.read(min(max(1, waiting), READ_CHUNK_MAX_BYTES))
+        if not data:
+            return []
+        now = self.clock_ns()
+        return self.feed_bytes(data, now)
+
+    def feed_bytes(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
+        """Split ``data`` (received at ``t_rx_ns``) into lines and process them."""
+        fixes: list[GpsFix] = []
+        for byte_chunk in data.splitlines(keepends=True):
+            if self._line_t0_ns is None:
+                self._line_t0_ns = t_rx_ns
+            self._buf += byte_chunk
+            if self._buf.endswith(b"\n") or self._buf.endswith(b"\r"):
+                line, t0 = bytes(self._buf), self._line_t0_ns
+                self._buf.clear()
+                self._line_t0_ns = None
+                fixes.extend(self._line(line, t0))
+            elif len(self._buf) > MAX_LINE_BYTES:
+                self._buf.clear()
+                self._line_t0_ns = None
+                self.stats.rejected += 1
+        return fixes
+
+    def _line(self, raw: bytes, t_rx_ns: int) -> list[GpsFix]:
+        line = raw.strip()
+        if not line:
+            return []
+        self.stats.lines += 1
+        if line.startswith(b"#"):
+            self.stats.comments += 1
+            return []
+        # Keep the last sentence start: drops noise before it on the same line and the
+        # doubled start character some firmware sends ("$$GNGGA", ST Teseo). The checksum
+        # still guards the content.
+        start = line.rfind(b"$")
+        if start < 0:
+            self.stats.rejected += 1
+            return []
+        line = line[start:]
+        try:
+            msg = parse_nmea_line(line)
+        except Exception:  # noqa: BLE001 - any malformed line is counted, never fatal
+            self.stats.rejected += 1
+            return []
+        if msg is None:
+            self.stats.rejected += 1
+            return []
+        before = self.assembler.stats.rejected
+        fixes = self.assembler.feed(msg, t_rx_ns)
+        self.stats.rejected += self.assembler.stats.rejected - before
+        self.stats.fixes += len(fixes)
+        return fixes
+
+    def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
+        """Read and emit fixes until ``stop_event`` is set; reopen the port when it fails."""
+        backoff = REOPEN_BACKOFF_INITIAL_S
+        try:
+            while not stop_event.is_set():
+                if self._ser is None:
+                    try:
+                        self.open()
+                        backoff = REOPEN_BACKOFF_INITIAL_S
+                    except DeviceNotFound:
+                        stop_event.wait(backoff)
+                        backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                        continue
+                try:
+                    lines_before = self.stats.lines
+                    fixes = self.poll()
+                    if self.stats.lines != lines_before:
+                        backoff = REOPEN_BACKOFF_INITIAL_S  # data flows: the port is healthy
+                except (serial.SerialException, OSError):
+                    self.stats.disconnects += 1
+                    self.close()
+                    self.assembler.reset()
+                    stop_event.wait(backoff)  # a port that opens but fails must not spin
+                    backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                    continue
+                for fix in fixes:
+                    emit(fix)
+        finally:
+            self.close()

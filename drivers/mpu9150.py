@@ -1,0 +1,571 @@
+"""MPU-9150 driver: accel + gyro + temperature through the FIFO, AK8975 magnetometer in
+bypass mode. Takes any smbus2-shaped bus (``smbus2.SMBus`` or ``drivers.sim``'s
+``SimI2CBus``), an injected monotonic clock and an injected sleep.
+
+Timestamps. IMU samples come from the chip FIFO (accel, temp, gyro: 14 bytes, the same
+layout as the 0x3B..0x48 registers). Each sample is stamped from the chip's sample clock,
+``t_k = t_k-1 + period``, not from when Python read it. At every read the newest sample in
+the FIFO must have been latched in the window (t_before_count - period, t_after_count];
+when the prediction leaves that window it is moved back to the nearest edge (a bounded
+jitter correction) and the period estimate is nudged, within +-2 %, so a chip clock that
+runs fast or slow is tracked. After a gap, an overflow or a re-initialisation the clock
+is re-anchored at the upper edge of the window and the first sample carries
+``ImuFlags.TIMESTAMP_RESYNC``; its ``seq`` skips by the estimated number of lost samples.
+
+Magnetometer: one single measurement at a time (CNTL = 0x01), checked >= 9 ms later
+(ST1.DRDY), read as HXL..ST2 in one transfer. A mag sample is stamped at the trigger
+time + half the typical conversion time (7.3 ms / 2), the middle of the measurement.
+
+Errors: every transaction is retried up to ``MAX_RETRIES`` times (``stats.retries``,
+``stats.i2c_errors``); when that fails the chip is re-initialised with exponential
+backoff (``REINIT_BACKOFF_*``). ``poll()`` and ``run()`` never raise ``OSError`` or
+``DriverError`` after the first successful ``open()``; samples of a failed read are dropped,
+never made up. A failed FIFO data read is not retried (a partial read can misalign the
+stream): the FIFO is reset and the clock re-anchored instead.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from smbus2 import i2c_msg  # pure-Python ctypes structure: no hardware is touched
+
+from drivers import mpu9150_regs as R
+from drivers.errors import BusError, DeviceNotFound, DriverError, WrongDevice
+from drivers.samples import ImuFlags, ImuSample, MagSample
+
+from drivers.mpu9150_regs import (  # noqa: F401  (re-exported datasheet transcript)
+    ACCEL_LSB_PER_G,
+    AK_UT_PER_LSB,
+    GYRO_LSB_PER_DPS,
+)
+
+STANDARD_GRAVITY_M_S2 = 9.80665
+DEG_TO_RAD = math.pi / 180.0
+NS_PER_S = 1_000_000_000
+INT16_MIN, INT16_MAX = -32768, 32767
+
+MAX_RETRIES = 3  # per transaction, after the first attempt
+REINIT_BACKOFF_INITIAL_S = 0.05
+REINIT_BACKOFF_MAX_S = 2.0
+FIFO_SAMPLE_BYTES = R.DATA_BURST_LEN  # accel(6) temp(2) gyro(6)
+FIFO_READ_CHUNK_SAMPLES = 16  # 224 bytes per I2C_RDWR read
+PERIOD_TRIM_MAX = 0.02  # the sample period estimate stays within +-2 % of nominal
+PERIOD_TRIM_GAIN = 0.1
+RESYNC_MIN_NS = 5_000_000  # a correction larger than this (or 3 periods) re-anchors
+NO_DATA_TIMEOUT_MIN_S = 0.25  # no sample for this long (or 20 periods): re-initialise
+MAG_RATE_MAX_HZ = 100.0  # an AK8975 conversion takes up to 9 ms
+MAG_DRDY_TIMEOUT_FACTOR = 3  # give up on a measurement after 3 x the max conversion time
+POLL_MIN_WAIT_S = 0.0005
+POLL_MAX_WAIT_S = 0.02
+DEFAULT_STUCK_SAMPLES = 50
+ABSENT_ERRNOS = (errno.ENXIO, errno.EREMOTEIO, errno.ENODEV)
+
+ImuOrMag = ImuSample | MagSample
+
+
+@dataclass(frozen=True)
+class Mpu9150Config:
+    """Chip settings. Units in names; validated on construction (ValueError)."""
+
+    accel_range_g: int = 4  # 2, 4, 8, 16
+    gyro_range_dps: int = 500  # 250, 500, 1000, 2000
+    dlpf_cfg: int = 3  # 0..6 (3: accel 44 Hz, gyro 42 Hz)
+    sample_rate_hz: float = 100.0  # must be gyro output rate / (1 + SMPLRT_DIV)
+    mag_rate_hz: float = 50.0  # 0 disables the magnetometer
+    address: int = R.MPU9150_ADDR
+    use_fifo: bool = True  # False: data-ready polling with a 14-byte burst
+    stuck_samples: int = DEFAULT_STUCK_SAMPLES  # 0 disables the stuck-axis check
+
+    def __post_init__(self) -> None:
+        if self.accel_range_g not in R.ACCEL_LSB_PER_G:
+            raise ValueError(f"accel_range_g must be one of {sorted(R.ACCEL_LSB_PER_G)}")
+        if self.gyro_range_dps not in R.GYRO_LSB_PER_DPS:
+            raise ValueError(f"gyro_range_dps must be one of {sorted(R.GYRO_LSB_PER_DPS)}")
+        if not (isinstance(self.dlpf_cfg, int) and 0 <= self.dlpf_cfg <= 6):
+            raise ValueError("dlpf_cfg must be an integer 0..6")
+        if self.address not in (R.MPU9150_ADDR, R.MPU9150_ADDR_ALT):
+            raise ValueError("address must be 0x68 or 0x69")
+        _ = self.smplrt_div  # validates sample_rate_hz
+        if not (self.mag_rate_hz == 0 or 0 < self.mag_rate_hz <= MAG_RATE_MAX_HZ):
+            raise ValueError(f"mag_rate_hz must be 0 (off) or in (0, {MAG_RATE_MAX_HZ}]")
+        if self.stuck_samples < 0:
+            raise ValueError("stuck_samples must be >= 0")
+
+    @property
+    def gyro_output_rate_hz(self) -> float:
+        if self.dlpf_cfg == 0:
+            return R.GYRO_OUTPUT_RATE_DLPF_OFF_HZ
+        return R.GYRO_OUTPUT_RATE_DLPF_ON_HZ
+
+    @property
+    def smplrt_div(self) -> int:
+        base = self.gyro_output_rate_hz
+        rate = float(self.sample_rate_hz)
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError("sample_rate_hz must be positive")
+        div_f = base / rate - 1.0
+        div = round(div_f)
+        if abs(div_f - div) > 1e-6 or not 0 <= div <= R.SMPLRT_DIV_MAX:
+            lo = base / (1 + min(R.SMPLRT_DIV_MAX, max(0, math.ceil(div_f))))
+            hi = base / (1 + min(R.SMPLRT_DIV_MAX, max(0, math.floor(div_f))))
+            raise ValueError(
+                f"sample_rate_hz {rate} is not {base:g} Hz / (1 + n), n in 0..255 "
+                f"(DLPF_CFG {self.dlpf_cfg}); nearest: {lo:g} or {hi:g} Hz"
+            )
+        return int(div)
+
+    @property
+    def sample_period_ns(self) -> float:
+        return NS_PER_S * (1 + self.smplrt_div) / self.gyro_output_rate_hz
+
+    @property
+    def accel_lsb_per_g(self) -> float:
+        return R.ACCEL_LSB_PER_G[self.accel_range_g]
+
+    @property
+    def gyro_lsb_per_dps(self) -> float:
+        return R.GYRO_LSB_PER_DPS[self.gyro_range_dps]
+
+
+@dataclass
+class DriverStats:
+    samples: int = 0
+    mag_samples: int = 0
+    i2c_errors: int = 0  # failed transactions (each attempt)
+    retries: int = 0
+    reinits: int = 0  # successful re-initialisations after a failure
+    fifo_overflows: int = 0
+    resyncs: int = 0
+    mag_timeouts: int = 0
+
+
+# ---------------------------------------------------------------------------------------
+# Pure decoding
+
+
+def _words_to_si(words, accel_lsb_per_g: float, gyro_lsb_per_dps: float):
+    a = accel_lsb_per_g
+    g = gyro_lsb_per_dps
+    accel = tuple(w / a * STANDARD_GRAVITY_M_S2 for w in words[0:3])
+    temp_c = words[3] / R.TEMP_LSB_PER_C + R.TEMP_OFFSET_C
+    gyro = tuple(w / g * DEG_TO_RAD for w in words[4:7])
+    return accel, temp_c, gyro
+
+
+def decode_burst(
+    data14: bytes, accel_lsb_per_g: float, gyro_lsb_per_dps: float
+) -> tuple[tuple[float, float, float], float, tuple[float, float, float]]:
+    """Decode ACCEL_XOUT_H..GYRO_ZOUT_L (big-endian int16 x 7) into
+    (accel m/s^2, temperature degC, gyro rad/s), sensor axes."""
+    if len(data14) != R.DATA_BURST_LEN:
+        raise ValueError(f"need {R.DATA_BURST_LEN} bytes, got {len(data14)}")
+    return _words_to_si(struct.unpack(">7h", bytes(data14)), accel_lsb_per_g, gyro_lsb_per_dps)
+
+
+def ak8975_to_accel_axes(v_mag) -> tuple[float, float, float]:
+    """AK8975 axes -> accel/gyro axes: x <- mag y, y <- mag x, z <- -mag z."""
+    return (float(v_mag[1]), float(v_mag[0]), -float(v_mag[2]))
+
+
+def decode_ak8975(
+    data: bytes, asa: tuple[int, int, int]
+) -> tuple[tuple[float, float, float], ImuFlags]:
+    """Decode AK8975 output into (field in accel axes uT, flags).
+
+    ``data`` is ST1..ST2 (8 bytes) or HXL..ST2 (7 bytes). Sensitivity adjustment
+    H_adj = H * (ASA + 128) / 256, then 0.3 uT/LSB, then the axis remap.
+    """
+    data = bytes(data)
+    if len(data) == 8:
+        raw, st2 = data[1:7], data[7]
+    elif len(data) == 7:
+        raw, st2 = data[0:6], data[6]
+    else:
+        raise ValueError(f"need 7 (HXL..ST2) or 8 (ST1..ST2) bytes, got {len(data)}")
+    h = struct.unpack("<3h", raw)
+    mag = [
+        h[i] * (asa[i] + R.AK_ASA_OFFSET) / R.AK_ASA_DIVISOR * R.AK_UT_PER_LSB for i in range(3)
+    ]
+    flags = ImuFlags.NONE
+    if st2 & R.AK_ST2_HOFL:
+        flags |= ImuFlags.MAG_OVERFLOW
+    if st2 & R.AK_ST2_DERR:
+        flags |= ImuFlags.MAG_DATA_ERROR
+    return ak8975_to_accel_axes(mag), flags
+
+
+# ---------------------------------------------------------------------------------------
+
+
+class Mpu9150Driver:
+    """See the module docstring. ``open()`` raises; ``poll()``/``run()`` recover."""
+
+    def __init__(
+        self,
+        bus,
+        config: Mpu9150Config | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
+        self.bus = bus
+        self.config = config if config is not None else Mpu9150Config()
+        self.clock_ns = clock_ns
+        self.sleep = sleep
+        self.stats = DriverStats()
+        self.has_magnetometer = False
+        self.asa: tuple[int, int, int] | None = None
+        self._addr = self.config.address
+        self._period_nom_ns = self.config.sample_period_ns
+        self._ready = False
+        self._ever_opened = False
+        self._reinit_due_ns = 0
+        self._backoff_s = REINIT_BACKOFF_INITIAL_S
+        self._seq = -1
+        self._last_t_ns: int | None = None
+        self._reset_timing()
+        self._stuck_words: list[int | None] = [None] * 6
+        self._stuck_counts = [0] * 6
+        self._mag_trigger_ns: int | None = None
+        self._mag_next_ns = 0
+
+    # -- bus helpers --------------------------------------------------------------------
+    def _xfer(self, fn, *args):
+        last: OSError | None = None
+        for attempt in range(MAX_RETRIES + 1):
+            try:
+                return fn(*args)
+            except OSError as exc:
+                self.stats.i2c_errors += 1
+                last = exc
+                if attempt < MAX_RETRIES:
+                    self.stats.retries += 1
+        raise BusError(f"I2C transaction failed {MAX_RETRIES + 1} times: {last}") from last
+
+    def _read_byte(self, addr: int, reg: int) -> int:
+        return self._xfer(self.bus.read_byte_data, addr, reg)
+
+    def _write_byte(self, addr: int, reg: int, value: int) -> None:
+        self._xfer(self.bus.write_byte_data, addr, reg, value)
+
+    def _rdwr_once(self, addr: int, reg: int, length: int) -> bytes:
+        wr = i2c_msg.write(addr, [reg])
+        rd = i2c_msg.read(addr, length)
+        self.bus.i2c_rdwr(wr, rd)
+        return bytes(rd)
+
+    def _read_block(self, addr: int, reg: int, length: int) -> bytes:
+        """Coherent burst: one combined write-then-read transfer."""
+        return self._xfer(self._rdwr_once, addr, reg, length)
+
+    # -- life cycle ---------------------------------------------------------------------
+    def open(self) -> None:
+        """Probe, reset and configure the chip. Raises DeviceNotFound, WrongDevice, BusError."""
+        self._init_chip()
+        self._ever_opened = True
+
+    def close(self) -> None:
+        """Put the chip to sleep (best effort); the bus belongs to the caller."""
+        self._ready = False
+        try:
+            self.bus.write_byte_data(self._addr, R.PWR_MGMT_1, R.PWR_SLEEP)
+        except OSError:
+            pass
+
+    def _init_chip(self) -> None:
+        self._ready = False
+        cfg = self.config
+        try:
+            who = self._read_byte(self._addr, R.WHO_AM_I)
+        except BusError as exc:
+            cause = exc.__cause__
+            if isinstance(cause, OSError) and cause.errno in ABSENT_ERRNOS:
+                raise DeviceNotFound(
+                    f"no device answers at I2C address 0x{self._addr:02X}: {cause}"
+                ) from cause
+            raise
+        if who != R.WHO_AM_I_MPU9150:
+            other = R.WHO_AM_I_OTHERS.get(who, "an unknown device")
+            raise WrongDevice(
+                f"WHO_AM_I at 0x{self._addr:02X} is 0x{who:02X} ({other}), "
+                f"expected 0x{R.WHO_AM_I_MPU9150:02X} (MPU-9150/MPU-6050)"
+            )
+        self._write_byte(self._addr, R.PWR_MGMT_1, R.PWR_DEVICE_RESET)
+        self.sleep(R.DEVICE_RESET_DELAY_S)
+        self._write_byte(self._addr, R.PWR_MGMT_1, R.CLKSEL_PLL_XGYRO)
+        self.sleep(R.WAKE_DELAY_S)
+        settings = {
+            R.SMPLRT_DIV: cfg.smplrt_div,
+            R.CONFIG: cfg.dlpf_cfg,
+            R.GYRO_CONFIG: R.GYRO_FS_SEL[cfg.gyro_range_dps] << R.FS_SEL_SHIFT,
+            R.ACCEL_CONFIG: R.ACCEL_AFS_SEL[cfg.accel_range_g] << R.FS_SEL_SHIFT,
+        }
+        for reg, value in settings.items():
+            self._write_byte(self._addr, reg, value)
+        readback = self._read_block(self._addr, R.SMPLRT_DIV, 4)
+        if list(readback) != [settings[r] for r in (R.SMPLRT_DIV, R.CONFIG, R.GYRO_CONFIG, R.ACCEL_CONFIG)]:
+            raise BusError(f"configuration read back as {readback.hex()}")
+        self._write_byte(self._addr, R.USER_CTRL, 0x00)  # I2C master off: bypass works
+        self._write_byte(self._addr, R.INT_PIN_CFG, R.INT_PIN_CFG_I2C_BYPASS_EN)
+        self._probe_magnetometer()
+        if cfg.use_fifo:
+            self._write_byte(
+                self._addr,
+                R.FIFO_EN,
+                R.FIFO_EN_ACCEL | R.FIFO_EN_TEMP | R.FIFO_EN_XG | R.FIFO_EN_YG | R.FIFO_EN_ZG,
+            )
+            self._reset_fifo()
+            self._write_byte(self._addr, R.INT_ENABLE, R.INT_FIFO_OFLOW | R.INT_DATA_RDY)
+        else:
+            self._write_byte(self._addr, R.INT_ENABLE, R.INT_DATA_RDY)
+        self._read_byte(self._addr, R.INT_STATUS)  # clear stale flags
+        now = self.clock_ns()
+        self._reset_timing()
+        self._last_data_ns = now
+        self._mag_trigger_ns = None
+        self._mag_next_ns = now
+        self._ready = True
+        self._backoff_s = REINIT_BACKOFF_INITIAL_S
+
+    def _probe_magnetometer(self) -> None:
+        self.has_magnetometer = False
+        if self.config.mag_rate_hz == 0:
+            return
+        wia = None
+        for _ in range(2):  # absence is normal (MPU-6050): not counted as a bus error
+            try:
+                wia = self.bus.read_byte_data(R.AK8975_ADDR, R.AK_WIA)
+                break
+            except OSError:
+                continue
+        if wia != R.AK_WIA_VALUE:
+            return
+        self._write_byte(R.AK8975_ADDR, R.AK_CNTL, R.AK_CNTL_FUSE_ROM)
+        self.sleep(R.AK_MODE_CHANGE_DELAY_S)
+        asa = self._read_block(R.AK8975_ADDR, R.AK_ASAX, 3)
+        self._write_byte(R.AK8975_ADDR, R.AK_CNTL, R.AK_CNTL_POWER_DOWN)
+        self.sleep(R.AK_MODE_CHANGE_DELAY_S)
+        self.asa = (asa[0], asa[1], asa[2])
+        self.has_magnetometer = True
+
+    def _reset_fifo(self) -> None:
+        self._write_byte(self._addr, R.USER_CTRL, R.USER_CTRL_FIFO_RESET)
+        self.sleep(R.FIFO_RESET_DELAY_S)
+        self._write_byte(self._addr, R.USER_CTRL, R.USER_CTRL_FIFO_EN)
+        self._resync_pending = True
+
+    def _fail(self, now_ns: int) -> None:
+        """Mark the chip for re-initialisation after the current backoff."""
+        self._ready = False
+        self._reinit_due_ns = now_ns + round(self._backoff_s * NS_PER_S)
+        self._backoff_s = min(2.0 * self._backoff_s, REINIT_BACKOFF_MAX_S)
+
+    # -- timing -------------------------------------------------------------------------
+    def _reset_timing(self) -> None:
+        self._t_next_ns: float | None = None
+        self._period_est_ns = self._period_nom_ns
+        self._samples_since_fix = 0
+        self._resync_pending = True
+
+    def _stamp_batch(self, n: int, t1: int, t2: int) -> tuple[float, bool]:
+        """Time of the first of ``n`` samples just counted between host times t1..t2."""
+        p = self._period_est_ns
+        resync = self._resync_pending or self._t_next_ns is None
+        if not resync:
+            pred_last = self._t_next_ns + (n - 1) * p
+            lo, hi = t1 - p, float(t2)
+            shift = 0.0
+            if pred_last > hi:
+                shift = hi - pred_last
+            elif pred_last <= lo:
+                shift = lo - pred_last + 1.0
+            if abs(shift) > max(RESYNC_MIN_NS, 3 * p):
+                resync = True
+            elif shift:
+                k = max(1, self._samples_since_fix + n)
+                trim = self._period_est_ns + PERIOD_TRIM_GAIN * shift / k
+                nom = self._period_nom_ns
+                self._period_est_ns = min(nom * (1 + PERIOD_TRIM_MAX), max(nom * (1 - PERIOD_TRIM_MAX), trim))
+                self._t_next_ns += shift
+                self._samples_since_fix = -n
+        if resync:
+            self._period_est_ns = self._period_nom_ns if self._t_next_ns is None else self._period_est_ns
+            self._t_next_ns = float(t2) - (n - 1) * self._period_est_ns
+            self._samples_since_fix = -n
+            self._resync_pending = False
+            self.stats.resyncs += 1
+        self._samples_since_fix += n
+        return self._t_next_ns, resync
+
+    # -- polling ------------------------------------------------------------------------
+    def poll(self) -> list[ImuOrMag]:
+        """Read whatever is new (never blocks for long, never raises bus errors)."""
+        out: list[ImuOrMag] = []
+        now = self.clock_ns()
+        if not self._ready:
+            if now < self._reinit_due_ns:
+                return out
+            try:
+                self._init_chip()
+            except DriverError:
+                self._fail(self.clock_ns())
+                return out
+            if self._ever_opened:
+                self.stats.reinits += 1
+            self._ever_opened = True
+        try:
+            if self.config.use_fifo:
+                self._poll_fifo(out)
+            else:
+                self._poll_registers(out)
+            self._poll_mag(out)
+            now = self.clock_ns()
+            if now - self._last_data_ns > self._no_data_timeout_ns():
+                raise BusError("no samples from the chip: it may have reset")
+        except BusError:
+            self._fail(self.clock_ns())
+        return out
+
+    def _no_data_timeout_ns(self) -> float:
+        return max(NO_DATA_TIMEOUT_MIN_S * NS_PER_S, 20 * self._period_nom_ns)
+
+    def _poll_fifo(self, out: list[ImuOrMag]) -> None:
+        t1 = self.clock_ns()
+        status = self._read_byte(self._addr, R.INT_STATUS)
+        count_raw = self._read_block(self._addr, R.FIFO_COUNTH, 2)
+        t2 = self.clock_ns()
+        count = (count_raw[0] << 8) | count_raw[1]
+        if status & R.INT_FIFO_OFLOW or count > R.FIFO_SIZE_BYTES - FIFO_SAMPLE_BYTES:
+            self.stats.fifo_overflows += 1
+            self._reset_fifo()
+            self._last_data_ns = t2
+            return
+        n = count // FIFO_SAMPLE_BYTES
+        if n == 0:
+            return
+        t_first, resync = self._stamp_batch(n, t1, t2)
+        self._last_data_ns = t2
+        done = 0
+        while done < n:
+            m = min(FIFO_READ_CHUNK_SAMPLES, n - done)
+            try:
+                chunk = self._rdwr_once(self._addr, R.FIFO_R_W, m * FIFO_SAMPLE_BYTES)
+            except OSError:
+                self.stats.i2c_errors += 1
+                self._reset_fifo()  # alignment unknown now; re-anchor on the next read
+                return
+            for i in range(m):
+                k = done + i
+                t_ns = t_first + k * self._period_est_ns
+                self._emit_imu(out, chunk[i * FIFO_SAMPLE_BYTES : (i + 1) * FIFO_SAMPLE_BYTES],
+                               t_ns, resync and k == 0)
+            done += m
+        self._t_next_ns = t_first + n * self._period_est_ns
+
+    def _poll_registers(self, out: list[ImuOrMag]) -> None:
+        """Data-ready polling: one coherent 14-byte burst per new sample (may miss some)."""
+        t1 = self.clock_ns()
+        status = self._read_byte(self._addr, R.INT_STATUS)
+        if not status & R.INT_DATA_RDY:
+            return
+        data = self._read_block(self._addr, R.ACCEL_XOUT_H, R.DATA_BURST_LEN)
+        t2 = self.clock_ns()
+        self._last_data_ns = t2
+        resync = self._resync_pending
+        self._resync_pending = False
+        if resync:
+            self.stats.resyncs += 1
+        self._emit_imu(out, data, (t1 + t2) / 2.0, resync)
+
+    def _emit_imu(self, out: list[ImuOrMag], data: bytes, t_ns_f: float, resync: bool) -> None:
+        cfg = self.config
+        words = struct.unpack(">7h", data)
+        accel, temp_c, gyro = _words_to_si(words, cfg.accel_lsb_per_g, cfg.gyro_lsb_per_dps)
+        flags = ImuFlags.NONE
+        if any(w in (INT16_MIN, INT16_MAX) for w in words[0:3]):
+            flags |= ImuFlags.ACCEL_SATURATED
+        if any(w in (INT16_MIN, INT16_MAX) for w in words[4:7]):
+            flags |= ImuFlags.GYRO_SATURATED
+        axes = words[0:3] + words[4:7]
+        stuck = False
+        for i, w in enumerate(axes):
+            if w == self._stuck_words[i]:
+                self._stuck_counts[i] += 1
+            else:
+                self._stuck_words[i] = w
+                self._stuck_counts[i] = 1
+            if cfg.stuck_samples and self._stuck_counts[i] >= cfg.stuck_samples:
+                stuck = True
+        if stuck:
+            flags |= ImuFlags.STUCK_AXIS
+        t_ns = int(round(t_ns_f))
+        if self._last_t_ns is not None and t_ns <= self._last_t_ns:
+            t_ns = self._last_t_ns + 1  # never go back in time
+        if resync:
+            flags |= ImuFlags.TIMESTAMP_RESYNC
+            if self._last_t_ns is not None:
+                lost = round((t_ns - self._last_t_ns) / self._period_nom_ns) - 1
+                self._seq += max(0, lost)
+        self._seq += 1
+        self._last_t_ns = t_ns
+        self.stats.samples += 1
+        out.append(ImuSample(t_ns, accel, gyro, temp_c, flags, self._seq))
+
+    def _poll_mag(self, out: list[ImuOrMag]) -> None:
+        if not self.has_magnetometer or self.asa is None:
+            return
+        now = self.clock_ns()
+        if self._mag_trigger_ns is None:
+            if now >= self._mag_next_ns:
+                self._write_byte(R.AK8975_ADDR, R.AK_CNTL, R.AK_CNTL_SINGLE)
+                t = self.clock_ns()
+                self._mag_trigger_ns = (now + t) // 2
+            return
+        trigger = self._mag_trigger_ns
+        if now < trigger + R.AK_CONVERSION_MAX_S * NS_PER_S:
+            return
+        st1 = self._read_byte(R.AK8975_ADDR, R.AK_ST1)
+        if not st1 & R.AK_ST1_DRDY:
+            if now > trigger + MAG_DRDY_TIMEOUT_FACTOR * R.AK_CONVERSION_MAX_S * NS_PER_S:
+                self.stats.mag_timeouts += 1
+                self._mag_trigger_ns = None  # trigger again
+            return
+        data = self._read_block(R.AK8975_ADDR, R.AK_HXL, 7)  # HXL..HZH + ST2 ends the read
+        mag, flags = decode_ak8975(data, self.asa)
+        self._mag_trigger_ns = None
+        period_ns = NS_PER_S / self.config.mag_rate_hz
+        self._mag_next_ns = max(round(trigger + period_ns), now)
+        t_ns = trigger + round(R.AK_CONVERSION_TYP_S * NS_PER_S / 2)
+        self.stats.mag_samples += 1
+        out.append(MagSample(t_ns, mag, flags))
+
+    def next_wait_s(self) -> float:
+        """How long the caller may sleep before the next poll is useful."""
+        now = self.clock_ns()
+        p = self._period_nom_ns
+        imu_wait_ns = min(max(4 * p, 2_000_000), POLL_MAX_WAIT_S * NS_PER_S) if self.config.use_fifo else p / 2
+        due = now + imu_wait_ns
+        if not self._ready:
+            due = max(now, self._reinit_due_ns)
+        elif self.has_magnetometer:
+            if self._mag_trigger_ns is None:
+                due = min(due, self._mag_next_ns)
+            else:
+                due = min(due, self._mag_trigger_ns + R.AK_CONVERSION_MAX_S * NS_PER_S)
+        return max(POLL_MIN_WAIT_S, (due - now) / NS_PER_S)
+
+    def run(self, stop_event: threading.Event, emit: Callable[[ImuOrMag], None]) -> None:
+        """Poll and emit until ``stop_event`` is set; survives every bus error.
+
+        If ``open()`` was not called (or failed), the chip is initialised here, with the
+        same backoff as a re-initialisation."""
+        while not stop_event.is_set():
+            for sample in self.poll():
+                emit(sample)
+            stop_event.wait(self.next_wait_s())

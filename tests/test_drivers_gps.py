@@ -1,0 +1,417 @@
+"""NMEA epoch assembly, the pyserial source over a real pty, and the simulated receiver."""
+
+import json
+import math
+import os
+import threading
+import time
+from datetime import datetime, timedelta, timezone
+from functools import reduce
+from pathlib import Path
+
+import pytest
+from pynmeagps import VALNONE, NMEAReader
+
+from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
+from drivers.gps_serial import GpsSerialSource
+from drivers.samples import GpsFixType
+from drivers.sim.geodesy import ecef_to_geodetic, geodetic_to_ecef, ned_to_geodetic
+from drivers.sim.gps_receiver import SimGpsReceiver
+from drivers.sim.trajectory import make_trajectory
+
+KNOT = 1852.0 / 3600.0
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_dir():
+    for cand in (REPO.parent / "shared", Path("/work/shared")):
+        if cand.is_dir():
+            return cand
+    return None
+
+
+def corpus(name: str) -> Path:
+    base = shared_dir()
+    path = base / "corpus" / "gpsd" / "nmea" / name if base else None
+    if path is None or not path.is_file():
+        pytest.skip(f"gpsd corpus capture {name} not available (needs ../shared or /work/shared)")
+    return path
+
+
+def nmea(body: str, bad: bool = False) -> bytes:
+    cs = reduce(lambda a, c: a ^ ord(c), body, 0) ^ (0x55 if bad else 0)
+    return f"${body}*{cs:02X}\r\n".encode()
+
+
+def epoch(t: str, date="060524", lat="3733.99074", lon="12658.68074", quality=1, alt="30.12",
+          spd="2.72", cog="90.00"):
+    return [
+        nmea(f"GNRMC,{t},A,{lat},N,{lon},E,{spd},{cog},{date},,,A"),
+        nmea(f"GNVTG,{cog},T,,M,{spd},N,5.04,K,A"),
+        nmea(f"GNGGA,{t},{lat},N,{lon},E,{quality},12,0.90,{alt},M,25.0,M,,"),
+        nmea("GNGSA,A,3,02,05,08,11,14,17,20,23,26,29,,,1.50,0.90,1.20"),
+        nmea(f"GNGST,{t},1.5,1.2,1.0,30.0,1.20,0.90,2.50"),
+    ]
+
+
+def feed_all(asm, lines, t0_ns=0, step_ns=1_000_000):
+    fixes = []
+    for i, line in enumerate(lines):
+        fixes += asm.feed(parse_nmea_line(line), t0_ns + i * step_ns)
+    return fixes
+
+
+# ---------------------------------------------------------------------------------------
+# Assembler on hand-written sentences
+
+
+def test_assembler_builds_complete_fixes_and_learns_the_cycle_ender():
+    asm = NmeaFixAssembler()
+    e1, e2, e3 = epoch("123456.00"), epoch("123457.00"), epoch("123458.00")
+    # Before learning, epoch 1 is emitted when the time changes (first sentence of epoch 2).
+    out = feed_all(asm, e1, t0_ns=1_000_000_000)
+    assert out == []
+    out = asm.feed(parse_nmea_line(e2[0]), 2_000_000_000)
+    assert len(out) == 1
+    fix = out[0]
+    assert fix.t_mono_ns == 1_000_000_000  # first byte of the epoch's first sentence
+    assert fix.time_utc == datetime(2024, 5, 6, 12, 34, 56, tzinfo=timezone.utc)
+    assert fix.fix_type == GpsFixType.FIX_3D
+    assert fix.lat_deg == pytest.approx(37 + 33.99074 / 60, abs=1e-9)
+    assert fix.lon_deg == pytest.approx(126 + 58.68074 / 60, abs=1e-9)
+    assert fix.alt_msl_m == 30.12 and fix.geoid_sep_m == 25.0
+    assert fix.speed_m_s == pytest.approx(2.72 * KNOT)
+    assert fix.course_deg == 90.0
+    vn, ve, vd = fix.vel_ned_m_s
+    assert vn == pytest.approx(0.0, abs=1e-12) and ve == pytest.approx(2.72 * KNOT) and vd is None
+    assert fix.satellites == 12 and fix.hdop == 0.9 and fix.vdop == 1.2
+    assert fix.h_acc_m == pytest.approx(math.hypot(1.2, 0.9)) and fix.v_acc_m == 2.5
+    assert fix.s_acc_m_s is None and fix.source == "nmea:GN" and fix.has_position
+    # Rest of epoch 2; by its end the ender (GST, the last type of epoch 1) is known...
+    out = feed_all(asm, e2[1:], t0_ns=2_000_000_000)
+    assert asm.cycle_ender is None  # learned from the first *complete* cycle
+    # ...epoch 3 starts: epoch 2 is emitted on the time change and GST is learned.
+    out = feed_all(asm, e3[:4], t0_ns=3_000_000_000)
+    assert len(out) == 1 and out[0].time_utc.second == 57
+    assert asm.cycle_ender == "GST"
+    # From now on, the fix comes out with the ender, without waiting for the next epoch.
+    out = asm.feed(parse_nmea_line(e3[4]), 3_500_000_000)
+    assert len(out) == 1 and out[0].time_utc.second == 58 and out[0].t_mono_ns == 3_000_000_000
+    assert asm.flush() == []
+
+
+@pytest.mark.parametrize(
+    "quality,expected",
+    [(0, GpsFixType.NO_FIX), (1, GpsFixType.FIX_3D), (2, GpsFixType.DGPS), (3, GpsFixType.FIX_3D),
+     (4, GpsFixType.RTK_FIXED), (5, GpsFixType.RTK_FLOAT), (6, GpsFixType.NO_FIX),
+     (7, GpsFixType.NO_FIX), (8, GpsFixType.NO_FIX)],
+)
+def test_gga_quality_mapping(quality, expected):
+    asm = NmeaFixAssembler()
+    feed_all(asm, epoch("010203.00", quality=quality))
+    (fix,) = asm.flush()
+    assert fix.fix_type == expected
+
+
+def test_2d_when_no_altitude_or_gsa_says_2d_and_no_fix_when_gsa_says_1():
+    asm = NmeaFixAssembler()
+    feed_all(asm, epoch("010203.00", alt=""))
+    assert asm.flush()[0].fix_type == GpsFixType.FIX_2D
+    asm = NmeaFixAssembler()
+    lines = epoch("010203.00")
+    lines[3] = nmea("GNGSA,A,2,02,05,08,,,,,,,,,,2.50,1.90,")
+    feed_all(asm, lines)
+    (fix,) = asm.flush()
+    assert fix.fix_type == GpsFixType.FIX_2D and fix.vdop is None
+    lines[3] = nmea("GNGSA,A,1,,,,,,,,,,,,,99.99,99.99,99.99")
+    asm = NmeaFixAssembler()
+    feed_all(asm, lines)
+    assert asm.flush()[0].fix_type == GpsFixType.NO_FIX
+
+
+def test_no_date_means_no_utc_and_zda_supplies_a_date():
+    asm = NmeaFixAssembler()
+    feed_all(asm, [nmea("GPGGA,235959.50,3733.99074,N,12658.68074,E,1,08,1.1,30.0,M,25.0,M,,")])
+    (fix,) = asm.flush()
+    assert fix.time_utc is None and fix.fix_type == GpsFixType.FIX_3D and fix.source == "nmea:GP"
+    asm = NmeaFixAssembler()
+    feed_all(asm, [nmea("GPGGA,235959.50,3733.99074,N,12658.68074,E,1,08,1.1,30.0,M,25.0,M,,"),
+                   nmea("GPZDA,235959.50,31,12,2023,00,00")])
+    (fix,) = asm.flush()
+    assert fix.time_utc == datetime(2023, 12, 31, 23, 59, 59, 500000, tzinfo=timezone.utc)
+    # midnight roll-over carries the date forward without a new RMC/ZDA
+    feed_all(asm, [nmea("GPGGA,000000.50,3733.99074,N,12658.68074,E,1,08,1.1,30.0,M,25.0,M,,")])
+    (fix,) = asm.flush()
+    assert fix.time_utc == datetime(2024, 1, 1, 0, 0, 0, 500000, tzinfo=timezone.utc)
+
+
+def test_other_talkers_and_qz():
+    for talker in ("GP", "GL", "GA", "BD", "GB", "QZ"):
+        msg = parse_nmea_line(nmea(f"{talker}GGA,120000.00,3733.99074,N,12658.68074,E,1,08,1.1,30.0,M,25.0,M,,"))
+        asm = NmeaFixAssembler()
+        asm.feed(msg, 0)
+        (fix,) = asm.flush()
+        assert fix.source == f"nmea:{talker}" and fix.has_position
+
+
+def test_bad_checksum_never_yields_a_fix():
+    with pytest.raises(Exception):
+        parse_nmea_line(nmea("GNGGA,123456.00,3733.99074,N,12658.68074,E,1,12,0.90,30.12,M,25.0,M,,", bad=True))
+    # Even a message parsed without validation is checked by the assembler.
+    asm = NmeaFixAssembler()
+    for i, body in enumerate(["GNGGA,123456.00,3733.99074,N,12658.68074,E,1,12,0.90,30.12,M,25.0,M,,",
+                              "GNRMC,123456.00,A,3733.99074,N,12658.68074,E,2.72,90.00,060524,,,A",
+                              "GNGGA,123457.00,3733.99074,N,12658.68074,E,1,12,0.90,30.12,M,25.0,M,,"]):
+        msg = NMEAReader.parse(nmea(body, bad=True), validate=VALNONE)
+        assert msg is not None
+        assert asm.feed(msg, i) == []
+    assert asm.flush() == [] and asm.stats.rejected == 3 and asm.stats.fixes == 0
+    # Over the line: garbage and corrupted sentences are counted, never fatal.
+    src = GpsSerialSource("/dev/null")
+    junk = b"\x00\xff\xfe$G\xff\xfe\r\n$GPGGA,no,checksum\r\n" + nmea("GNGGA,1,2,3", bad=True) + b"$$$\r\n"
+    assert src.feed_bytes(junk, 0) == [] and src.assembler.flush() == []
+    assert src.stats.rejected == 4 and src.stats.fixes == 0
+
+
+def test_feed_bytes_splits_lines_strips_comments_and_stamps_the_first_byte():
+    src = GpsSerialSource("/dev/null")
+    lines = b"# Name: test capture\n" + b"".join(epoch("123456.00")) + b"".join(epoch("123457.00"))
+    cut = lines.index(b"GNGGA") + 10  # a sentence split across two reads
+    assert src.feed_bytes(lines[:cut], 111) == []
+    out = src.feed_bytes(lines[cut:], 222)
+    assert len(out) == 1 and out[0].t_mono_ns == 111
+    assert src.stats.comments == 1 and src.stats.rejected == 0
+    (last,) = src.assembler.flush()
+    assert last.t_mono_ns == 222 and last.time_utc.second == 57
+
+
+# ---------------------------------------------------------------------------------------
+# Real captures (gpsd regression suite)
+
+
+def _gpsd_tpv_by_time(chk: Path) -> dict:
+    best = {}
+    for line in chk.read_text(errors="replace").splitlines():
+        if line.startswith("{") and '"class":"TPV"' in line:
+            tpv = json.loads(line)
+            if "time" in tpv and "lat" in tpv:
+                best[tpv["time"]] = tpv  # the last, most complete report of the epoch
+    return best
+
+
+def test_gr8013_capture_matches_gpsd():
+    path = corpus("gr8013-w.log")
+    src = GpsSerialSource(str(path))
+    fixes = src.feed_bytes(path.read_bytes(), 0) + src.assembler.flush()
+    expected = _gpsd_tpv_by_time(path.with_name(path.name + ".chk"))
+    assert len(fixes) == len(expected) == 3
+    assert src.assembler.cycle_ender == "GBS"
+    for fix in fixes:
+        tpv = expected[fix.time_utc.strftime("%Y-%m-%dT%H:%M:%S.000Z")]
+        assert fix.fix_type == GpsFixType.FIX_3D and tpv["mode"] == 3
+        assert fix.lat_deg == pytest.approx(tpv["lat"], abs=1e-8)
+        assert fix.lon_deg == pytest.approx(tpv["lon"], abs=1e-8)
+        assert fix.alt_msl_m == pytest.approx(tpv["altMSL"], abs=1e-6)
+        assert fix.geoid_sep_m == pytest.approx(tpv["geoidSep"], abs=1e-6)
+        assert fix.speed_m_s == pytest.approx(tpv["speed"], abs=1e-3)
+        assert fix.h_acc_m == pytest.approx(math.hypot(4.7, 1.9)) and fix.v_acc_m == 5.3
+        assert fix.satellites == 12 and fix.hdop == 0.93 and fix.vdop == 1.29
+    assert src.stats.rejected == 0 and src.stats.comments > 0
+
+
+def test_ublox_lea5q_capture_is_no_fix_throughout():
+    path = corpus("ublox-lea-5q.log")
+    src = GpsSerialSource(str(path))
+    fixes = src.feed_bytes(path.read_bytes(), 0)
+    assert len(fixes) >= 8 and src.assembler.cycle_ender == "GST"
+    assert all(f.fix_type == GpsFixType.NO_FIX and not f.has_position for f in fixes)
+    assert all(f.time_utc.date().isoformat() == "2011-02-02" for f in fixes[1:])
+    assert fixes[0].time_utc is None  # no RMC date seen yet in the first epoch
+
+
+def test_capture_with_every_gga_corrupted_gives_only_2d_rmc_fixes():
+    path = corpus("firefly-II.log")  # all 23 $GPGGA carry wrong checksums
+    src = GpsSerialSource(str(path))
+    fixes = src.feed_bytes(path.read_bytes(), 0) + src.assembler.flush()
+    assert fixes and src.stats.rejected >= 23
+    assert all(f.fix_type == GpsFixType.FIX_2D and f.alt_msl_m is None for f in fixes)
+
+
+def test_every_corpus_capture_parses_without_exceptions():
+    base = shared_dir()
+    if base is None or not (base / "corpus/gpsd/nmea").is_dir():
+        pytest.skip("gpsd corpus not available (needs ../shared or /work/shared)")
+    total = 0
+    for path in sorted((base / "corpus/gpsd/nmea").glob("*.log")):
+        src = GpsSerialSource(str(path))
+        total += len(src.feed_bytes(path.read_bytes(), 0) + src.assembler.flush())
+    assert total > 1000
+
+
+# ---------------------------------------------------------------------------------------
+# Simulated receiver and geodesy
+
+
+def test_geodesy_round_trip_and_against_pymap3d():
+    pm = pytest.importorskip("pymap3d")
+    for lat0, lon0, h0 in ((37.5665, 126.978, 55.0), (0.0, 0.0, 0.0), (-89.9, 179.9, 1000.0)):
+        x, y, z = geodetic_to_ecef(lat0, lon0, h0)
+        assert ecef_to_geodetic(x, y, z) == pytest.approx((lat0, lon0, h0), abs=1e-9)
+        for n, e, d in ((1000.0, -2000.0, 5.0), (3.0, 4.0, -1.0)):
+            ref = pm.ned2geodetic(n, e, d, lat0, lon0, h0)
+            got = ned_to_geodetic(n, e, d, lat0, lon0, h0)
+            assert got[0] == pytest.approx(ref[0], abs=1e-10)
+            assert got[1] == pytest.approx(ref[1], abs=1e-9)
+            assert got[2] == pytest.approx(ref[2], abs=1e-4)
+
+
+def _sim(clock=None, **kw):
+    utc0 = datetime(2024, 5, 6, 12, 0, 0, 123456, tzinfo=timezone.utc)
+    clock = clock or time.monotonic_ns
+    return SimGpsReceiver(make_trajectory(kw.pop("scenario", "tennis_court")), 37.5665, 126.978, 30.0,
+                          clock_ns=clock, t0_ns=kw.pop("t0_ns", clock()), utc_at_t0=utc0, **kw)
+
+
+def test_sim_sentences_decode_to_truth_plus_bounded_error():
+    sim = _sim(clock=lambda: 0, t0_ns=0, rate_hz=5.0, seed=1)
+    src = GpsSerialSource("/dev/null")
+    fixes = []
+    errs = []
+    k0 = sim._k_next
+    for k in range(k0, k0 + 600):  # two minutes at 5 Hz
+        t_ns, utc = sim.epoch_time_ns(k)
+        fixes += src.feed_bytes(sim.epoch_bytes(t_ns, utc), t_ns)
+        truth = sim.last_fix
+        errs.append(truth)
+    assert len(fixes) == 600 and src.stats.rejected == 0  # the last one ends with its VTG
+    assert src.assembler.cycle_ender == "VTG"
+    dn, de, du = [], [], []
+    for fix, truth in zip(fixes, errs):
+        assert fix.time_utc == truth.utc.replace(microsecond=truth.utc.microsecond // 10000 * 10000)
+        assert fix.fix_type == GpsFixType.FIX_3D and 10 <= fix.satellites <= 14
+        assert 0.8 <= fix.hdop <= 1.2 and fix.geoid_sep_m == 25.0
+        assert fix.lat_deg == pytest.approx(truth.reported_lat_deg, abs=2e-9)  # 7-digit minutes
+        assert fix.alt_msl_m == pytest.approx(truth.reported_alt_msl_m, abs=1e-3)
+        dn.append((fix.lat_deg - truth.lat_deg) * 111_000)
+        de.append((fix.lon_deg - truth.lon_deg) * 111_000 * math.cos(math.radians(37.5665)))
+        du.append(fix.alt_msl_m - truth.alt_msl_m)
+        assert fix.h_acc_m == pytest.approx(math.hypot(0.95, 0.95), abs=0.02)
+    # Errors are metres, not tens of metres, and correlated (GM, tau 45 s).
+    assert max(abs(x) for x in dn + de) < 5.0 and max(abs(x) for x in du) < 10.0
+    assert abs(dn[10] - dn[11]) < 1.5
+    # Epochs sit on whole 200 ms of UTC; the first one follows utc_at_t0.
+    assert fixes[0].time_utc.microsecond % 200_000 == 0
+    # The walk has begun by the end: speed ~1.4 m/s from the course/speed fields.
+    assert fixes[-1].speed_m_s == pytest.approx(1.4, abs=0.3)
+
+
+def test_sim_cold_start_and_jump():
+    sim = _sim(clock=lambda: 0, t0_ns=0, rate_hz=1.0, cold_start_s=3.0, seed=2)
+    src = GpsSerialSource("/dev/null")
+    fixes = []
+    for k in range(sim._k_next, sim._k_next + 8):
+        if k == sim._k_next + 6:
+            sim.set_jump_m(100.0, 0.0)
+        t_ns, utc = sim.epoch_time_ns(k)
+        fixes += src.feed_bytes(sim.epoch_bytes(t_ns, utc), t_ns)
+    types = [f.fix_type for f in fixes]
+    assert types[:3] == [GpsFixType.NO_FIX] * 3 and set(types[3:]) == {GpsFixType.FIX_3D}
+    assert fixes[0].time_utc is not None and not fixes[0].has_position
+    jump_m = (fixes[6].lat_deg - fixes[5].lat_deg) * 111_000
+    assert jump_m == pytest.approx(100.0, abs=5.0)
+
+
+def _wait(pred, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def _run_source(port):
+    src = GpsSerialSource(port, baudrate=115200)
+    fixes, stop = [], threading.Event()
+    th = threading.Thread(target=src.run, args=(stop, fixes.append), daemon=True)
+    th.start()
+    return src, fixes, stop, th
+
+
+def test_serial_source_over_a_real_pty():
+    sim = _sim(rate_hz=10.0, seed=3)
+    sim.start()
+    try:
+        assert sim.port_path and os.path.exists(sim.port_path)
+        src, fixes, stop, th = _run_source(sim.port_path)
+        try:
+            assert _wait(lambda: len(fixes) >= 10), src.stats
+        finally:
+            stop.set()
+            th.join(timeout=5)
+        assert not th.is_alive()
+    finally:
+        sim.stop()
+    assert src.stats.rejected == 0
+    for fix in fixes:
+        t_epoch_ns = sim.t0_ns + (fix.time_utc - sim.utc_at_t0) // timedelta(microseconds=1) * 1000
+        lag_ns = fix.t_mono_ns - t_epoch_ns
+        assert -10_000_000 <= lag_ns < 500_000_000  # received just after the measurement
+        lat, lon, alt = sim.truth_geodetic(t_epoch_ns)
+        assert abs(fix.lat_deg - lat) * 111_000 < 8.0 and abs(fix.alt_msl_m - alt) < 15.0
+    times = [f.time_utc for f in fixes]
+    assert all(b - a == timedelta(milliseconds=100) for a, b in zip(times, times[1:]))
+
+
+def test_serial_source_survives_unplug_and_replug_through_the_stable_link(tmp_path):
+    link = tmp_path / "gps-by-id"
+    sim = _sim(rate_hz=10.0, seed=4, link_path=link)
+    sim.start()
+    try:
+        first_path = sim.port_path
+        assert os.path.realpath(link) == first_path
+        src, fixes, stop, th = _run_source(str(link))
+        try:
+            assert _wait(lambda: len(fixes) >= 3), src.stats
+            sim.close_port()
+            assert _wait(lambda: src.stats.disconnects >= 1)
+            n_before = len(fixes)
+            time.sleep(0.3)  # the device stays away for a while
+            new_path = sim.reopen_port()
+            assert os.path.realpath(link) == new_path == sim.port_path
+            assert _wait(lambda: len(fixes) >= n_before + 5), src.stats
+            # noise on the line is counted and skipped
+            sim.inject_bytes(b"\x00\xff garbage \xfe\r\n$GPGGA,broken*00\r\n")
+            assert _wait(lambda: src.stats.rejected >= 2)
+            n = len(fixes)
+            assert _wait(lambda: len(fixes) >= n + 3)
+            # a frozen receiver repeats its last epoch verbatim
+            sim.set_frozen(True)
+            time.sleep(0.25)
+            n = len(fixes)
+            assert _wait(lambda: len(fixes) >= n + 3)
+            assert len({f.time_utc for f in fixes[n:]}) == 1
+            sim.set_frozen(False)
+        finally:
+            stop.set()
+            th.join(timeout=5)
+        assert not th.is_alive()
+    finally:
+        sim.stop()
+    assert src.stats.opens >= 2 and src.stats.disconnects >= 1
+    assert not link.exists()
+
+
+def test_writer_never_blocks_when_nobody_reads():
+    sim = _sim(rate_hz=10.0)
+    sim.start()
+    try:
+        t = time.monotonic()
+        for _ in range(20):
+            sim.inject_bytes(b"x" * 4096)  # far more than a pty buffer holds
+        assert time.monotonic() - t < 2.0
+        assert sim.bytes_dropped > 0
+        n = sim.epochs_written
+        assert _wait(lambda: sim.epochs_written >= n + 3)  # the writer thread still runs
+    finally:
+        sim.stop()
