@@ -60,7 +60,7 @@ class MavlinkConfig:
     component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
     gps_id: int = 0  # zero-based GPS slot on the autopilot (ArduPilot drops a mismatch)
     attitude_rate_hz: float = 10.0
-    gps_input_rate_hz: float = 5.0
+    gps_input_rate_hz: float = 10.0  # ArduPilot calls a GPS unhealthy beyond ~215 ms between updates
     heartbeat_rate_hz: float = 1.0
 
 

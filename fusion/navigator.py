@@ -72,12 +72,12 @@ class PaperSettings:
     calibration_max_accel_bias_m_s2: float = 2.0  # above: implausible (tilted/wrong mounting)
     gravity_m_s2: float | None = None  # None: WGS-84 normal gravity at the first fix
     # --- attitude (eq 7-16)
-    mahony_kp: float = 1.0  # 1/s; tilt error time constant ~1/kp s
+    mahony_kp: float = 0.5  # 1/s; tilt error time constant ~1/kp s
     # --- heading (eq 6, 17)
     mag_iron: MagIronCalibration = field(default_factory=MagIronCalibration)
     quadrant: QuadrantCorrection = field(default_factory=QuadrantCorrection)
     declination_deg: float = 0.0  # magnetic declination, east positive, degrees
-    mag_yaw_tau_s: float = 0.5  # yaw -> mag heading time constant, s; 0: replace (paper)
+    mag_yaw_tau_s: float = 5.0  # yaw -> mag heading time constant, s; 0: replace (paper)
     mag_timeout_s: float = 1.0  # heading_valid while the last mag heading is younger, s
     # --- INS / velocity (eq 18-19 + re-anchoring)
     vd_leak_tau_s: float = 5.0  # v_down decays to 0 with this tau when GPS gives no vd, s

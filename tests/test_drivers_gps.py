@@ -15,7 +15,6 @@ from pynmeagps import VALNONE, NMEAReader
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
 from drivers.gps_serial import GpsSerialSource
 from drivers.samples import GpsFixType
-from drivers.sim.geodesy import ecef_to_geodetic, geodetic_to_ecef, ned_to_geodetic
 from drivers.sim.gps_receiver import SimGpsReceiver
 from drivers.sim.trajectory import make_trajectory
 
@@ -249,20 +248,7 @@ def test_every_corpus_capture_parses_without_exceptions():
 
 
 # ---------------------------------------------------------------------------------------
-# Simulated receiver and geodesy
-
-
-def test_geodesy_round_trip_and_against_pymap3d():
-    pm = pytest.importorskip("pymap3d")
-    for lat0, lon0, h0 in ((37.5665, 126.978, 55.0), (0.0, 0.0, 0.0), (-89.9, 179.9, 1000.0)):
-        x, y, z = geodetic_to_ecef(lat0, lon0, h0)
-        assert ecef_to_geodetic(x, y, z) == pytest.approx((lat0, lon0, h0), abs=1e-9)
-        for n, e, d in ((1000.0, -2000.0, 5.0), (3.0, 4.0, -1.0)):
-            ref = pm.ned2geodetic(n, e, d, lat0, lon0, h0)
-            got = ned_to_geodetic(n, e, d, lat0, lon0, h0)
-            assert got[0] == pytest.approx(ref[0], abs=1e-10)
-            assert got[1] == pytest.approx(ref[1], abs=1e-9)
-            assert got[2] == pytest.approx(ref[2], abs=1e-4)
+# Simulated receiver
 
 
 def _sim(clock=None, **kw):

@@ -127,17 +127,14 @@ def test_gps_input_position_within_5m_of_truth(demo_run):
 def test_attitude_within_5deg_of_truth(demo_run):
     truth = _truth(demo_run)
     tb = np.array([r["time_boot_ms"] for r in truth], float)
+    ref = {k: np.unwrap([r[k + "_rad"] for r in truth]) for k in ("roll", "pitch", "yaw")}
     checked = 0
     for t, m in _by_type(demo_run, "ATTITUDE"):
-        if t < SETTLE_S:
+        if t < SETTLE_S or not tb[0] <= m.time_boot_ms <= tb[-1]:
             continue
-        i = int(np.clip(np.searchsorted(tb, m.time_boot_ms), 0, len(tb) - 1))
-        r = truth[i]
-        if abs(r["time_boot_ms"] - m.time_boot_ms) > 60:
-            continue
-        assert abs(_wrap_deg(math.degrees(m.roll - r["roll_rad"]))) < 5.0
-        assert abs(_wrap_deg(math.degrees(m.pitch - r["pitch_rad"]))) < 5.0
-        assert abs(_wrap_deg(math.degrees(m.yaw - r["yaw_rad"]))) < 5.0, (t, math.degrees(m.yaw), math.degrees(r["yaw_rad"]))
+        for k in ("roll", "pitch", "yaw"):
+            err = _wrap_deg(math.degrees(getattr(m, k) - np.interp(m.time_boot_ms, tb, ref[k])))
+            assert abs(err) < 5.0, (t, k, err)
         checked += 1
     assert checked >= 10 * (RUN_S - SETTLE_S - 3) * 0.9
 

@@ -15,7 +15,7 @@ truth + white noise 0.07 m/s per axis; speed and course are derived from it.
 Heights: the origin altitude is MSL; the geoid separation (height of the geoid above
 the ellipsoid, GGA field 11) is a constant ``geoid_sep_m`` (default 25 m, about right for
 Seoul), so ellipsoidal h = MSL + separation and GGA altitude = h - separation.
-Geodetic conversion of the NED truth is exact WGS-84 (``drivers.sim.geodesy``).
+Geodetic conversion of the NED truth is exact WGS-84 (``fusion.geodesy``, tested against pymap3d).
 Latitude/longitude are written with 7 decimal places of minutes (pynmeagps high-precision
 mode, ~0.2 mm), altitude with 3 decimals.
 """
@@ -36,7 +36,7 @@ from typing import Callable
 import numpy as np
 from pynmeagps import GET, NMEAMessage
 
-from drivers.sim.geodesy import ned_to_geodetic
+from fusion.geodesy import ned_to_geodetic
 from drivers.sim.trajectory import Trajectory
 
 NS_PER_S = 1_000_000_000

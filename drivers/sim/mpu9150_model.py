@@ -52,7 +52,7 @@ ACCEL_NOISE_UG_SQRT_HZ = 400.0  # PS-MPU-9150A 6.2, total RMS noise density
 GYRO_NOISE_DPS_SQRT_HZ = 0.005  # PS-MPU-9150A 6.1, rate noise spectral density
 MAG_NOISE_UT = 0.5  # AK8975: not specified; ~1-2 LSB rms reported in practice
 TEMP_NOISE_C = 0.05
-MAG_HARD_IRON_RESIDUAL_UT = 1.0  # per axis, after an installation calibration
+MAG_HARD_IRON_RESIDUAL_UT = 0.5  # per axis, residual after a 3-D ellipsoid installation calibration
 MAG_SOFT_IRON_RESIDUAL = 0.005  # matrix entries, ditto
 LATCH_LOG_LEN = 8192  # recent sample instants, for tests
 
@@ -105,7 +105,7 @@ class ErrorModel:
         """Plausible MPU-9150 errors drawn from a seeded generator.
 
         Magnetometer errors are the residuals after an installation hard/soft-iron
-        calibration (about 1 uT, 0.5 %): a raw install has tens of uT, which no
+        calibration (about 0.5 uT, 0.5 %): a raw install has tens of uT, which no
         at-rest calibration can remove. Set them explicitly to exercise a mag calibration.
         """
         rng = np.random.default_rng(np.random.SeedSequence([seed, 9150]))
