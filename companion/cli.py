@@ -20,6 +20,7 @@ from companion.config import (
     check_devices,
     load_config,
 )
+from drivers.errors import DriverError
 
 EXIT_CONFIG = 2  # bad configuration or missing device: do not restart in a loop
 EXIT_RUNTIME = 1
@@ -163,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"companion: config error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except DriverError as exc:
+        # e.g. no MPU-9150 answering at the configured address: a wiring or config problem
+        print(f"companion: device error: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
     except OSError as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return EXIT_RUNTIME
