@@ -8,31 +8,57 @@ connected here without blocking. Parsing, encoding, sequence numbers and signing
 pymavlink's.
 
 ``MavlinkBridge.tick`` is driven by the caller's monotonic time and reads no clock; the
-endpoints read an injectable clock only for reopen backoff.
+endpoints read an injectable clock only for reopen backoff (and signing reads the wall
+clock once, at start, for its initial timestamp).
+
+Nothing an endpoint does can block the others or the caller: every socket and tty is
+non-blocking; stream transports (TCP, serial) queue whole frames up to a bound and drop
+whole frames beyond it (``dropped_backpressure``), so a reader that stalls only loses its
+own messages and never receives a torn frame.
 """
 
 from __future__ import annotations
 
 import errno
+import fcntl
 import os
 import select
 import socket
 import struct
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import asdict, dataclass
-from typing import Callable
+from typing import Callable, Iterable
 
 import mavlink_bridge  # noqa: F401  (sets MAVLINK20=1 before pymavlink is imported)
 from fusion.estimate import NavEstimate
+from mavlink_bridge.config import EndpointConfig, parse_endpoint_config
 from mavlink_bridge.messages import (
     COMPANION_COMPONENT_ID,
     DEFAULT_SOURCE_SYSTEM_ID,
+    GPS_FIX_TYPE_3D,
+    MAV_AUTOPILOT_GENERIC,
     MAV_AUTOPILOT_INVALID,
+    MAV_COMP_ID_AUTOPILOT1,
+    MAV_TYPE_GROUND_ROVER,
+    SENSORS_GPS_INS,
+    MavSeverity,
     MavState,
     attitude_fields,
+    global_position_int_fields,
+    global_position_sensor_fields,
     gps_input_fields,
+    gps_raw_int_fields,
     heartbeat_fields,
+    hil_gps_fields,
+    statustext_fields,
+    sys_status_fields,
+)
+from mavlink_bridge.signing import (
+    PERSIST_INTERVAL_S,
+    PERSIST_LEAD_S,
+    TICKS_PER_S,
+    SigningTimestampStore,
 )
 
 os.environ["MAVLINK20"] = "1"
@@ -44,10 +70,10 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
 
 NS_PER_S = 1_000_000_000
 REOPEN_BACKOFF_MIN_S = 0.5
-REOPEN_BACKOFF_MAX_S = 5.0
+REOPEN_BACKOFF_MAX_S = 1.0  # a restarted peer is reached again within ~1 s
 TCP_CONNECT_TIMEOUT_S = 3.0  # a pending non-blocking connect older than this is abandoned
 TCP_TX_BUFFER_MAX_BYTES = 64 * 1024  # whole frames queued while the kernel buffer is full
-SERIAL_WRITE_TIMEOUT_S = 0.02
+SERIAL_TX_BUFFER_MAX_BYTES = 8 * 1024  # ~0.7 s at 115200 baud: older data is not worth sending
 POLL_MAX_MESSAGES = 256  # per poll() call, so a flood cannot stall the caller
 DEFAULT_SERIAL_BAUD = 115_200
 
@@ -78,26 +104,30 @@ class _UdpIn(mavutil.mavudp):
 
 
 class _StreamTx:
-    """Whole-frame transmit queue for a non-blocking stream socket (no torn frames)."""
+    """Whole-frame transmit queue for a non-blocking stream (no torn frames).
 
-    def __init__(self) -> None:
+    ``send`` writes what it can and returns the byte count, or raises ``BlockingIOError``.
+    """
+
+    def __init__(self, max_bytes: int = TCP_TX_BUFFER_MAX_BYTES) -> None:
         self.out = bytearray()
+        self.max_bytes = max_bytes
 
-    def write(self, sock: socket.socket, buf: bytes) -> None:
-        if len(self.out) + len(buf) > TCP_TX_BUFFER_MAX_BYTES:
-            self.flush(sock)
-            if len(self.out) + len(buf) > TCP_TX_BUFFER_MAX_BYTES:
-                raise BlockingIOError(errno.ENOBUFS, "TCP transmit queue full")
+    def write(self, send: Callable[[bytes], int], buf: bytes) -> None:
+        if len(self.out) + len(buf) > self.max_bytes:
+            self.flush(send)
+            if len(self.out) + len(buf) > self.max_bytes:
+                raise BlockingIOError(errno.ENOBUFS, "transmit queue full: frame dropped")
         self.out += buf
-        self.flush(sock)
+        self.flush(send)
 
-    def flush(self, sock: socket.socket) -> None:
+    def flush(self, send: Callable[[bytes], int]) -> None:
         while self.out:
             try:
-                n = sock.send(self.out)
+                n = send(bytes(self.out))
             except BlockingIOError:
                 return
-            if n <= 0:
+            if not n or n <= 0:
                 return
             del self.out[:n]
 
@@ -135,7 +165,9 @@ class _TcpClient(mavutil.mavtcp):
         if self.peer_closed:
             raise ConnectionResetError(errno.ECONNRESET, "TCP peer closed")
         try:
-            self._tx.write(self.port, buf)
+            self._tx.write(self.port.send, buf)
+        except BlockingIOError:
+            raise
         except OSError as e:
             if e.errno in (errno.ECONNRESET, errno.EPIPE, errno.ENOTCONN):
                 self.peer_closed = True
@@ -177,7 +209,7 @@ class _TcpServer(mavutil.mavtcpin):
         if self.port is None:
             raise _NoPeer("no TCP client connected")
         try:
-            self._tx.write(self.port, buf)
+            self._tx.write(self.port.send, buf)
         except BlockingIOError:
             raise
         except OSError:
@@ -186,20 +218,20 @@ class _TcpServer(mavutil.mavtcpin):
 
 
 class _Serial(mavutil.mavserial):
+    """pymavlink serial port written through a non-blocking fd and a whole-frame queue."""
+
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        try:
-            self.port.write_timeout = SERIAL_WRITE_TIMEOUT_S
-        except Exception:
-            pass
+        self._tx = _StreamTx(SERIAL_TX_BUFFER_MAX_BYTES)
+        self._wfd = self.port.fileno()
+        flags = fcntl.fcntl(self._wfd, fcntl.F_GETFL)
+        fcntl.fcntl(self._wfd, fcntl.F_SETFL, flags | os.O_NONBLOCK)
+
+    def _send(self, data: bytes) -> int:
+        return os.write(self._wfd, data)
 
     def write(self, buf):
-        try:
-            return self.port.write(bytes(buf))
-        except OSError:
-            raise
-        except Exception as e:  # serial.SerialTimeoutException etc.
-            raise OSError(errno.EIO, f"serial write failed: {e}") from e
+        self._tx.write(self._send, bytes(buf))
 
 
 @dataclass
@@ -207,11 +239,14 @@ class EndpointStats:
     """Counters of one endpoint (all monotonic, never reset)."""
 
     sent: int = 0  # messages handed to the transport
-    send_errors: int = 0  # transport raised (socket/serial error, queue full)
+    send_errors: int = 0  # transport raised (socket/serial error)
     dropped_no_peer: int = 0  # not connected / no client to send to
+    dropped_backpressure: int = 0  # whole frames dropped: the reader is too slow (queue full)
     encode_errors: int = 0  # fields pymavlink could not pack (bug upstream)
     received: int = 0  # valid MAVLink messages parsed
     bad_frames: int = 0  # pymavlink BAD_DATA (garbage, bad CRC, bad length)
+    unknown_messages: int = 0  # well-framed, but a message id our dialect does not know
+    signature_rejected: int = 0  # signing on: unsigned (require_signed) or bad signature
     recv_errors: int = 0
     opens: int = 0
     open_errors: int = 0
@@ -248,7 +283,11 @@ class MavlinkEndpoint:
     URL forms: ``udpout:HOST:PORT``, ``udpin:HOST:PORT``, ``tcp:HOST:PORT`` (client),
     ``tcpin:HOST:PORT`` (server, one client), serial ``/dev/ttyX,BAUD`` or ``/dev/ttyX``
     with ``baud``. A link that cannot be opened (or a TCP peer that went away) is
-    reopened on later calls with backoff 0.5 s doubling to 5 s.
+    reopened on later calls with backoff 0.5 s doubling to 1 s.
+
+    ``messages`` (allow-list of message names) and ``rates`` (``{name: Hz}``, 0 disables)
+    are per-endpoint scheduling for ``MavlinkBridge``; ``from_config`` builds an endpoint
+    from a mavlink-router-style entry (see ``mavlink_bridge.config``).
     """
 
     def __init__(
@@ -259,13 +298,25 @@ class MavlinkEndpoint:
         *,
         baud: int | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        messages: Iterable[str] | None = None,
+        rates: dict[str, float] | None = None,
+        name: str | None = None,
     ) -> None:
         self.url = url
+        self.name = name or url
         self.kind, self._address, self._baud = _parse_url(url, baud)
         self.source_system = int(source_system)
         self.source_component = int(source_component)
+        self.messages: frozenset[str] | None = (
+            None if messages is None else frozenset(m.upper() for m in messages)
+        )
+        self.rates: dict[str, float] = {k.upper(): float(v) for k, v in (rates or {}).items()}
         self._clock_ns = clock_ns
         self.stats = EndpointStats()
+        self._signing_key: bytes | None = None
+        self._require_signed = False
+        self._signing_ts = 0
+        self._link_id: int | None = None
         self.conn: mavutil.mavfile | None = None
         self.last_error: str | None = None
         self.autopilot_system_id: int | None = None
@@ -276,6 +327,64 @@ class MavlinkEndpoint:
         self._pending_since_ns = 0
         self._closed = False
         self._try_open()
+
+    @classmethod
+    def from_config(cls, entry: dict | EndpointConfig, **kwargs) -> "MavlinkEndpoint":
+        """An endpoint from a mavlink-router-style dict (or a parsed ``EndpointConfig``)."""
+        cfg = entry if isinstance(entry, EndpointConfig) else parse_endpoint_config(entry)
+        return cls(cfg.url, messages=cfg.messages, rates=cfg.rates, name=cfg.name, **kwargs)
+
+    def allows(self, name: str) -> bool:
+        return self.messages is None or name in self.messages
+
+    def set_source(self, system: int | None = None, component: int | None = None) -> None:
+        """Change the (system, component) of outgoing messages, now and after reopens."""
+        if system is not None:
+            self.source_system = int(system)
+        if component is not None:
+            self.source_component = int(component)
+        if self.conn is not None:
+            self.conn.mav.srcSystem = self.source_system
+            self.conn.mav.srcComponent = self.source_component
+
+    # -- signing -------------------------------------------------------------------------
+    def setup_signing(self, key: bytes, *, require_signed: bool = False,
+                      initial_timestamp: int = 0, link_id: int | None = None) -> None:
+        """Sign every outgoing frame with ``key``; with ``require_signed`` drop (and count)
+        incoming frames that are unsigned or badly signed, else accept unsigned ones."""
+        if len(key) != 32:
+            raise ValueError("signing key must be 32 bytes")
+        self._signing_key = bytes(key)
+        self._require_signed = bool(require_signed)
+        self._signing_ts = max(self._signing_ts, int(initial_timestamp))
+        if link_id is not None:
+            self._link_id = int(link_id) & 0xFF
+        if self.conn is not None:
+            self._apply_signing(self.conn)
+
+    def _allow_unsigned(self, mav, msg_id) -> bool:
+        return not self._require_signed
+
+    def _apply_signing(self, conn) -> None:
+        if self._signing_key is None:
+            return
+        conn.setup_signing(self._signing_key, sign_outgoing=True,
+                           allow_unsigned_callback=self._allow_unsigned,
+                           initial_timestamp=self._signing_ts, link_id=self._link_id)
+        self._link_id = conn.mav.signing.link_id
+
+    @property
+    def signing_timestamp(self) -> int:
+        """The next timestamp this endpoint signs with (0 without signing)."""
+        if self.conn is not None and self._signing_key is not None:
+            self._signing_ts = max(self._signing_ts, int(self.conn.mav.signing.timestamp))
+        return self._signing_ts
+
+    def advance_signing_timestamp(self, timestamp: int) -> None:
+        """Raise (never lower) the signing timestamp, e.g. to the now-based value."""
+        self._signing_ts = max(self.signing_timestamp, int(timestamp))
+        if self.conn is not None and self._signing_key is not None:
+            self.conn.mav.signing.timestamp = self._signing_ts
 
     # -- life cycle ----------------------------------------------------------------------
     @property
@@ -293,6 +402,7 @@ class MavlinkEndpoint:
         self._backoff_s = min(self._backoff_s * 2.0, REOPEN_BACKOFF_MAX_S)
 
     def _opened(self, conn: mavutil.mavfile) -> None:
+        self._apply_signing(conn)
         self.conn = conn
         self.stats.opens += 1
         self._backoff_s = REOPEN_BACKOFF_MIN_S
@@ -360,6 +470,7 @@ class MavlinkEndpoint:
         """Close a broken client connection and schedule a reconnect with backoff."""
         self.stats.disconnects += 1
         self.last_error = reason
+        self.signing_timestamp  # keep the last one for the next connection  # noqa: B018
         conn, self.conn = self.conn, None
         if conn is not None:
             try:
@@ -403,6 +514,9 @@ class MavlinkEndpoint:
         except _NoPeer:
             self.stats.dropped_no_peer += 1
             return False
+        except BlockingIOError:  # queue/socket buffer full: this whole frame is dropped
+            self.stats.dropped_backpressure += 1
+            return False
         except struct.error as e:  # a field out of its wire type's range: packing failed
             self.stats.encode_errors += 1
             self.last_error = f"pack {name}: {e}"
@@ -429,11 +543,20 @@ class MavlinkEndpoint:
             except Exception as e:  # noqa: BLE001
                 self.stats.recv_errors += 1
                 self.last_error = f"recv: {type(e).__name__}: {e}"
+                if self.kind == "serial" and self.conn is conn:  # e.g. pty hang-up: reopen
+                    self._drop_connection(self.last_error)
                 break
             if msg is None:
                 break
-            if msg.get_type() == "BAD_DATA":
-                self.stats.bad_frames += 1
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                if getattr(msg, "reason", "") == "Invalid signature":
+                    self.stats.signature_rejected += 1
+                else:
+                    self.stats.bad_frames += 1
+                continue
+            if mtype.startswith("UNKNOWN_"):
+                self.stats.unknown_messages += 1
                 continue
             self.stats.received += 1
             self._learn(msg)
@@ -453,7 +576,7 @@ class MavlinkEndpoint:
         self.autopilot_system_id, self.autopilot_component_id = src
 
     def __repr__(self) -> str:
-        return f"MavlinkEndpoint({self.url!r}, connected={self.connected})"
+        return f"MavlinkEndpoint({self.name!r}, connected={self.connected})"
 
 
 class _Schedule:
@@ -476,8 +599,146 @@ class _Schedule:
         return True
 
 
+PROFILES = ("ardupilot", "px4", "standalone")
+
+# message -> which bridge rate argument sets its default (None: a fixed default below)
+_PROFILE_MESSAGES: dict[str, tuple[tuple[str, str | None, float], ...]] = {
+    # ArduPilot: GPS_INPUT (GPS1_TYPE=14) from the companion's own component 191.
+    "ardupilot": (
+        ("HEARTBEAT", "heartbeat", 1.0),
+        ("GPS_INPUT", "gps", 5.0),
+        ("ATTITUDE", "attitude", 10.0),
+    ),
+    # PX4: HIL_GPS (MAV_USEHILGPS=1), accepted only from the autopilot's own system id.
+    # ATTITUDE is off by default (it would come from the vehicle's system id: GCSs might
+    # mix it with the autopilot's); GLOBAL_POSITION_SENSOR is opt-in via rates=.
+    "px4": (
+        ("HEARTBEAT", "heartbeat", 1.0),
+        ("HIL_GPS", "gps", 5.0),
+        ("GLOBAL_POSITION_SENSOR", None, 0.0),
+        ("ATTITUDE", None, 0.0),
+    ),
+    # No autopilot: the unit is the vehicle (component 1) for QGroundControl.
+    "standalone": (
+        ("HEARTBEAT", "heartbeat", 1.0),
+        ("GLOBAL_POSITION_INT", "gps", 5.0),
+        ("GPS_RAW_INT", "gps", 5.0),
+        ("ATTITUDE", "attitude", 10.0),
+        ("SYS_STATUS", None, 1.0),
+    ),
+}
+
+# Health events the daemon reports (bridge.health_event(key)): text, severity.
+HEALTH_TEXTS: dict[str, tuple[str, int]] = {
+    "gps_lost": ("GPS lost", MavSeverity.WARNING),
+    "gps_regained": ("GPS regained", MavSeverity.INFO),
+    "magnetic_disturbance": ("magnetic disturbance", MavSeverity.WARNING),
+    "calibration_missing": ("calibration missing", MavSeverity.ERROR),
+    "logging_stopped": ("logging stopped", MavSeverity.ERROR),
+}
+
+STATUSTEXT_DEDUP_S = 5.0  # the same text+severity again within this is dropped
+STATUSTEXT_MIN_INTERVAL_S = 0.2  # at most 5 STATUSTEXT per second, one per tick
+STATUSTEXT_QUEUE_MAX = 16  # beyond this the oldest queued text is dropped
+GPS_TIME_RESYNC_S: float | None = None  # None: a GPS time going back is skipped forever
+INCOMING_TYPES = frozenset(
+    {"HEARTBEAT", "SYSTEM_TIME", "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "STATUSTEXT"}
+)
+
+
+class _Schedule:
+    """Evenly spaced due times on the caller's clock (re-anchored when far behind)."""
+
+    def __init__(self, rate_hz: float) -> None:
+        if not rate_hz > 0.0:
+            raise ValueError(f"rate must be > 0 Hz, got {rate_hz}")
+        self.period_ns = max(1, round(NS_PER_S / rate_hz))
+        self.next_due_ns: int | None = None
+
+    def due(self, t_mono_ns: int) -> bool:
+        if self.next_due_ns is None or self.next_due_ns - t_mono_ns > 2 * self.period_ns:
+            self.next_due_ns = t_mono_ns  # first call, or the clock jumped back
+        if t_mono_ns < self.next_due_ns:
+            return False
+        self.next_due_ns += self.period_ns
+        if self.next_due_ns <= t_mono_ns:  # more than a period behind: re-anchor
+            self.next_due_ns = t_mono_ns + self.period_ns
+        return True
+
+
+class _MonotonicGpsTime:
+    """Refuses a GPS time that would go back relative to the last one sent.
+
+    An estimate whose time is below the last sent one is skipped (counted); equal times
+    pass. With ``resync_s`` set, a time that stays behind for that long (a receiver that
+    corrected its date) is accepted once as the new reference (counted as a resync).
+    """
+
+    def __init__(self, resync_s: float | None) -> None:
+        self.last = None
+        self.skipped = 0
+        self.resyncs = 0
+        self._resync_ns = None if resync_s is None else int(resync_s * NS_PER_S)
+        self._behind_since: int | None = None
+
+    def accept(self, value, t_mono_ns: int) -> bool:
+        if self.last is None or value >= self.last:
+            self.last = value
+            self._behind_since = None
+            return True
+        if self._behind_since is None:
+            self._behind_since = t_mono_ns
+        if self._resync_ns is not None and t_mono_ns - self._behind_since >= self._resync_ns:
+            self.resyncs += 1
+            self.last = value
+            self._behind_since = None
+            return True
+        self.skipped += 1
+        return False
+
+
+@dataclass
+class SigningConfig:
+    """MAVLink 2 signing for every endpoint of a bridge (see ``mavlink_bridge.signing``)."""
+
+    key: bytes
+    require_signed: bool = False
+    state_path: str | os.PathLike | None = None
+    unix_time_s: Callable[[], float] = time.time
+
+
+@dataclass
+class IncomingMessage:
+    """A message from another system/component, for the daemon to log."""
+
+    name: str
+    src_system: int
+    src_component: int
+    fields: dict
+    t_mono_ns: int
+    endpoint: str
+
+
+@dataclass
+class _Text:
+    fields: dict
+    key: tuple
+
+
 class MavlinkBridge:
-    """Sends HEARTBEAT, GPS_INPUT and ATTITUDE at fixed rates to every endpoint."""
+    """Sends each profile's messages at fixed rates to every endpoint; reads what comes in.
+
+    Profiles: ``"ardupilot"`` (HEARTBEAT 1 Hz, GPS_INPUT, ATTITUDE; the default, as before),
+    ``"px4"`` (HEARTBEAT, HIL_GPS; GLOBAL_POSITION_SENSOR and ATTITUDE opt-in with
+    ``rates``), ``"standalone"`` (the unit is the vehicle: HEARTBEAT from component 1 with
+    ``vehicle_type`` and MAV_AUTOPILOT_GENERIC, GLOBAL_POSITION_INT, GPS_RAW_INT, ATTITUDE,
+    SYS_STATUS). ``rates`` overrides bridge-wide rates (Hz, 0 disables); an endpoint's own
+    ``rates``/``messages`` override again for that endpoint.
+
+    ``system_id``: ``None`` keeps each endpoint's source_system; an int sets it on all;
+    ``"auto"`` adopts the system id of the first autopilot heartbeat heard (autopilot !=
+    MAV_AUTOPILOT_INVALID) on every endpoint (PX4 takes HIL_GPS only from its own sysid).
+    """
 
     def __init__(
         self,
@@ -486,39 +747,176 @@ class MavlinkBridge:
         attitude_rate_hz: float = 10.0,
         gps_input_rate_hz: float = 5.0,
         heartbeat_rate_hz: float = 1.0,
+        *,
+        profile: str = "ardupilot",
+        system_id: int | str | None = None,
+        vehicle_type: int = MAV_TYPE_GROUND_ROVER,
+        rates: dict[str, float] | None = None,
+        signing: SigningConfig | None = None,
+        sensors_present: int = SENSORS_GPS_INS,
+        statustext_dedup_s: float = STATUSTEXT_DEDUP_S,
+        statustext_min_interval_s: float = STATUSTEXT_MIN_INTERVAL_S,
+        gps_time_resync_s: float | None = GPS_TIME_RESYNC_S,
+        incoming_types: Iterable[str] = INCOMING_TYPES,
     ) -> None:
+        if profile not in PROFILES:
+            raise ValueError(f"profile must be one of {PROFILES}, got {profile!r}")
+        if not (system_id is None or system_id == "auto"
+                or (isinstance(system_id, int) and 1 <= system_id <= 255)):
+            raise ValueError(f"system_id must be 1..255, 'auto' or None, got {system_id!r}")
         self.endpoints = list(endpoints)
+        self.profile = profile
         self.gps_id = int(gps_id)
         self.system_status: int = MavState.ACTIVE
-        self._schedules = {
-            "HEARTBEAT": _Schedule(heartbeat_rate_hz),
-            "GPS_INPUT": _Schedule(gps_input_rate_hz),
-            "ATTITUDE": _Schedule(attitude_rate_hz),
-        }
+        self.vehicle_type = int(vehicle_type)
+        self.sensors_present = int(sensors_present)
+        self.load_permille = 0  # SYS_STATUS.load; the daemon may set it
+        self.system_id_mode = system_id
+        by_arg = {"heartbeat": heartbeat_rate_hz, "gps": gps_input_rate_hz,
+                  "attitude": attitude_rate_hz}
+        self.rates: dict[str, float] = {}
+        for name, arg, default in _PROFILE_MESSAGES[profile]:
+            self.rates[name] = float(by_arg[arg]) if arg is not None else default
+        for name, hz in (rates or {}).items():
+            self.rates[name.upper()] = float(hz)
+        self.message_order = [n for n, _, _ in _PROFILE_MESSAGES[profile]]
+        self.message_order += [n for n in self.rates if n not in self.message_order]
+        self._schedules: dict[tuple[int, str], _Schedule] = {}
+        for i, ep in enumerate(self.endpoints):
+            for name in self.message_order:
+                hz = ep.rates.get(name, self.rates.get(name, 0.0))
+                if hz > 0.0 and ep.allows(name):
+                    self._schedules[(i, name)] = _Schedule(hz)
+
+        if profile == "standalone":
+            for ep in self.endpoints:
+                ep.set_source(component=MAV_COMP_ID_AUTOPILOT1)
+        if isinstance(system_id, int):
+            for ep in self.endpoints:
+                ep.set_source(system=system_id)
+
         self.counts: Counter[str] = Counter()  # messages sent to >= 1 endpoint, by name
         self.build_errors: Counter[str] = Counter()  # estimates dropped (NaN/Inf), by name
         self.last_build_error: str | None = None
         self.last_endpoint_counts: dict[str, int] = {}  # endpoints reached, last tick
-        self.received: list = []  # messages polled in the last tick
+        self.received: list = []  # every message polled in the last tick
+        self.incoming: list[IncomingMessage] = []  # the last tick's messages of interest
+        self.incoming_types = frozenset(incoming_types)
+        self.home_alt_msl_m: float | None = None  # first 3D fix (GLOBAL_POSITION_INT)
+        self._time_guards = {n: _MonotonicGpsTime(gps_time_resync_s)
+                             for n in ("GPS_INPUT", "HIL_GPS")}
+        self._last_tick_ns: int | None = None
 
+        # autopilot learned from its heartbeat; its clock from SYSTEM_TIME
+        self.autopilot_component_id: int | None = None
+        self._autopilot_system_id: int | None = None
+        self.autopilot_time_offset_ns: int | None = None  # autopilot unix ns - our mono ns
+        self.autopilot_boot_offset_ns: int | None = None  # autopilot boot ns - our mono ns
+        self.system_time_received = 0
+
+        # STATUSTEXT queue
+        self._texts: deque[_Text] = deque()
+        self._text_seen: dict[tuple, int] = {}
+        self._text_dedup_ns = int(statustext_dedup_s * NS_PER_S)
+        self._text_interval_ns = int(statustext_min_interval_s * NS_PER_S)
+        self._text_next_ns: int | None = None
+        self.statustext_stats: Counter[str] = Counter()  # queued, sent, deduplicated, dropped
+
+        # signing
+        self.signing = signing
+        self._signing_store: SigningTimestampStore | None = None
+        self._signing_base_ts = 0
+        self._signing_t0_ns: int | None = None
+        self._signing_next_persist_ns: int | None = None
+        if signing is not None:
+            self._signing_store = SigningTimestampStore(signing.state_path)
+            self._signing_base_ts = self._signing_store.initial_timestamp(signing.unix_time_s)
+            for ep in self.endpoints:
+                ep.setup_signing(signing.key, require_signed=signing.require_signed,
+                                 initial_timestamp=self._signing_base_ts)
+            self._signing_store.save(self._signing_base_ts + int(PERSIST_LEAD_S * TICKS_PER_S))
+
+    # -- state -----------------------------------------------------------------------------
     @property
     def stats(self) -> dict:
         return {
-            "endpoints": {ep.url: ep.stats.as_dict() for ep in self.endpoints},
+            "endpoints": {ep.name: ep.stats.as_dict() for ep in self.endpoints},
             "messages": dict(self.counts),
             "build_errors": dict(self.build_errors),
+            "gps_time_skipped": {n: g.skipped for n, g in self._time_guards.items()},
+            "gps_time_resyncs": {n: g.resyncs for n, g in self._time_guards.items()},
+            "statustext": dict(self.statustext_stats),
         }
 
     @property
+    def gps_time_skipped(self) -> int:
+        """Estimates not sent because their GPS time would have gone backwards."""
+        return sum(g.skipped for g in self._time_guards.values())
+
+    @property
     def autopilot_system_id(self) -> int | None:
+        if self._autopilot_system_id is not None:
+            return self._autopilot_system_id
         for ep in self.endpoints:
             if ep.autopilot_system_id is not None:
                 return ep.autopilot_system_id
         return None
 
+    @property
+    def signing_timestamp(self) -> int:
+        return max((ep.signing_timestamp for ep in self.endpoints), default=0)
+
+    def autopilot_unix_time_ns(self, t_mono_ns: int) -> int | None:
+        """The autopilot's Unix time at our monotonic ``t_mono_ns`` (from SYSTEM_TIME)."""
+        if self.autopilot_time_offset_ns is None:
+            return None
+        return t_mono_ns + self.autopilot_time_offset_ns
+
+    # -- STATUSTEXT --------------------------------------------------------------------------
+    def statustext(self, text: str, severity: int = MavSeverity.WARNING,
+                   t_mono_ns: int | None = None) -> bool:
+        """Queue a STATUSTEXT for the next tick; False if deduplicated.
+
+        The same text and severity within ``statustext_dedup_s`` (of ``t_mono_ns``, default
+        the last tick's time) is dropped; the queue keeps the newest 16.
+        """
+        fields = statustext_fields(text, severity)
+        key = (fields["text"], fields["severity"])
+        now = t_mono_ns if t_mono_ns is not None else self._last_tick_ns
+        last = self._text_seen.get(key)
+        if any(t.key == key for t in self._texts) or (
+            last is not None and now is not None and now - last < self._text_dedup_ns
+        ):
+            self.statustext_stats["deduplicated"] += 1
+            return False
+        if now is not None:
+            self._text_seen[key] = now
+        if len(self._texts) >= STATUSTEXT_QUEUE_MAX:
+            self._texts.popleft()
+            self.statustext_stats["dropped"] += 1
+        self._texts.append(_Text(fields, key))
+        self.statustext_stats["queued"] += 1
+        return True
+
+    def health_event(self, event: str, t_mono_ns: int | None = None) -> bool:
+        """Queue the STATUSTEXT of a health event (a key of ``HEALTH_TEXTS``)."""
+        text, severity = HEALTH_TEXTS[event]
+        return self.statustext(text, severity, t_mono_ns)
+
+    def _due_statustext(self, t_mono_ns: int) -> dict | None:
+        if not self._texts:
+            return None
+        if self._text_next_ns is not None and t_mono_ns < self._text_next_ns:
+            return None
+        self._text_next_ns = t_mono_ns + self._text_interval_ns
+        text = self._texts.popleft()
+        self._text_seen[text.key] = t_mono_ns
+        return text.fields
+
+    # -- I/O -----------------------------------------------------------------------------------
     def send_now(self, name: str, fields: dict) -> int:
-        """Send one message (e.g. STATUSTEXT) to every endpoint; returns endpoints reached."""
-        n = sum(1 for ep in self.endpoints if ep.send(name, fields))
+        """Send one message to every endpoint that allows it; returns endpoints reached."""
+        n = sum(1 for ep in self.endpoints if ep.allows(name) and ep.send(name, fields))
         if n:
             self.counts[name] += 1
         return n
@@ -527,34 +925,153 @@ class MavlinkBridge:
         self, t_mono_ns: int, est: NavEstimate | None, time_boot_ms: int
     ) -> list[tuple[str, dict]]:
         """Send what is due at ``t_mono_ns``; returns the (name, fields) sent to >= 1 endpoint."""
+        self._last_tick_ns = t_mono_ns
         self.received = []
+        self.incoming = []
         for ep in self.endpoints:
-            self.received.extend(ep.poll())
+            msgs = ep.poll()
+            self.received.extend(msgs)
+            for m in msgs:
+                self._handle_incoming(ep, m, t_mono_ns)
+        self._adopt_system_id()
+        self._signing_tick(t_mono_ns)
+        if est is not None and self.home_alt_msl_m is None and est.fix_type >= GPS_FIX_TYPE_3D:
+            try:
+                alt = float(est.alt_msl_m)
+                if alt == alt and abs(alt) != float("inf"):
+                    self.home_alt_msl_m = alt
+            except (TypeError, ValueError):
+                pass
 
-        due: list[tuple[str, dict]] = []
-        if self._schedules["HEARTBEAT"].due(t_mono_ns):
-            due.append(("HEARTBEAT", heartbeat_fields(self.system_status)))
-        if self._schedules["GPS_INPUT"].due(t_mono_ns) and est is not None:
-            self._build(due, "GPS_INPUT", gps_input_fields, est, self.gps_id)
-        if self._schedules["ATTITUDE"].due(t_mono_ns) and est is not None and est.attitude_valid:
-            self._build(due, "ATTITUDE", attitude_fields, est, time_boot_ms)
+        due_by_ep: list[list[str]] = []
+        wanted: set[str] = set()
+        for i, _ep in enumerate(self.endpoints):
+            names = [n for n in self.message_order
+                     if (i, n) in self._schedules and self._schedules[(i, n)].due(t_mono_ns)]
+            due_by_ep.append(names)
+            wanted.update(names)
+
+        built: dict[str, dict] = {}
+        for name in self.message_order:
+            if name in wanted:
+                fields = self._build(name, est, t_mono_ns, time_boot_ms)
+                if fields is not None:
+                    built[name] = fields
 
         sent: list[tuple[str, dict]] = []
         self.last_endpoint_counts = {}
-        for name, fields in due:
-            n = self.send_now(name, fields)
+        for name in self.message_order:
+            if name not in built:
+                continue
+            n = 0
+            for i, ep in enumerate(self.endpoints):
+                if name in due_by_ep[i] and ep.send(name, built[name]):
+                    n += 1
             self.last_endpoint_counts[name] = n
             if n:
-                sent.append((name, fields))
+                self.counts[name] += 1
+                sent.append((name, built[name]))
+
+        text = self._due_statustext(t_mono_ns)
+        if text is not None:
+            n = self.send_now("STATUSTEXT", text)
+            self.last_endpoint_counts["STATUSTEXT"] = n
+            if n:
+                self.statustext_stats["sent"] += 1
+                sent.append(("STATUSTEXT", text))
         return sent
 
-    def _build(self, due: list, name: str, builder, *args) -> None:
+    def _build(self, name: str, est: NavEstimate | None, t_mono_ns: int,
+               time_boot_ms: int) -> dict | None:
         try:
-            due.append((name, builder(*args)))
+            if name == "HEARTBEAT":
+                if self.profile == "standalone":
+                    return heartbeat_fields(self.system_status, mav_type=self.vehicle_type,
+                                            autopilot=MAV_AUTOPILOT_GENERIC)
+                return heartbeat_fields(self.system_status)
+            if name == "SYS_STATUS":
+                errors = sum(ep.stats.bad_frames for ep in self.endpoints)
+                return sys_status_fields(est, sensors_present=self.sensors_present,
+                                         load_permille=self.load_permille, errors_comm=errors)
+            if est is None:
+                return None
+            if name == "GPS_INPUT":
+                f = gps_input_fields(est, self.gps_id)
+                if not self._time_guards[name].accept((f["time_week"], f["time_week_ms"]),
+                                                      t_mono_ns):
+                    return None
+                return f
+            if name == "HIL_GPS":
+                f = hil_gps_fields(est, self.gps_id)
+                if not self._time_guards[name].accept(f["time_usec"], t_mono_ns):
+                    return None
+                return f
+            if name == "ATTITUDE":
+                return attitude_fields(est, time_boot_ms) if est.attitude_valid else None
+            if name == "GLOBAL_POSITION_SENSOR":
+                age_us = max(0, (t_mono_ns - est.t_mono_ns) // 1000)
+                return global_position_sensor_fields(est, self.gps_id, age_us)
+            if name == "GLOBAL_POSITION_INT":
+                return global_position_int_fields(est, time_boot_ms, self.home_alt_msl_m)
+            if name == "GPS_RAW_INT":
+                return gps_raw_int_fields(est)
         except ValueError as e:
             self.build_errors[name] += 1
             self.last_build_error = f"{name}: {e}"
+            return None
+        self.build_errors[name] += 1
+        self.last_build_error = f"{name}: no builder for this message"
+        return None
+
+    # -- incoming --------------------------------------------------------------------------------
+    def _is_own(self, ep: MavlinkEndpoint, msg) -> bool:
+        return (msg.get_srcSystem(), msg.get_srcComponent()) == (ep.source_system,
+                                                                 ep.source_component)
+
+    def _handle_incoming(self, ep: MavlinkEndpoint, msg, t_mono_ns: int) -> None:
+        name = msg.get_type()
+        if self._is_own(ep, msg):
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if (name == "HEARTBEAT" and self._autopilot_system_id is None
+                and getattr(msg, "autopilot", MAV_AUTOPILOT_INVALID) != MAV_AUTOPILOT_INVALID):
+            self._autopilot_system_id, self.autopilot_component_id = src
+        if name == "SYSTEM_TIME" and src == (self._autopilot_system_id,
+                                             self.autopilot_component_id):
+            self.system_time_received += 1
+            if msg.time_unix_usec > 0:
+                self.autopilot_time_offset_ns = msg.time_unix_usec * 1000 - t_mono_ns
+            self.autopilot_boot_offset_ns = msg.time_boot_ms * 1_000_000 - t_mono_ns
+        if name in self.incoming_types:
+            fields = msg.to_dict()
+            fields.pop("mavpackettype", None)
+            self.incoming.append(IncomingMessage(name, src[0], src[1], fields, t_mono_ns,
+                                                 ep.name))
+
+    def _adopt_system_id(self) -> None:
+        if self.system_id_mode != "auto" or self._autopilot_system_id is None:
+            return
+        for ep in self.endpoints:
+            if ep.source_system != self._autopilot_system_id:
+                ep.set_source(system=self._autopilot_system_id)
+
+    # -- signing ---------------------------------------------------------------------------------
+    def _signing_tick(self, t_mono_ns: int) -> None:
+        if self._signing_store is None:
+            return
+        if self._signing_t0_ns is None:
+            self._signing_t0_ns = t_mono_ns
+            self._signing_next_persist_ns = t_mono_ns + int(PERSIST_INTERVAL_S * NS_PER_S)
+        elapsed = max(0, t_mono_ns - self._signing_t0_ns)
+        now_ts = self._signing_base_ts + elapsed * TICKS_PER_S // NS_PER_S
+        for ep in self.endpoints:
+            ep.advance_signing_timestamp(now_ts)
+        if t_mono_ns >= self._signing_next_persist_ns:
+            self._signing_next_persist_ns = t_mono_ns + int(PERSIST_INTERVAL_S * NS_PER_S)
+            self._signing_store.save(self.signing_timestamp + int(PERSIST_LEAD_S * TICKS_PER_S))
 
     def close(self) -> None:
+        if self._signing_store is not None:
+            self._signing_store.save(self.signing_timestamp, allow_lower=True)
         for ep in self.endpoints:
             ep.close()

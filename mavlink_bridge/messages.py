@@ -21,6 +21,15 @@ HDOP <= 2.5 to align; with the HDOP ignore bit set it never aligns):
   9999 "unknown DOP") sent, never 65535.
 
 VDOP is only passed through (ignore bit when unknown): no autopilot gate depends on it.
+
+Where a field choice follows an autopilot's reading of it, the comment cites the source:
+ArduPilot ``libraries/AP_GPS/AP_GPS_MAV.cpp`` (GPS_INPUT) and PX4
+``src/modules/mavlink/mavlink_receiver.cpp`` (``handle_message_hil_gps``); the facts are in
+/work/shared/notes/FIELD-NOTES.md (MAVLink section).
+
+fix_type is always the estimate's own ``fix_type``: the navigator lowers it in dead
+reckoning (<= 2D, then NO_FIX), and every builder here passes it through unchanged (clamped
+to the GPS_FIX_TYPE range), so an autopilot never sees a 3D fix the filter cannot vouch for.
 """
 
 from __future__ import annotations
@@ -39,7 +48,21 @@ MAVLINK_VERSION_FIELD = 3  # HEARTBEAT.mavlink_version (always 3 for MAVLink 1 a
 
 # --- enums (common.xml values) ---------------------------------------------------------
 MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_TYPE_GROUND_ROVER = 10
+MAV_AUTOPILOT_GENERIC = 0
 MAV_AUTOPILOT_INVALID = 8
+MAV_COMP_ID_AUTOPILOT1 = 1
+
+# MAV_SYS_STATUS_SENSOR bits (SYS_STATUS)
+SENSOR_3D_GYRO = 1
+SENSOR_3D_ACCEL = 2
+SENSOR_3D_MAG = 4
+SENSOR_GPS = 32
+SENSORS_GPS_INS = SENSOR_3D_GYRO | SENSOR_3D_ACCEL | SENSOR_3D_MAG | SENSOR_GPS
+
+# GLOBAL_POSITION_SENSOR enums
+GLOBAL_POSITION_SRC_ESTIMATOR = 6
+GLOBAL_POSITION_UNHEALTHY = 1
 
 
 class MavState(enum.IntEnum):
@@ -101,7 +124,15 @@ DOP_UNKNOWN = 99.99  # x100 = 9999, ArduPilot's GPS_UNKNOWN_DOP; fits the uint16
 DOP_MAX = 99.99
 HDOP_DERIVATION_UERE_M = 1.0  # see module docstring
 UINT16_MAX = 65_535
+UINT16_MAX_VALID = 65_534  # largest value that does not mean "unknown"
+INT16_MAX = 32_767
+INT32_MAX = 2_147_483_647
+UINT32_MAX = (1 << 32) - 1
 UINT32_MOD = 1 << 32
+CDEG_FULL = 36_000
+COG_MIN_SPEED_M_S = 0.5  # below this ground speed the course is noise: sent as unknown
+MM_PER_M = 1000
+CM_PER_M = 100
 STATUSTEXT_MAX_CHARS = 50
 
 
@@ -212,6 +243,9 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         flags |= GpsInputIgnoreFlags.VERTICAL_ACCURACY
         v_acc_m = max(v_acc_m, 0.0)
 
+    # AP_GPS_MAV.cpp uses time_week/time_week_ms (jitter-corrected sample time) only when
+    # fix_type >= 3 and time_week > 0, else the arrival time: unknown time is sent as 0/0.
+    # Monotonicity between consecutive sends is enforced by the bridge (it holds state).
     if est.time_utc is not None:
         time_usec = utc_to_unix_us(est.time_utc)
         time_week, time_week_ms = utc_to_gps_week_ms(est.time_utc)
@@ -225,10 +259,12 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
     else:
         satellites_visible = min(max(int(est.satellites), 0), SATELLITES_MAX_KNOWN)
 
+    # AP_GPS_MAV.cpp: yaw != 0 is a heading (used with EK3_SRC1_YAW = 2 or 3); 0 = none.
     yaw_cdeg = heading_rad_to_cdeg(est.yaw_rad) if est.heading_valid else CDEG_UNKNOWN
 
     return {
         "time_usec": time_usec,
+        # AP_GPS_MAV.cpp drops, silently, a GPS_INPUT whose gps_id is not its zero-based slot.
         "gps_id": int(gps_id),
         "ignore_flags": int(flags),
         "time_week_ms": time_week_ms,
@@ -237,6 +273,7 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         "lat": deg_to_deg_e7(lat_deg),
         "lon": deg_to_deg_e7(wrap_lon_deg(lon_deg)),
         "alt": alt_msl_m,
+        # AP_GPS_MAV.cpp multiplies hdop/vdop by 100 into a uint16 (hence DOP_MAX).
         "hdop": float(hdop),
         "vdop": float(vdop),
         "vn": vn,
@@ -267,11 +304,20 @@ def attitude_fields(est: NavEstimate, time_boot_ms: int) -> dict:
     }
 
 
-def heartbeat_fields(system_status: int = MavState.ACTIVE) -> dict:
-    """HEARTBEAT of an onboard controller that is not an autopilot."""
+def heartbeat_fields(
+    system_status: int = MavState.ACTIVE,
+    *,
+    mav_type: int = MAV_TYPE_ONBOARD_CONTROLLER,
+    autopilot: int = MAV_AUTOPILOT_INVALID,
+) -> dict:
+    """HEARTBEAT; by default that of an onboard controller that is not an autopilot.
+
+    The standalone profile passes a vehicle ``mav_type`` and ``MAV_AUTOPILOT_GENERIC`` (and
+    sends it from component 1) so that QGroundControl makes a vehicle of it.
+    """
     return {
-        "type": MAV_TYPE_ONBOARD_CONTROLLER,
-        "autopilot": MAV_AUTOPILOT_INVALID,
+        "type": int(mav_type),
+        "autopilot": int(autopilot),
         "base_mode": 0,
         "custom_mode": 0,
         "system_status": int(system_status),
@@ -286,3 +332,237 @@ def statustext_fields(text: str, severity: int = MavSeverity.WARNING) -> dict:
     """
     ascii_text = text.encode("ascii", "replace").decode("ascii")[:STATUSTEXT_MAX_CHARS]
     return {"severity": int(severity), "text": ascii_text, "id": 0, "chunk_seq": 0}
+
+
+# --- shared helpers of the integer-unit messages ----------------------------------------
+def _clamp_int(x: float, lo: int, hi: int) -> int:
+    return min(max(round_half_away(x), lo), hi)
+
+
+def _u16_or_unknown(value: float | None, scale: float) -> int:
+    """``value * scale`` as a uint16 that is never the UINT16_MAX "unknown" by accident."""
+    if value is None or not value > 0.0:
+        return UINT16_MAX
+    return _clamp_int(value * scale, 0, UINT16_MAX_VALID)
+
+
+def _checked_position(est: NavEstimate) -> tuple[float, float, float, tuple[float, float, float]]:
+    lat = _finite("lat_deg", est.lat_deg)
+    lon = _finite("lon_deg", est.lon_deg)
+    alt = _finite("alt_msl_m", est.alt_msl_m)
+    vel = _finite_seq("vel_ned_m_s", est.vel_ned_m_s)
+    _finite_seq("pos_std_ned_m", est.pos_std_ned_m)
+    _finite_seq("vel_std_ned_m_s", est.vel_std_ned_m_s)
+    if est.heading_valid:
+        _finite("yaw_rad", est.yaw_rad)
+    if not -90.0 <= lat <= 90.0:
+        raise ValueError(f"latitude out of range: {lat}")
+    return lat, wrap_lon_deg(lon), alt, vel
+
+
+def _fix_type(est: NavEstimate) -> int:
+    # The estimate's own fix_type, lowered by the navigator in dead reckoning: never raised.
+    return min(max(int(est.fix_type), 0), GPS_FIX_TYPE_MAX)
+
+
+def _satellites(est: NavEstimate) -> int:
+    if est.satellites is None:
+        return SATELLITES_UNKNOWN
+    return min(max(int(est.satellites), 0), SATELLITES_MAX_KNOWN)
+
+
+def ground_speed_m_s(vn: float, ve: float) -> float:
+    return math.hypot(vn, ve)
+
+
+def course_cdeg(vn: float, ve: float, fix_type: int) -> int:
+    """Course over ground in cdeg 0..35999, UINT16_MAX when unknown (slow or no 2D fix)."""
+    if fix_type < GPS_FIX_TYPE_2D or ground_speed_m_s(vn, ve) < COG_MIN_SPEED_M_S:
+        return UINT16_MAX
+    return round_half_away(math.degrees(math.atan2(ve, vn)) % 360.0 * CDEG_PER_DEG) % CDEG_FULL
+
+
+def heading_cdeg_0_35999(est: NavEstimate) -> int:
+    """GLOBAL_POSITION_INT.hdg: 0..35999 cdeg, UINT16_MAX when the heading is not valid."""
+    if not est.heading_valid:
+        return UINT16_MAX
+    return round_half_away(math.degrees(est.yaw_rad) % 360.0 * CDEG_PER_DEG) % CDEG_FULL
+
+
+def _time_usec(est: NavEstimate) -> int:
+    return utc_to_unix_us(est.time_utc) if est.time_utc is not None else 0
+
+
+# --- PX4 ----------------------------------------------------------------------------------
+def hil_gps_fields(est: NavEstimate, gps_id: int = 0) -> dict:
+    """HIL_GPS fields for PX4 (MAV_USEHILGPS=1); raises ``ValueError`` on NaN/Inf.
+
+    Follows PX4 ``src/modules/mavlink/mavlink_receiver.cpp`` ``handle_message_hil_gps``:
+    it reads ``eph``/``epv`` as centimetres of accuracy (``gps.eph = hil_gps.eph * 1e-2f;
+    // cm -> m``), *not* as the HDOP*100 that common.xml documents, so they carry the
+    filter's 1-sigma ``h_acc``/``v_acc`` in cm (UINT16_MAX when unknown); ``vel`` cm/s ground
+    speed, ``vn/ve/vd`` cm/s, ``cog`` cdeg 0..35999 (UINT16_MAX unknown, which PX4 maps to
+    NaN), ``alt`` mm MSL, ``satellites_visible`` (PX4: ``satellites_used``). PX4 takes the
+    message only from the autopilot's own system id: the endpoint's source_system must be
+    the autopilot's (``MavlinkBridge(system_id="auto")`` learns it).
+    """
+    if not 0 <= gps_id <= 255:
+        raise ValueError(f"gps_id must be 0..255, got {gps_id}")
+    lat, lon, alt, (vn, ve, vd) = _checked_position(est)
+    fix_type = _fix_type(est)
+    v_acc = est.v_acc_m if fix_type >= GPS_FIX_TYPE_3D else None
+    vel = (
+        _clamp_int(ground_speed_m_s(vn, ve) * CM_PER_M, 0, UINT16_MAX_VALID)
+        if fix_type >= GPS_FIX_TYPE_2D
+        else UINT16_MAX
+    )
+    return {
+        "time_usec": _time_usec(est),
+        "fix_type": fix_type,
+        "lat": deg_to_deg_e7(lat),
+        "lon": deg_to_deg_e7(lon),
+        "alt": round_half_away(alt * MM_PER_M),
+        "eph": _u16_or_unknown(est.h_acc_m, CM_PER_M),
+        "epv": _u16_or_unknown(v_acc, CM_PER_M),
+        "vel": vel,
+        "vn": _clamp_int(vn * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "ve": _clamp_int(ve * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "vd": _clamp_int(vd * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "cog": course_cdeg(vn, ve, fix_type),
+        "satellites_visible": _satellites(est),
+        "id": int(gps_id),
+        "yaw": heading_rad_to_cdeg(est.yaw_rad) if est.heading_valid else CDEG_UNKNOWN,
+    }
+
+
+def global_position_sensor_fields(
+    est: NavEstimate, sensor_id: int = 0, processing_time_us: int = 0
+) -> dict:
+    """GLOBAL_POSITION_SENSOR (id 296, in pymavlink's common.xml; newer PX4 fuses it).
+
+    ``source`` ESTIMATOR (a fused GPS/INS solution), ``flags`` UNHEALTHY when the estimate
+    cannot vouch for a 3D fix (dead reckoning). ``alt_ellipsoid`` NaN (the estimate carries
+    MSL only), ``eph``/``epv`` 1-sigma m (NaN unknown). ``processing_time`` is the age of the
+    estimate at transmission (the bridge passes it); ``time_usec`` the estimate's UTC plus it.
+    """
+    if not 0 <= sensor_id <= 255:
+        raise ValueError(f"sensor_id must be 0..255, got {sensor_id}")
+    lat, lon, alt, _ = _checked_position(est)
+    fix_type = _fix_type(est)
+    processing_time_us = min(max(int(processing_time_us), 0), UINT32_MAX)
+    t_us = _time_usec(est)
+    h_acc = est.h_acc_m
+    v_acc = est.v_acc_m
+    return {
+        "target_system": 0,
+        "target_component": 0,
+        "id": int(sensor_id),
+        "time_usec": t_us + processing_time_us if t_us else 0,
+        "processing_time": processing_time_us,
+        "source": GLOBAL_POSITION_SRC_ESTIMATOR,
+        "flags": GLOBAL_POSITION_UNHEALTHY if fix_type < GPS_FIX_TYPE_3D else 0,
+        "lat": deg_to_deg_e7(lat) if fix_type >= GPS_FIX_TYPE_2D else INT32_MAX,
+        "lon": deg_to_deg_e7(lon) if fix_type >= GPS_FIX_TYPE_2D else INT32_MAX,
+        "alt_ellipsoid": math.nan,
+        "alt": alt if fix_type >= GPS_FIX_TYPE_3D else math.nan,
+        "eph": h_acc if h_acc > 0.0 else math.nan,
+        "epv": v_acc if v_acc > 0.0 and fix_type >= GPS_FIX_TYPE_3D else math.nan,
+    }
+
+
+# --- standalone (no autopilot: the unit itself is the vehicle) ----------------------------
+def global_position_int_fields(
+    est: NavEstimate, time_boot_ms: int, home_alt_msl_m: float | None
+) -> dict:
+    """GLOBAL_POSITION_INT: degE7, alt mm MSL, relative_alt mm above ``home_alt_msl_m``
+    (the first 3D fix; 0 before it), vx/vy/vz cm/s NED, hdg cdeg 0..35999 or UINT16_MAX."""
+    lat, lon, alt, (vn, ve, vd) = _checked_position(est)
+    rel = 0 if home_alt_msl_m is None else round_half_away((alt - home_alt_msl_m) * MM_PER_M)
+    return {
+        "time_boot_ms": int(time_boot_ms) % UINT32_MOD,
+        "lat": deg_to_deg_e7(lat),
+        "lon": deg_to_deg_e7(lon),
+        "alt": round_half_away(alt * MM_PER_M),
+        "relative_alt": rel,
+        "vx": _clamp_int(vn * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "vy": _clamp_int(ve * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "vz": _clamp_int(vd * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "hdg": heading_cdeg_0_35999(est),
+    }
+
+
+def gps_raw_int_fields(est: NavEstimate) -> dict:
+    """GPS_RAW_INT, following common.xml's field documentation:
+
+    ``eph``/``epv`` are HDOP/VDOP * 100 (UINT16_MAX unknown: the receiver's DOP, never
+    derived), ``vel`` cm/s ground speed, ``cog`` cdeg 0..35999 (UINT16_MAX unknown),
+    ``satellites_visible`` (255 unknown); MAVLink 2 extensions ``h_acc``/``v_acc`` mm,
+    ``vel_acc`` mm/s (0 when unknown), ``hdg_acc`` 0 (not estimated), ``yaw`` cdeg 1..36000
+    (UINT16_MAX: "configured to provide yaw and currently unable"), ``alt_ellipsoid`` 0 (the
+    estimate carries MSL only; the field has no "unknown" value).
+    """
+    lat, lon, alt, (vn, ve, _vd) = _checked_position(est)
+    fix_type = _fix_type(est)
+    hdop = _finite("hdop", est.hdop) if est.hdop is not None else None
+    vdop = _finite("vdop", est.vdop) if est.vdop is not None else None
+    return {
+        "time_usec": _time_usec(est),
+        "fix_type": fix_type,
+        "lat": deg_to_deg_e7(lat),
+        "lon": deg_to_deg_e7(lon),
+        "alt": round_half_away(alt * MM_PER_M),
+        "eph": _u16_or_unknown(hdop, 100),
+        "epv": _u16_or_unknown(vdop, 100),
+        "vel": (
+            _clamp_int(ground_speed_m_s(vn, ve) * CM_PER_M, 0, UINT16_MAX_VALID)
+            if fix_type >= GPS_FIX_TYPE_2D
+            else UINT16_MAX
+        ),
+        "cog": course_cdeg(vn, ve, fix_type),
+        "satellites_visible": _satellites(est),
+        "alt_ellipsoid": 0,
+        "h_acc": _clamp_int(max(est.h_acc_m, 0.0) * MM_PER_M, 0, UINT32_MAX),
+        "v_acc": _clamp_int(max(est.v_acc_m, 0.0) * MM_PER_M, 0, UINT32_MAX),
+        "vel_acc": _clamp_int(max(est.s_acc_m_s, 0.0) * MM_PER_M, 0, UINT32_MAX),
+        "hdg_acc": 0,
+        "yaw": heading_rad_to_cdeg(est.yaw_rad) if est.heading_valid else UINT16_MAX,
+    }
+
+
+def sys_status_fields(
+    est: NavEstimate | None,
+    *,
+    sensors_present: int = SENSORS_GPS_INS,
+    load_permille: int = 0,
+    errors_comm: int = 0,
+) -> dict:
+    """SYS_STATUS: sensor bits from the estimate's flags, battery unknown per common.xml.
+
+    Health: gyro and accel healthy when the attitude is valid, mag when the heading is,
+    GPS when the estimate has a 3D fix and is not dead reckoning. No estimate: none healthy.
+    ``voltage_battery`` UINT16_MAX, ``current_battery`` -1, ``battery_remaining`` -1.
+    """
+    health = 0
+    if est is not None:
+        if est.attitude_valid:
+            health |= SENSOR_3D_GYRO | SENSOR_3D_ACCEL
+        if est.heading_valid:
+            health |= SENSOR_3D_MAG
+        if int(est.fix_type) >= GPS_FIX_TYPE_3D and not est.dead_reckoning:
+            health |= SENSOR_GPS
+    present = int(sensors_present) & UINT32_MAX
+    return {
+        "onboard_control_sensors_present": present,
+        "onboard_control_sensors_enabled": present,
+        "onboard_control_sensors_health": health & present,
+        "load": min(max(int(load_permille), 0), 1000),
+        "voltage_battery": UINT16_MAX,
+        "current_battery": -1,
+        "battery_remaining": -1,
+        "drop_rate_comm": 0,
+        "errors_comm": min(max(int(errors_comm), 0), UINT16_MAX),
+        "errors_count1": 0,
+        "errors_count2": 0,
+        "errors_count3": 0,
+        "errors_count4": 0,
+    }
