@@ -1,0 +1,595 @@
+"""Loosely coupled error-state EKF, 15 states (profile "robust").
+
+Nominal state (propagated with the IMU, full non-linear):
+  ``p`` position NED (m) about a local origin, ``v`` velocity NED (m/s), ``q`` attitude
+  (Hamilton, scalar first, body FRD -> NED), ``bg`` gyro bias (rad/s), ``ba`` accelerometer
+  bias (m/s^2).
+
+Error state (the Kalman filter's, 15): ``dx = [dp(3), dv(3), dtheta(3), dbg(3), dba(3)]``
+with the attitude error a small rotation vector *in NED* (a "global" error):
+``q_true = Exp(dtheta) (x) q``, i.e. ``R_true = (I + [dtheta]x) R``.
+
+References: J. Sola, "Quaternion kinematics for the error-state Kalman filter" (2017),
+sec. 5.3 (nominal and error-state kinematics), 7.2 (global angular error: the F blocks
+below are his eq. 7.22-7.25 form), 6.2-6.3 (injection and reset); P. D. Groves,
+"Principles of GNSS, Inertial, and Multisensor Integrated Navigation Systems", 2nd ed.,
+ch. 14.2 (local-navigation-frame INS error model; Earth rate and transport rate are
+neglected here: < 1e-4 rad/s, far below the MEMS gyro noise this filter is built for).
+
+Continuous error dynamics (neglecting Earth rotation):
+
+    dp'  = dv
+    dv'  = -[R (a_m - ba)]x dtheta - R dba - R n_a
+    dth' = -R dbg - R n_g
+    dbg' = n_wg,   dba' = n_wa
+
+Discretised to first order, ``F = I + A dt`` (plus the ``dt^2/2`` terms of the position
+step, which matches the nominal trapezoid integration); the process noise is
+``Qd = diag(0, sa^2 dt, sg^2 dt, swg^2 dt, swa^2 dt)`` with the noise densities of
+``EkfSettings`` (``R sigma^2 I R^T = sigma^2 I``: isotropic noise needs no rotation).
+The covariance may be propagated every N IMU samples (``cov_predict_every_n``): the
+specific force is averaged over the batch and ``F`` built for the summed dt.
+
+Updates: Joseph form ``P = (I-KH) P (I-KH)^T + K R K^T``, then symmetrised. Every update
+computes the normalised innovation squared ``NIS = y^T S^-1 y`` and refuses the update
+when NIS exceeds the gate (a chi-square quantile). After an accepted update the error is
+injected into the nominal state and reset to zero; the attitude reset Jacobian
+``G = I - [dtheta/2]x`` (Sola eq. 6.20) is taken as identity (its effect is second order
+in the small injected angle).
+
+Pure: no clocks, no I/O; dt is given by the caller. Hot path on Python floats; numpy only
+for the 15x15 covariance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+N_STATES = 15
+IP, IV, ITH, IBG, IBA = 0, 3, 6, 9, 12  # first index of each error-state block
+_NOT_YAW = np.array([0, 1, 2, 3, 4, 5, ITH, ITH + 1])  # p, v, tilt (no yaw, no biases)
+
+
+# ---------------------------------------------------------------- chi-square quantiles
+def _chi2_cdf(x: float, dof: int) -> float:
+    """Chi-square CDF for 1..3 degrees of freedom (closed forms)."""
+    if x <= 0.0:
+        return 0.0
+    if dof == 1:
+        return math.erf(math.sqrt(x / 2.0))
+    if dof == 2:
+        return 1.0 - math.exp(-x / 2.0)
+    if dof == 3:
+        return math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0)
+    raise ValueError("dof must be 1, 2 or 3")
+
+
+def chi2_ppf(prob: float, dof: int) -> float:
+    """Chi-square quantile (inverse CDF) for 1..3 degrees of freedom, by bisection.
+
+    The filter's gates use this instead of scipy (a dev-only dependency)."""
+    if not (0.0 < prob < 1.0):
+        raise ValueError("prob must be in (0, 1)")
+    lo, hi = 0.0, 1.0
+    while _chi2_cdf(hi, dof) < prob:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _chi2_cdf(mid, dof) < prob:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-12 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+def _pos(v: float) -> bool:
+    return math.isfinite(v) and v > 0
+
+
+# ---------------------------------------------------------------- settings
+@dataclass(frozen=True, slots=True)
+class EkfSettings:
+    """Noise model and initial uncertainty of ``ErrorStateEkf``. Units in the names.
+
+    Noise densities are continuous-time (per square-root hertz): a white-noise sample
+    std at rate f is ``density * sqrt(f)``. Defaults fit an MPU-9150-class MEMS IMU with
+    margin for vibration and unmodelled scale/misalignment errors.
+    """
+
+    gyro_noise_rad_s_rthz: float = 1.0e-3  # angle random walk, rad/s/sqrt(Hz)
+    accel_noise_m_s2_rthz: float = 2.0e-2  # velocity random walk, m/s^2/sqrt(Hz)
+    gyro_bias_rw_rad_s2_rthz: float = 1.0e-4  # gyro bias random walk, rad/s^2/sqrt(Hz)
+    accel_bias_rw_m_s3_rthz: float = 1.0e-3  # accel bias random walk, m/s^3/sqrt(Hz)
+    init_pos_std_m: float = 10.0  # before the first fix replaces it
+    init_vel_std_m_s: float = 0.5
+    init_tilt_std_rad: float = 0.05  # roll/pitch after leveling
+    init_yaw_std_rad: float = 0.5  # yaw without a heading source (reset when aligned)
+    init_gyro_bias_std_rad_s: float = 0.005  # after the rest calibration
+    init_accel_bias_std_m_s2: float = 0.2
+    max_gyro_bias_rad_s: float = 0.3  # bias clamp (MPU-9150 ZRO is +-20 dps = 0.35 rad/s)
+    max_accel_bias_m_s2: float = 2.0
+    cov_predict_every_n: int = 1  # propagate P every N IMU samples (1 kHz IMU: ~5-10)
+    max_pos_m: float = 1.0e7  # larger |p|: the state "exploded", reset
+    max_vel_m_s: float = 500.0
+    max_variance: float = 1.0e12  # larger diag(P): reset
+
+    def __post_init__(self) -> None:
+        for name in (
+            "gyro_noise_rad_s_rthz",
+            "accel_noise_m_s2_rthz",
+            "gyro_bias_rw_rad_s2_rthz",
+            "accel_bias_rw_m_s3_rthz",
+            "init_pos_std_m",
+            "init_vel_std_m_s",
+            "init_tilt_std_rad",
+            "init_yaw_std_rad",
+            "init_gyro_bias_std_rad_s",
+            "init_accel_bias_std_m_s2",
+            "max_gyro_bias_rad_s",
+            "max_accel_bias_m_s2",
+            "max_pos_m",
+            "max_vel_m_s",
+            "max_variance",
+        ):
+            if not _pos(getattr(self, name)):
+                raise ValueError(f"{name} must be finite and > 0")
+        if not (isinstance(self.cov_predict_every_n, int) and self.cov_predict_every_n >= 1):
+            raise ValueError("cov_predict_every_n must be an int >= 1")
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateResult:
+    """Diagnostics of one measurement update (filterpy habit: keep y, S and NIS)."""
+
+    accepted: bool
+    nis: float
+    innovation: tuple[float, ...]
+    gate: float
+
+
+def _skew(x: float, y: float, z: float) -> np.ndarray:
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def rotmat_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, ...]:
+    """Row-major R(q) (body -> NED) as 9 floats (hot path; same as frames.quat_to_rotmat)."""
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    return (
+        ww + xx - yy - zz, 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), ww - xx + yy - zz, 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), ww - xx - yy + zz,
+    )  # fmt: skip
+
+
+def integrate_nominal(
+    p: list[float],
+    v: list[float],
+    q: list[float],
+    wx: float,
+    wy: float,
+    wz: float,
+    fx: float,
+    fy: float,
+    fz: float,
+    g: float,
+    dt: float,
+) -> tuple[float, float, float]:
+    """One nominal-state step in place (Sola sec. 5.3.1): bias-corrected rate ``w`` and
+    specific force ``f`` (body), gravity ``g`` (NED down, m/s^2). Position with the
+    trapezoid of the acceleration, velocity with the acceleration at the start attitude,
+    quaternion with the exact exponential of the body rotation increment
+    (``q <- q (x) Exp(w dt)``). Returns the NED specific force used."""
+    qw, qx, qy, qz = q
+    r = rotmat_from_quat(qw, qx, qy, qz)
+    fn = r[0] * fx + r[1] * fy + r[2] * fz
+    fe = r[3] * fx + r[4] * fy + r[5] * fz
+    fd = r[6] * fx + r[7] * fy + r[8] * fz
+    an, ae, ad = fn, fe, fd + g
+    hdt2 = 0.5 * dt * dt
+    p[0] += v[0] * dt + an * hdt2
+    p[1] += v[1] * dt + ae * hdt2
+    p[2] += v[2] * dt + ad * hdt2
+    v[0] += an * dt
+    v[1] += ae * dt
+    v[2] += ad * dt
+    ang = math.sqrt(wx * wx + wy * wy + wz * wz) * dt
+    if ang > 1e-12:
+        s = math.sin(0.5 * ang) / ang * dt
+        c = math.cos(0.5 * ang)
+    else:
+        s = 0.5 * dt
+        c = 1.0
+    dx, dy, dz = wx * s, wy * s, wz * s
+    nw = qw * c - qx * dx - qy * dy - qz * dz
+    nx = qw * dx + qx * c + qy * dz - qz * dy
+    ny = qw * dy - qx * dz + qy * c + qz * dx
+    nz = qw * dz + qx * dy - qy * dx + qz * c
+    n = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    q[0], q[1], q[2], q[3] = nw * n, nx * n, ny * n, nz * n
+    return fn, fe, fd
+
+
+def quat_yaw_sensitivity(q: list[float]) -> tuple[float, float, float]:
+    """d(yaw)/d(dtheta) of the ZYX yaw ``atan2(R10, R00)`` for a global (NED) attitude
+    error: ``[-R00 R20, -R10 R20, R00^2 + R10^2] / (R00^2 + R10^2)``."""
+    r = rotmat_from_quat(*q)
+    r00, r10, r20 = r[0], r[3], r[6]
+    den = r00 * r00 + r10 * r10
+    if den < 1e-9:
+        return 0.0, 0.0, 1.0  # pitch +-90 deg: yaw undefined, use the vertical component
+    return -r00 * r20 / den, -r10 * r20 / den, 1.0
+
+
+def quat_yaw(q: list[float]) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _wrap_pi(a: float) -> float:
+    a = math.fmod(a + math.pi, 2 * math.pi)
+    if a <= 0:
+        a += 2 * math.pi
+    return a - math.pi
+
+
+class ErrorStateEkf:
+    """The 15-state error-state EKF. Public textbook names: nominal ``p, v, q, bg, ba``
+    (lists of floats), error covariance ``P`` (15x15), last update diagnostics in
+    ``last``. See the module docstring for the models."""
+
+    def __init__(self, settings: EkfSettings | None = None) -> None:
+        self.settings = settings or EkfSettings()
+        s = self.settings
+        self._sg2 = s.gyro_noise_rad_s_rthz**2
+        self._sa2 = s.accel_noise_m_s2_rthz**2
+        self._swg2 = s.gyro_bias_rw_rad_s2_rthz**2
+        self._swa2 = s.accel_bias_rw_m_s3_rthz**2
+        self._F = np.eye(N_STATES)
+        self._I = np.eye(N_STATES)
+        self._qdiag_idx = np.arange(3, N_STATES)
+        self.g = 9.80665
+        self.reset(q=(1.0, 0.0, 0.0, 0.0))
+
+    # ------------------------------------------------------------ state
+    def reset(
+        self,
+        p: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        v: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
+        bg: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        ba: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        *,
+        yaw_std_rad: float | None = None,
+        gyro_bias_std_rad_s: float | None = None,
+    ) -> None:
+        s = self.settings
+        self.p = [float(x) for x in p]
+        self.v = [float(x) for x in v]
+        n = math.sqrt(sum(float(x) * float(x) for x in q))
+        self.q = [float(x) / n for x in q]
+        self.bg = [float(x) for x in bg]
+        self.ba = [float(x) for x in ba]
+        ys = s.init_yaw_std_rad if yaw_std_rad is None else yaw_std_rad
+        bgs = s.init_gyro_bias_std_rad_s if gyro_bias_std_rad_s is None else gyro_bias_std_rad_s
+        d = [s.init_pos_std_m] * 3 + [s.init_vel_std_m_s] * 3
+        d += [s.init_tilt_std_rad, s.init_tilt_std_rad, ys]
+        d += [bgs] * 3 + [s.init_accel_bias_std_m_s2] * 3
+        self.P = np.diag(np.square(d))
+        self._acc_n = 0
+        self._acc_dt = 0.0
+        self._acc_f = [0.0, 0.0, 0.0]
+        self.last: dict[str, UpdateResult] = {}
+        self.H_last: np.ndarray | None = None
+
+    @property
+    def yaw_rad(self) -> float:
+        return quat_yaw(self.q)
+
+    def std(self, i0: int) -> tuple[float, float, float]:
+        P = self.P
+        return tuple(math.sqrt(max(0.0, float(P[i, i]))) for i in range(i0, i0 + 3))  # type: ignore[return-value]
+
+    def yaw_std_rad(self) -> float:
+        h = np.array(quat_yaw_sensitivity(self.q))
+        P = self.P[ITH : ITH + 3, ITH : ITH + 3]
+        return math.sqrt(max(0.0, float(h @ P @ h)))
+
+    def is_healthy(self) -> bool:
+        """False when the state is non-finite or exploded (the caller resets)."""
+        s = self.settings
+        vals = (*self.p, *self.v, *self.q, *self.bg, *self.ba)
+        if not all(math.isfinite(x) for x in vals):
+            return False
+        if max(abs(x) for x in self.p) > s.max_pos_m or max(abs(x) for x in self.v) > s.max_vel_m_s:
+            return False
+        tr = float(np.trace(self.P))
+        if not math.isfinite(tr) or tr > s.max_variance:
+            return False
+        return True
+
+    # ------------------------------------------------------------ prediction
+    def predict(
+        self,
+        gyro_body_rad_s: tuple[float, float, float],
+        accel_body_m_s2: tuple[float, float, float],
+        dt_s: float,
+    ) -> None:
+        """Propagate the nominal state (every call) and the covariance (every
+        ``cov_predict_every_n`` calls) with raw IMU rates/specific force."""
+        bg, ba = self.bg, self.ba
+        wx = gyro_body_rad_s[0] - bg[0]
+        wy = gyro_body_rad_s[1] - bg[1]
+        wz = gyro_body_rad_s[2] - bg[2]
+        fx = accel_body_m_s2[0] - ba[0]
+        fy = accel_body_m_s2[1] - ba[1]
+        fz = accel_body_m_s2[2] - ba[2]
+        fn, fe, fd = integrate_nominal(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
+        acc = self._acc_f
+        acc[0] += fn * dt_s
+        acc[1] += fe * dt_s
+        acc[2] += fd * dt_s
+        self._acc_dt += dt_s
+        self._acc_n += 1
+        if self._acc_n >= self.settings.cov_predict_every_n:
+            self.flush_covariance()
+
+    def flush_covariance(self) -> None:
+        """Apply the pending (batched) covariance propagation. Called before every update."""
+        dt = self._acc_dt
+        if self._acc_n == 0 or dt <= 0.0:
+            self._acc_n = 0
+            return
+        acc = self._acc_f
+        fn, fe, fd = acc[0] / dt, acc[1] / dt, acc[2] / dt
+        r = rotmat_from_quat(*self.q)
+        F = self._F
+        # dp' = dv
+        F[0, 3] = F[1, 4] = F[2, 5] = dt
+        # dv' = -[f_n]x dtheta - R dba
+        F[3, 6], F[3, 7], F[3, 8] = 0.0, fd * dt, -fe * dt
+        F[4, 6], F[4, 7], F[4, 8] = -fd * dt, 0.0, fn * dt
+        F[5, 6], F[5, 7], F[5, 8] = fe * dt, -fn * dt, 0.0
+        mr = np.array(r).reshape(3, 3) * (-dt)
+        F[3:6, 12:15] = mr
+        # dtheta' = -R dbg
+        F[6:9, 9:12] = mr
+        # second-order position terms of the trapezoid step (dp = dv dt + 1/2 dv' dt^2)
+        F[0:3, 6:9] = F[3:6, 6:9] * (0.5 * dt)
+        F[0:3, 12:15] = mr * (0.5 * dt)
+        P = F @ self.P @ F.T
+        qd = P.flat  # add the diagonal process noise in place
+        n = N_STATES
+        for i in range(3, 6):
+            qd[i * n + i] += self._sa2 * dt
+        for i in range(6, 9):
+            qd[i * n + i] += self._sg2 * dt
+        for i in range(9, 12):
+            qd[i * n + i] += self._swg2 * dt
+        for i in range(12, 15):
+            qd[i * n + i] += self._swa2 * dt
+        self.P = P
+        self._acc_n = 0
+        self._acc_dt = 0.0
+        acc[0] = acc[1] = acc[2] = 0.0
+
+    def inflate(self, i0: int, variance: float) -> None:
+        """Add ``variance`` to the three diagonal entries of block ``i0`` (e.g. an IMU gap)."""
+        for i in range(i0, i0 + 3):
+            self.P[i, i] += variance
+
+    # ------------------------------------------------------------ generic update
+    def update(
+        self,
+        kind: str,
+        y: np.ndarray,
+        H: np.ndarray,
+        R: np.ndarray,
+        gate: float,
+        *,
+        correct_rows: slice | np.ndarray | None = None,
+        force: bool = False,
+    ) -> UpdateResult:
+        """Gated Kalman update with innovation ``y = z - h(x)``. ``correct_rows`` limits the
+        correction to those error states (the gain of the others is zeroed: a consistent,
+        sub-optimal update thanks to the Joseph form). ``force`` skips the gate."""
+        self.flush_covariance()
+        self.H_last = H
+        P = self.P
+        PHt = P @ H.T
+        S = H @ PHt + R
+        try:
+            Sinv = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            res = UpdateResult(False, math.inf, tuple(float(x) for x in y), gate)
+            self.last[kind] = res
+            return res
+        nis = float(y @ Sinv @ y)
+        if not math.isfinite(nis) or (not force and nis > gate):
+            res = UpdateResult(False, nis if math.isfinite(nis) else math.inf, tuple(float(x) for x in y), gate)
+            self.last[kind] = res
+            return res
+        K = PHt @ Sinv
+        if correct_rows is not None:
+            keep = np.zeros(N_STATES, dtype=bool)
+            keep[correct_rows] = True
+            K[~keep, :] = 0.0
+        IKH = self._I - K @ H
+        P = IKH @ P @ IKH.T + K @ R @ K.T
+        self.P = 0.5 * (P + P.T)
+        self._inject(K @ y)
+        res = UpdateResult(True, nis, tuple(float(x) for x in y), gate)
+        self.last[kind] = res
+        return res
+
+    def _inject(self, dx: np.ndarray) -> None:
+        s = self.settings
+        d = dx.tolist()
+        for i in range(3):
+            self.p[i] += d[i]
+            self.v[i] += d[3 + i]
+            self.bg[i] = max(-s.max_gyro_bias_rad_s, min(s.max_gyro_bias_rad_s, self.bg[i] + d[9 + i]))
+            self.ba[i] = max(-s.max_accel_bias_m_s2, min(s.max_accel_bias_m_s2, self.ba[i] + d[12 + i]))
+        tx, ty, tz = d[6], d[7], d[8]
+        ang = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if ang > 1e-15:
+            sh = math.sin(0.5 * ang) / ang
+            dw, dxq, dyq, dzq = math.cos(0.5 * ang), tx * sh, ty * sh, tz * sh
+            qw, qx, qy, qz = self.q
+            # q <- Exp(dtheta) (x) q  (global error: left multiplication)
+            nw = dw * qw - dxq * qx - dyq * qy - dzq * qz
+            nx = dw * qx + dxq * qw + dyq * qz - dzq * qy
+            ny = dw * qy - dxq * qz + dyq * qw + dzq * qx
+            nz = dw * qz + dxq * qy - dyq * qx + dzq * qw
+            n = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+            self.q = [nw * n, nx * n, ny * n, nz * n]
+
+    # ------------------------------------------------------------ observation models
+    def fuse_position(
+        self,
+        z_ned_m: tuple[float, float, float],
+        var_ned_m2: tuple[float, float, float],
+        gate: float,
+        lever_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        *,
+        use_down: bool = True,
+        force: bool = False,
+        correct_rows: slice | None = None,
+    ) -> UpdateResult:
+        """GPS antenna position: ``h = p + R l`` (``H_p = I``, ``H_theta = -[R l]x``)."""
+        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
+        rl = r @ np.asarray(lever_body_m, float)
+        h = np.array(self.p) + rl
+        H = np.zeros((3, N_STATES))
+        H[:, 0:3] = np.eye(3)
+        H[:, 6:9] = -_skew(*rl)
+        y = np.asarray(z_ned_m, float) - h
+        R = np.diag(var_ned_m2)
+        if not use_down:
+            H, y, R = H[:2], y[:2], R[:2, :2]
+        return self.update("gps_pos", y, H, R, gate, force=force, correct_rows=correct_rows)
+
+    def fuse_velocity(
+        self,
+        z_ned_m_s: tuple[float, float, float | None],
+        var_ned_m2_s2: tuple[float, float, float],
+        gate: float,
+        lever_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        rate_body_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        *,
+        force: bool = False,
+        correct_rows: slice | None = None,
+    ) -> UpdateResult:
+        """GPS antenna velocity: ``h = v + R (w x l)``; ``H_v = I``,
+        ``H_theta = -[R (w x l)]x``, ``H_bg = R [l]x`` (w = w_m - bg). ``vd`` None: 2-D."""
+        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
+        lev = np.asarray(lever_body_m, float)
+        wl = np.cross(np.asarray(rate_body_rad_s, float), lev)
+        rwl = r @ wl
+        H = np.zeros((3, N_STATES))
+        H[:, 3:6] = np.eye(3)
+        H[:, 6:9] = -_skew(*rwl)
+        H[:, 9:12] = r @ _skew(*lev)
+        h = np.array(self.v) + rwl
+        zz = [z_ned_m_s[0], z_ned_m_s[1], 0.0 if z_ned_m_s[2] is None else z_ned_m_s[2]]
+        y = np.array(zz, float) - h
+        R = np.diag(var_ned_m2_s2)
+        if z_ned_m_s[2] is None:
+            H, y, R = H[:2], y[:2], R[:2, :2]
+        return self.update("gps_vel", y, H, R, gate, force=force, correct_rows=correct_rows)
+
+    def fuse_nonholonomic(self, var_m2_s2: float, gate: float) -> UpdateResult:
+        """Ground vehicle constraint: zero lateral and vertical body velocity,
+        ``v_b = R^T v``, rows y, z; ``H_v = R^T``, ``H_theta = R^T [v]x``."""
+        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
+        v = np.array(self.v)
+        H = np.zeros((2, N_STATES))
+        H[:, 3:6] = r.T[1:3]
+        H[:, 6:9] = (r.T @ _skew(*v))[1:3]
+        y = -(r.T @ v)[1:3]
+        return self.update("nhc", y, H, np.eye(2) * var_m2_s2, gate)
+
+    def fuse_zero_velocity(self, var_m2_s2: float, gate: float) -> UpdateResult:
+        """ZUPT: ``v = 0``."""
+        H = np.zeros((3, N_STATES))
+        H[:, 3:6] = np.eye(3)
+        return self.update("zupt", -np.array(self.v), H, np.eye(3) * var_m2_s2, gate)
+
+    def fuse_zero_rate(
+        self, gyro_body_rad_s: tuple[float, float, float], var_rad2_s2: float, gate: float
+    ) -> UpdateResult:
+        """Zero angular rate at rest (ZARU): the raw gyro measures the bias, ``h = bg``."""
+        H = np.zeros((3, N_STATES))
+        H[:, 9:12] = np.eye(3)
+        y = np.asarray(gyro_body_rad_s, float) - np.array(self.bg)
+        return self.update("zaru", y, H, np.eye(3) * var_rad2_s2, gate)
+
+    def fuse_pseudo_velocity(self, var_m2_s2: float, all_states: bool = False) -> UpdateResult:
+        """Unaided (no GPS yet): ``v = 0`` with a large variance. By default it corrects
+        only p and v (keeps the unobservable velocity bounded without touching attitude or
+        biases); ``all_states`` lets it observe the tilt as well (a body that stays in
+        place: handheld, or a vehicle waiting for GPS)."""
+        H = np.zeros((3, N_STATES))
+        H[:, 3:6] = np.eye(3)
+        # all_states: everything but the yaw error (NED z), which linear accelerations
+        # would otherwise "observe" through a zero velocity that is not true
+        rows = _NOT_YAW if all_states else slice(0, 6)
+        return self.update("pseudo_vel", -np.array(self.v), H, np.eye(3) * var_m2_s2, math.inf, correct_rows=rows)
+
+    def fuse_gravity(
+        self, accel_body_m_s2: tuple[float, float, float], var_m2_s4: float, gate: float
+    ) -> UpdateResult:
+        """Accelerometer as a gravity (tilt) sensor, for an unaccelerated body:
+        ``h = R^T (0, 0, -g) + ba``; ``H_theta = R^T [u]x`` with ``u = (0, 0, -g)``,
+        ``H_ba = I``."""
+        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
+        u = np.array([0.0, 0.0, -self.g])
+        h = r.T @ u + np.array(self.ba)
+        H = np.zeros((3, N_STATES))
+        H[:, 6:9] = r.T @ _skew(*u)
+        H[:, 12:15] = np.eye(3)
+        y = np.asarray(accel_body_m_s2, float) - h
+        return self.update("gravity", y, H, np.eye(3) * var_m2_s4, gate)
+
+    def fuse_yaw(self, yaw_meas_rad: float, var_rad2: float, gate: float, kind: str = "mag_yaw") -> UpdateResult:
+        """Scalar heading (ZYX yaw) measurement; innovation wrapped to (-pi, pi]."""
+        H = np.zeros((1, N_STATES))
+        H[0, 6:9] = quat_yaw_sensitivity(self.q)
+        y = np.array([_wrap_pi(yaw_meas_rad - self.yaw_rad)])
+        return self.update(kind, y, H, np.array([[var_rad2]]), gate)
+
+    # ------------------------------------------------------------ resets (state + covariance)
+    def reset_yaw(self, yaw_rad: float, var_rad2: float) -> None:
+        """Set the yaw (roll, pitch kept) and restart its error state: the yaw (NED z)
+        row/column of P is decorrelated and set to ``var_rad2``."""
+        self.flush_covariance()
+        dpsi = _wrap_pi(yaw_rad - self.yaw_rad)
+        c, s = math.cos(0.5 * dpsi), math.sin(0.5 * dpsi)
+        qw, qx, qy, qz = self.q
+        # q <- Rz(dpsi) (x) q: a rotation about NED down keeps roll and pitch
+        self.q = [c * qw - s * qz, c * qx - s * qy, c * qy + s * qx, c * qz + s * qw]
+        i = ITH + 2
+        self.P[i, :] = 0.0
+        self.P[:, i] = 0.0
+        self.P[i, i] = var_rad2
+
+    def _reset_block(self, i0: int, values: tuple[float, float, float], var: tuple[float, float, float]) -> None:
+        self.flush_covariance()
+        sl = slice(i0, i0 + 3)
+        self.P[sl, :] = 0.0
+        self.P[:, sl] = 0.0
+        for k in range(3):
+            self.P[i0 + k, i0 + k] = var[k]
+        tgt = self.p if i0 == IP else self.v
+        for k in range(3):
+            tgt[k] = float(values[k])
+
+    def reset_position(self, p_ned_m: tuple[float, float, float], var_m2: tuple[float, float, float]) -> None:
+        self._reset_block(IP, p_ned_m, var_m2)
+
+    def reset_velocity(self, v_ned_m_s: tuple[float, float, float], var_m2_s2: tuple[float, float, float]) -> None:
+        self._reset_block(IV, v_ned_m_s, var_m2_s2)

@@ -1,0 +1,954 @@
+"""The ``robust`` profile: ``RobustNavigator``, a loosely coupled 15-state error-state EKF
+(``fusion.ekf``) behind the same API as ``PaperNavigator``.
+
+Pipeline (all inside the filter's *delayed time horizon*, see below):
+
+IMU sample -> (rest window: ``RestCalibrator``: gyro bias, leveling) -> EKF predict ->
+rest detector (ZUPT + zero-rate update) -> accelerometer tilt update when unaided /
+dead reckoning / at rest (rejected when ||a| - g| is large) -> due measurement events
+(magnetometer heading, GPS position and velocity) -> health check (non-finite or
+exploded state: reset).
+
+Delayed fusion horizon (PX4 style, simplest form): IMU samples are buffered and the EKF
+runs ``fusion_delay_s`` (default = ``gps_latency_s``) behind the newest sample. A GPS
+fix arriving at ``t_mono_ns`` was measured at ``t_mono_ns - gps_latency_s`` and is fused
+when the delayed filter reaches that time. ``estimate()`` forward-integrates the nominal
+state through the buffered (not yet fused) IMU samples to "now" (an output predictor
+without feedback: the EKF state is the truth source, the prediction is recomputed).
+
+GPS gating and reset policy: every position (and velocity) update is gated on its NIS
+against a chi-square quantile (``gps_gate_prob``). A gated fix is counted and not
+followed. If position fixes are gated ``gps_reset_min_rejections`` times in a row
+spanning at least ``gps_reset_after_s`` seconds, the GPS is believed: the position (and
+velocity, if the fix has one) is reset to the fix with the fix's variance and its
+cross-covariances cleared (``health.gps_resets``). A 100 m jump that lasts less than
+that is ignored; a persistent offset is followed after ``gps_reset_after_s``. (During the
+rejections the covariance keeps growing, so a small persistent offset is usually
+accepted by the gate itself before the reset triggers.)
+
+Heading: magnetometer (tilt-compensated, eq 6 iron correction + declination, as the paper)
+as a scalar yaw update with its own gate; a sample is rejected as "magnetically disturbed"
+when |m| deviates from the field strength learned at start by more than
+``mag_field_tolerance`` (relative), or the dip angle by more than
+``mag_dip_tolerance_deg``. Without a (usable) magnetometer the yaw is initialised from the
+GPS course once the ground speed exceeds ``course_init_min_speed_m_s`` (assumes forward
+motion, no side slip): yaw error state reset, velocity and position reset to the fix.
+Until the heading is aligned, GPS updates correct only position and velocity.
+
+Phases (``NavStatus.phase``): ``"calibrating"`` (rest window), ``"waiting_gps"`` (attitude
+runs, no position; a weak zero-velocity pseudo-measurement bounds the unobservable
+velocity), ``"navigating"`` (origin and position from a fix; ``estimate()`` returns).
+
+Pure: timestamps come with the samples; no clock, no I/O, no globals.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from datetime import timedelta
+
+import numpy as np
+
+from drivers.samples import GpsFix, GpsFixType
+
+from .attitude import roll_pitch_from_accel
+from .calibration import (
+    CalibrationSettings,
+    ImuCalibration,
+    MagIronCalibration,
+    RestCalibrator,
+    correct_mag_iron,
+)
+from .ekf import IP, ITH, IV, EkfSettings, ErrorStateEkf, chi2_ppf, integrate_nominal, rotmat_from_quat
+from .estimate import NavEstimate
+from .frames import euler_to_quat, quat_to_euler, wrap_pi
+from .geodesy import geodetic_to_ned, ned_to_geodetic, normal_gravity_m_s2
+from .heading import QuadrantCorrection, true_heading_rad
+from .navigator import NavStatus
+
+_NS = 1e-9
+_PROVISIONAL_LAT_DEG = 45.0
+
+
+def _pos(v: float) -> bool:
+    return math.isfinite(v) and v > 0
+
+
+@dataclass(frozen=True, slots=True)
+class RobustSettings:
+    """Settings of ``RobustNavigator``. Units in the names; validated with ``ValueError``."""
+
+    ekf: EkfSettings = field(default_factory=EkfSettings)
+    # --- rest calibration (gyro bias, leveling)
+    calibration_s: float = 3.0
+    calibration_max_gyro_std_rad_s: float = 0.05  # above: moving, restart the window
+    calibration_max_accel_std_m_s2: float = 0.5
+    calibration_max_gyro_bias_rad_s: float = 0.5
+    calibration_max_accel_norm_error_m_s2: float = 1.0  # ||f| - g| above: not at rest
+    calibration_timeout_s: float = math.inf  # no rest window by then: start moving (bias 0)
+    gravity_m_s2: float | None = None  # None: WGS-84 normal gravity at the origin
+    max_imu_gap_s: float = 0.5  # a larger dt is not integrated (position coasts)
+    # --- GPS
+    gps_latency_s: float = 0.1  # measurement time = arrival - latency
+    fusion_delay_s: float | None = None  # EKF horizon behind the newest IMU; None: latency
+    lever_arm_body_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # IMU -> antenna, FRD
+    gps_h_acc_default_m: float = 2.5  # 1-sigma horizontal (radial) if the fix gives none
+    gps_v_acc_default_m: float = 5.0
+    gps_s_acc_default_m_s: float = 0.3  # per-axis velocity sigma if the fix gives none
+    gps_min_std_m: float = 0.05
+    gps_use_velocity: bool = True
+    gps_gate_prob: float = 0.9999  # chi-square gate of position / velocity updates
+    gps_reset_min_rejections: int = 5
+    gps_reset_after_s: float = 5.0
+    gps_timeout_s: float = 2.0  # no fused fix for longer: dead reckoning
+    dead_reckoning_2d_s: float = 10.0  # <= 2D until then, NO_FIX after
+    # --- heading
+    mag_iron: MagIronCalibration = field(default_factory=MagIronCalibration)
+    quadrant: QuadrantCorrection = field(default_factory=QuadrantCorrection)
+    declination_deg: float = 0.0
+    use_mag: bool = True
+    mag_yaw_std_rad: float = math.radians(15.0)  # per update at mag_update_interval_s
+    mag_gate_prob: float = 0.999
+    mag_update_interval_s: float = 0.1
+    mag_field_tolerance: float = 0.2  # relative |m| deviation from the learned strength
+    mag_dip_tolerance_deg: float = 10.0
+    mag_learn_samples: int = 10  # samples averaged for the reference field (if none at rest)
+    course_init_min_speed_m_s: float = 2.0
+    course_init_yaw_std_rad: float = math.radians(10.0)
+    heading_valid_max_std_rad: float = math.radians(5.0)
+    # --- rest detection, ZUPT, zero-rate update
+    rest_window_s: float = 0.5
+    rest_gyro_std_rad_s: float = 0.02
+    rest_accel_std_m_s2: float = 0.15
+    rest_gyro_max_rad_s: float = 0.05  # |mean bias-corrected rate| below
+    rest_max_speed_m_s: float = 0.5  # and the filter's own speed below (no ZUPT at cruise)
+    zupt_std_m_s: float = 0.02
+    zaru_std_rad_s: float = 0.005
+    zupt_interval_s: float = 0.1
+    # --- accelerometer tilt (gravity) update
+    gravity_std_m_s2: float = 0.7
+    gravity_update_interval_s: float = 0.02
+    accel_reject_m_s2: float = 1.0  # ||a| - g| above: accelerometer not used for tilt
+    gravity_gate_prob: float = 0.9999
+    gravity_when_aided: bool = False  # GPS velocity observes tilt better
+    gravity_in_dead_reckoning: bool = False  # vehicles accelerate: off by default
+    nonholonomic_std_m_s: float | None = None  # ground vehicle: body v_y = v_z = 0; None: off
+    nonholonomic_interval_s: float = 0.1
+    unaided_vel_std_m_s: float = 1.0  # waiting_gps pseudo-measurement sigma
+    unaided_vel_corrects_attitude: bool = True  # the v = 0 pseudo-measurement also levels
+
+    def __post_init__(self) -> None:
+        for name in (
+            "calibration_s",
+            "calibration_max_gyro_std_rad_s",
+            "calibration_max_accel_std_m_s2",
+            "calibration_max_gyro_bias_rad_s",
+            "calibration_max_accel_norm_error_m_s2",
+            "max_imu_gap_s",
+            "gps_h_acc_default_m",
+            "gps_v_acc_default_m",
+            "gps_s_acc_default_m_s",
+            "gps_min_std_m",
+            "gps_reset_after_s",
+            "gps_timeout_s",
+            "dead_reckoning_2d_s",
+            "mag_yaw_std_rad",
+            "mag_field_tolerance",
+            "mag_dip_tolerance_deg",
+            "course_init_min_speed_m_s",
+            "course_init_yaw_std_rad",
+            "heading_valid_max_std_rad",
+            "rest_window_s",
+            "rest_gyro_std_rad_s",
+            "rest_accel_std_m_s2",
+            "rest_gyro_max_rad_s",
+            "rest_max_speed_m_s",
+            "zupt_std_m_s",
+            "zaru_std_rad_s",
+            "gravity_std_m_s2",
+            "accel_reject_m_s2",
+            "unaided_vel_std_m_s",
+        ):
+            if not _pos(getattr(self, name)):
+                raise ValueError(f"{name} must be finite and > 0")
+        for name in ("gps_latency_s", "mag_update_interval_s", "zupt_interval_s", "gravity_update_interval_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0")
+        if self.fusion_delay_s is not None and not (math.isfinite(self.fusion_delay_s) and self.fusion_delay_s >= 0):
+            raise ValueError("fusion_delay_s must be None or finite and >= 0")
+        if not (self.calibration_timeout_s > 0):
+            raise ValueError("calibration_timeout_s must be > 0 (inf: always wait for rest)")
+        for name in ("gps_gate_prob", "mag_gate_prob", "gravity_gate_prob"):
+            if not (0.5 < getattr(self, name) < 1.0):
+                raise ValueError(f"{name} must be in (0.5, 1)")
+        if self.gps_reset_min_rejections < 1 or self.mag_learn_samples < 1:
+            raise ValueError("gps_reset_min_rejections and mag_learn_samples must be >= 1")
+        if len(self.lever_arm_body_m) != 3 or not all(math.isfinite(v) for v in self.lever_arm_body_m):
+            raise ValueError("lever_arm_body_m must be three finite numbers")
+        if self.dead_reckoning_2d_s < self.gps_timeout_s:
+            raise ValueError("dead_reckoning_2d_s must be >= gps_timeout_s")
+        if self.gravity_m_s2 is not None and not (9.0 < self.gravity_m_s2 < 10.5):
+            raise ValueError("gravity_m_s2 must be None or within (9, 10.5) m/s^2")
+        if not (math.isfinite(self.declination_deg) and abs(self.declination_deg) <= 180):
+            raise ValueError("declination_deg must be within [-180, 180]")
+
+    @property
+    def delay_s(self) -> float:
+        return self.gps_latency_s if self.fusion_delay_s is None else self.fusion_delay_s
+
+
+@dataclass(frozen=True, slots=True)
+class RobustHealth:
+    """Filter health as data (flags, counters, last NIS values)."""
+
+    at_rest: bool
+    accel_rejected: bool  # ||a| - g| > accel_reject_m_s2: accelerometer not used for tilt
+    mag_disturbed: bool  # last mag sample rejected by the field-strength / dip test
+    gps_gated: bool  # last position fix rejected by the innovation gate
+    heading_aligned: bool
+    heading_source: str  # "none" | "mag" | "gps_course"
+    gps_pos_gated: int
+    gps_vel_gated: int
+    gps_consecutive_gated: int
+    gps_resets: int  # position resets to a persistently gated GPS
+    gps_late: int  # fixes whose measurement time was already behind the filter horizon
+    mag_gated: int
+    mag_disturbed_count: int
+    gravity_updates: int
+    gravity_rejected: int  # accel-rejected plus gated tilt updates
+    zupt_updates: int
+    zupt_gated: int
+    filter_resets: int
+    last_reset_reason: str
+    nis_gps_pos: float
+    nis_gps_vel: float
+    nis_mag: float
+    nis_gravity: float
+    nis_zupt: float
+
+
+class _RestDetector:
+    """Variances of the gyro axes and of |a| over a sliding time window (running sums)."""
+
+    def __init__(self, window_s: float) -> None:
+        self._win_ns = int(window_s * 1e9)
+        self.clear()
+
+    def clear(self) -> None:
+        self._buf: deque = deque()
+        self._s = [0.0] * 4
+        self._s2 = [0.0] * 4
+
+    def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float) -> None:
+        x = (gx, gy, gz, an)
+        self._buf.append((t_ns, x))
+        s, s2 = self._s, self._s2
+        for i in range(4):
+            s[i] += x[i]
+            s2[i] += x[i] * x[i]
+        lim = t_ns - self._win_ns
+        buf = self._buf
+        while buf and buf[0][0] < lim:
+            _, y = buf.popleft()
+            for i in range(4):
+                s[i] -= y[i]
+                s2[i] -= y[i] * y[i]
+
+    def stats(self) -> tuple[float, float, tuple[float, float, float], float, float] | None:
+        """(max gyro axis std, |a| std, mean gyro, mean |a|, span s) or None if too short."""
+        n = len(self._buf)
+        if n < 5:
+            return None
+        s, s2 = self._s, self._s2
+        var = [max(0.0, s2[i] / n - (s[i] / n) ** 2) for i in range(4)]
+        span = (self._buf[-1][0] - self._buf[0][0]) * _NS
+        return (
+            math.sqrt(max(var[:3])),
+            math.sqrt(var[3]),
+            (s[0] / n, s[1] / n, s[2] / n),
+            s[3] / n,
+            span,
+        )
+
+
+class RobustNavigator:
+    """GPS/INS error-state EKF navigator (profile "robust"); API of ``PaperNavigator``."""
+
+    def __init__(self, settings: RobustSettings | None = None) -> None:
+        self.settings = settings or RobustSettings()
+        s = self.settings
+        self.ekf = ErrorStateEkf(s.ekf)
+        self._g = s.gravity_m_s2 if s.gravity_m_s2 is not None else normal_gravity_m_s2(_PROVISIONAL_LAT_DEG, 0.0)
+        self.ekf.g = self._g
+        self._gate_pos = {k: chi2_ppf(s.gps_gate_prob, k) for k in (2, 3)}
+        self._gate_mag = chi2_ppf(s.mag_gate_prob, 1)
+        self._gate_grav = chi2_ppf(s.gravity_gate_prob, 3)
+        self._delay_ns = int(round(s.delay_s * 1e9))
+        self._latency_ns = int(round(s.gps_latency_s * 1e9))
+        self._calibrator = RestCalibrator(CalibrationSettings(duration_s=s.calibration_s, method="mean"))
+        self._cal: ImuCalibration | None = None
+        self._rest = _RestDetector(s.rest_window_s)
+        # delayed-horizon buffers
+        self._buf: deque = deque()  # (t_ns, accel tuple, gyro tuple) not yet fused
+        self._events: list = []  # heap of (t_meas_ns, seq, kind, payload)
+        self._seq = 0
+        self._t_in_ns: int | None = None  # newest accepted IMU sample
+        self._t_first_ns: int | None = None
+        self._t_filt_ns: int | None = None  # the EKF's (delayed) time
+        self._last_gyro = (0.0, 0.0, 0.0)  # raw, newest sample
+        self._last_accel_filt = (0.0, 0.0, -self._g)
+        self._w_filt = (0.0, 0.0, 0.0)  # raw gyro at the filter horizon
+        # state flags
+        self._att_needs_init = False
+        self._navigating = False
+        self._origin: tuple[float, float, float] | None = None
+        self._heading_source = "none"
+        self._at_rest = False
+        self._accel_rejected = False
+        self._mag_disturbed = False
+        self._gps_gated = False
+        self._t_last_zupt = self._t_last_grav = self._t_last_mag_upd = -(1 << 62)
+        self._t_last_nhc = -(1 << 62)
+        self._n_nhc_gated = 0
+        # magnetometer reference
+        self._mag_cal_sum = np.zeros(3)
+        self._mag_cal_n = 0
+        self._mag_ref_acc: list = []
+        self._mag_ref: tuple[float, float] | None = None  # (|m| uT, dip rad)
+        self._t_mag_in_ns: int | None = None
+        # GPS
+        self._t_pos_in_ns: int | None = None  # last accepted (ordered) fix arrival
+        self._t_fused_ns: int | None = None  # arrival time of the last fused position fix
+        self._pos_fix_type = int(GpsFixType.NO_FIX)
+        self._meta_fix: GpsFix | None = None
+        self._time_fix: GpsFix | None = None
+        self._pending_fix: GpsFix | None = None  # last fix seen while calibrating
+        self._consec_rej = 0
+        self._t_first_rej_ns: int | None = None
+        # counters
+        self._n_imu = self._n_rej = self._n_fix = self._n_fix_rej = self._n_resets = 0
+        self._n_gaps = self._n_cal_restarts = self._n_mag = self._n_mag_rej = 0
+        self._n_pos_gated = self._n_vel_gated = self._n_gps_resets = self._n_late = 0
+        self._n_mag_gated = self._n_mag_dist = 0
+        self._n_grav = self._n_grav_rej = self._n_zupt = self._n_zupt_gated = 0
+        self._reset_reason = ""
+
+    # ------------------------------------------------------------ status
+    @property
+    def phase(self) -> str:
+        if self._cal is None:
+            return "calibrating"
+        return "navigating" if self._navigating else "waiting_gps"
+
+    @property
+    def status(self) -> NavStatus:
+        return NavStatus(
+            phase=self.phase,
+            imu_samples=self._n_imu,
+            rejected_samples=self._n_rej,
+            gps_fixes_used=self._n_fix,
+            gps_rejected=self._n_fix_rej,
+            resets=self._n_resets,
+            imu_gaps=self._n_gaps,
+            calibration_restarts=self._n_cal_restarts,
+            mag_samples=self._n_mag,
+            mag_rejected=self._n_mag_rej,
+            calibration=self._cal,
+        )
+
+    @property
+    def health(self) -> RobustHealth:
+        last = self.ekf.last
+
+        def nis(k: str) -> float:
+            r = last.get(k)
+            return math.nan if r is None else r.nis
+
+        return RobustHealth(
+            at_rest=self._at_rest,
+            accel_rejected=self._accel_rejected,
+            mag_disturbed=self._mag_disturbed,
+            gps_gated=self._gps_gated,
+            heading_aligned=self._heading_source != "none",
+            heading_source=self._heading_source,
+            gps_pos_gated=self._n_pos_gated,
+            gps_vel_gated=self._n_vel_gated,
+            gps_consecutive_gated=self._consec_rej,
+            gps_resets=self._n_gps_resets,
+            gps_late=self._n_late,
+            mag_gated=self._n_mag_gated,
+            mag_disturbed_count=self._n_mag_dist,
+            gravity_updates=self._n_grav,
+            gravity_rejected=self._n_grav_rej,
+            zupt_updates=self._n_zupt,
+            zupt_gated=self._n_zupt_gated,
+            filter_resets=self._n_resets,
+            last_reset_reason=self._reset_reason,
+            nis_gps_pos=nis("gps_pos"),
+            nis_gps_vel=nis("gps_vel"),
+            nis_mag=nis("mag_yaw"),
+            nis_gravity=nis("gravity"),
+            nis_zupt=nis("zupt"),
+        )
+
+    # ------------------------------------------------------------ inputs
+    def on_imu(self, t_mono_ns: int, accel_body_m_s2: np.ndarray, gyro_body_rad_s: np.ndarray) -> None:
+        """One IMU sample, body FRD: specific force (m/s^2) and angular rate (rad/s)."""
+        ax, ay, az = float(accel_body_m_s2[0]), float(accel_body_m_s2[1]), float(accel_body_m_s2[2])
+        gx, gy, gz = float(gyro_body_rad_s[0]), float(gyro_body_rad_s[1]), float(gyro_body_rad_s[2])
+        isf = math.isfinite
+        if not (isf(ax) and isf(ay) and isf(az) and isf(gx) and isf(gy) and isf(gz)) or (
+            self._t_in_ns is not None and t_mono_ns <= self._t_in_ns
+        ):
+            self._n_rej += 1
+            return
+        self._n_imu += 1
+        self._t_in_ns = t_mono_ns
+        if self._t_first_ns is None:
+            self._t_first_ns = t_mono_ns
+        self._last_gyro = (gx, gy, gz)
+        buf = self._buf
+        buf.append((t_mono_ns, (ax, ay, az), (gx, gy, gz)))
+        lim = t_mono_ns - self._delay_ns
+        while buf and buf[0][0] <= lim:
+            self._process_imu(*buf.popleft())
+
+    def on_mag(self, t_mono_ns: int, mag_body_ut: np.ndarray) -> None:
+        """One magnetometer sample, body FRD, microtesla (before the eq 6 iron correction)."""
+        m = np.asarray(mag_body_ut, dtype=float)
+        if m.shape != (3,) or not np.all(np.isfinite(m)) or (
+            self._t_mag_in_ns is not None and t_mono_ns <= self._t_mag_in_ns
+        ):
+            self._n_mag_rej += 1
+            return
+        self._n_mag += 1
+        self._t_mag_in_ns = t_mono_ns
+        if not self.settings.use_mag:
+            return
+        self._push(t_mono_ns, "mag", correct_mag_iron(m, self.settings.mag_iron))
+
+    def on_gps(self, fix: GpsFix) -> None:
+        """One GPS solution; fused at its measurement time (arrival - ``gps_latency_s``)."""
+        self._meta_fix = fix
+        if fix.time_utc is not None:
+            self._time_fix = fix
+        if not fix.has_position:
+            return
+        lat, lon, alt = fix.lat_deg, fix.lon_deg, fix.alt_msl_m
+        ok = (
+            lat is not None
+            and lon is not None
+            and math.isfinite(lat)
+            and math.isfinite(lon)
+            and abs(lat) <= 90.0
+            and abs(lon) <= 360.0
+            and (alt is None or math.isfinite(alt))
+            and (self._t_pos_in_ns is None or fix.t_mono_ns > self._t_pos_in_ns)
+        )
+        if not ok:
+            self._n_fix_rej += 1
+            return
+        self._t_pos_in_ns = fix.t_mono_ns
+        self._push(fix.t_mono_ns - self._latency_ns, "gps", fix)
+
+    def _push(self, t_ns: int, kind: str, payload: object) -> None:
+        self._seq += 1
+        heapq.heappush(self._events, (t_ns, self._seq, kind, payload))
+        # Already behind the filter horizon (or before any IMU): fuse now.
+        if self._t_filt_ns is None or t_ns <= self._t_filt_ns:
+            if kind == "gps" and self._t_filt_ns is not None and t_ns < self._t_filt_ns:
+                self._n_late += 1
+            self._fuse_due(self._t_filt_ns if self._t_filt_ns is not None else t_ns)
+
+    # ------------------------------------------------------------ delayed horizon
+    def _process_imu(self, t_ns: int, a: tuple, w: tuple) -> None:
+        t_prev = self._t_filt_ns
+        self._t_filt_ns = t_ns
+        self._last_accel_filt = a
+        self._w_filt = w
+        s = self.settings
+        if self._cal is None:
+            self._calibrate(t_ns, a, w)
+            self._fuse_due(t_ns)
+            return
+        if self._att_needs_init:
+            self._init_attitude(a, w)
+            self._fuse_due(t_ns)
+            return
+        ekf = self.ekf
+        dt = 0.0 if t_prev is None else (t_ns - t_prev) * _NS
+        if dt > s.max_imu_gap_s:
+            # Not integrated over an unknown interval: position coasts on the velocity,
+            # the covariance grows as for a 1 m/s^2 unknown acceleration.
+            self._n_gaps += 1
+            ekf.flush_covariance()
+            for i in range(3):
+                ekf.p[i] += ekf.v[i] * dt
+            ekf.P[0:3, 3:6] += ekf.P[3:6, 3:6] * dt
+            ekf.P[3:6, 0:3] = ekf.P[0:3, 3:6].T
+            ekf.inflate(IP, ekf.P[3, 3] * dt * dt + (0.5 * dt * dt) ** 2)
+            ekf.inflate(IV, dt * dt)
+            ekf.inflate(ITH, (s.ekf.gyro_noise_rad_s_rthz**2) * dt)
+            self._rest.clear()
+        elif dt > 0.0:
+            ekf.predict(w, a, dt)
+            self._aiding(t_ns, a, w)
+        if not ekf.is_healthy():
+            self._reset_filter("non-finite or exploded state")
+            return
+        self._fuse_due(t_ns)
+
+    def _aiding(self, t_ns: int, a: tuple, w: tuple) -> None:
+        s = self.settings
+        ekf = self.ekf
+        bg = ekf.bg
+        ba = ekf.ba
+        fx, fy, fz = a[0] - ba[0], a[1] - ba[1], a[2] - ba[2]
+        fnorm = math.sqrt(fx * fx + fy * fy + fz * fz)
+        self._rest.add(t_ns, w[0], w[1], w[2], fnorm)
+        st = self._rest.stats()
+        at_rest = False
+        if st is not None and st[4] >= 0.8 * s.rest_window_s:
+            gstd, astd, gmean, amean, _ = st
+            wm = math.sqrt(sum((gmean[i] - bg[i]) ** 2 for i in range(3)))
+            speed = math.sqrt(ekf.v[0] ** 2 + ekf.v[1] ** 2 + ekf.v[2] ** 2)
+            at_rest = (
+                gstd < s.rest_gyro_std_rad_s
+                and astd < s.rest_accel_std_m_s2
+                and wm < s.rest_gyro_max_rad_s
+                and abs(amean - self._g) < s.accel_reject_m_s2
+                and speed < s.rest_max_speed_m_s
+            )
+        self._at_rest = at_rest
+        if at_rest and (t_ns - self._t_last_zupt) * _NS >= s.zupt_interval_s:
+            self._t_last_zupt = t_ns
+            r = ekf.fuse_zero_velocity(s.zupt_std_m_s**2, self._gate_pos[3])
+            if r.accepted:
+                self._n_zupt += 1
+            else:
+                self._n_zupt_gated += 1
+            ekf.fuse_zero_rate(w, s.zaru_std_rad_s**2, self._gate_grav)
+        # Non-holonomic constraint (ground vehicles, optional).
+        if (
+            s.nonholonomic_std_m_s is not None
+            and self._navigating
+            and self._heading_source != "none"
+            and (t_ns - self._t_last_nhc) * _NS >= s.nonholonomic_interval_s
+        ):
+            self._t_last_nhc = t_ns
+            if not ekf.fuse_nonholonomic(s.nonholonomic_std_m_s**2, self._gate_pos[2]).accepted:
+                self._n_nhc_gated += 1
+        # Accelerometer tilt update.
+        self._accel_rejected = abs(fnorm - self._g) > s.accel_reject_m_s2
+        if (t_ns - self._t_last_grav) * _NS >= s.gravity_update_interval_s:
+            aided = self._navigating and self._heading_source != "none"
+            dead = self._is_dead_reckoning(t_ns)
+            use = (
+                not self._navigating  # attitude-only: the accelerometer is the tilt sensor
+                or at_rest
+                or (not aided and dead)  # GPS but no heading yet: GPS corrects p, v only
+                or (s.gravity_when_aided and not dead)
+                or (s.gravity_in_dead_reckoning and dead)
+            )
+            if use:
+                self._t_last_grav = t_ns
+                if self._accel_rejected:
+                    self._n_grav_rej += 1
+                else:
+                    r = ekf.fuse_gravity(a, s.gravity_std_m_s2**2, self._gate_grav)
+                    if r.accepted:
+                        self._n_grav += 1
+                    else:
+                        self._n_grav_rej += 1
+            if not self._navigating and (t_ns - self._t_last_zupt) * _NS >= max(s.zupt_interval_s, 0.05):
+                self._t_last_zupt = t_ns
+                ekf.fuse_pseudo_velocity(s.unaided_vel_std_m_s**2, s.unaided_vel_corrects_attitude)
+
+    def _fuse_due(self, t_ns: int) -> None:
+        ev = self._events
+        while ev and ev[0][0] <= t_ns:
+            t_meas, _, kind, payload = heapq.heappop(ev)
+            if kind == "mag":
+                self._fuse_mag(t_meas, payload)
+            else:
+                self._fuse_gps(t_meas, payload)
+
+    # ------------------------------------------------------------ calibration
+    def _calibrate(self, t_ns: int, a: tuple, w: tuple) -> None:
+        s = self.settings
+        c = self._calibrator
+        c.add(t_ns, a, w)
+        self._rest.add(t_ns, w[0], w[1], w[2], math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]))
+        if c.done:
+            cal = c.result(None)
+            norm_err = abs(float(np.linalg.norm(c.mean_accel_m_s2)) - self._g)
+            if (
+                max(cal.gyro_std_rad_s) > s.calibration_max_gyro_std_rad_s
+                or max(cal.accel_std_m_s2) > s.calibration_max_accel_std_m_s2
+                or max(abs(b) for b in cal.gyro_bias_rad_s) > s.calibration_max_gyro_bias_rad_s
+                or norm_err > s.calibration_max_accel_norm_error_m_s2
+            ):
+                self._n_cal_restarts += 1
+                c.reset()
+                self._mag_cal_sum[:] = 0.0
+                self._mag_cal_n = 0
+            else:
+                self._finish_calibration(cal, c.mean_accel_m_s2, moving=False)
+                return
+        if self._t_first_ns is not None and (t_ns - self._t_first_ns) * _NS > s.calibration_timeout_s:
+            # No rest window in time: start moving, gyro bias 0 with a wide prior.
+            mean_a = c.mean_accel_m_s2 if c.sample_count >= 2 else np.asarray(a, float)
+            cal = ImuCalibration(
+                gyro_bias_rad_s=(0.0, 0.0, 0.0),
+                accel_bias_m_s2=(0.0, 0.0, 0.0),
+                sample_count=c.sample_count,
+                gyro_std_rad_s=(math.nan,) * 3,
+                accel_std_m_s2=(math.nan,) * 3,
+                duration_s=c.elapsed_s,
+                gravity_m_s2=self._g,
+                method="none (moving start)",
+            )
+            self._finish_calibration(cal, mean_a, moving=True)
+
+    def _finish_calibration(self, cal: ImuCalibration, mean_a: np.ndarray, moving: bool) -> None:
+        s = self.settings
+        self._cal = cal
+        fn = float(np.linalg.norm(mean_a))
+        roll, pitch = roll_pitch_from_accel(mean_a)
+        yaw = 0.0
+        q = euler_to_quat(roll, pitch, 0.0)
+        # accel bias along gravity only (a tilt is not a bias here: we level instead):
+        # at rest f = R^T (0, 0, -g) + ba, so ba = u (|f| - g) with u = f / |f| ("up", body)
+        up = np.asarray(mean_a, float) / fn if fn > 0 else np.array([0.0, 0.0, -1.0])
+        ba = tuple(float(x) for x in (up * (fn - self._g)))
+        if moving:
+            ba = (0.0, 0.0, 0.0)
+        bgs = s.ekf.init_gyro_bias_std_rad_s * (10.0 if moving else 1.0)
+        self.ekf.reset(q=tuple(q), bg=cal.gyro_bias_rad_s, ba=ba, gyro_bias_std_rad_s=bgs)
+        if self._mag_cal_n > 0:
+            m = self._mag_cal_sum / self._mag_cal_n
+            self._learn_mag_ref([m])
+            h = true_heading_rad(m, roll, pitch, s.declination_deg, s.quadrant)
+            if math.isfinite(h):
+                yaw = h
+                self.ekf.reset_yaw(yaw, s.mag_yaw_std_rad**2)
+                self._heading_source = "mag"
+        if moving:
+            self._rest.clear()
+        if self._pending_fix is not None and not moving:
+            fix, self._pending_fix = self._pending_fix, None
+            self._fuse_gps(self._t_filt_ns or fix.t_mono_ns, fix, at_rest=True)
+
+    def _init_attitude(self, a: tuple, w: tuple) -> None:
+        """After a filter reset: level from this sample, yaw re-acquired by the aiding."""
+        roll, pitch = roll_pitch_from_accel(a)
+        if not (math.isfinite(roll) and math.isfinite(pitch)):
+            roll = pitch = 0.0
+        bg = self._cal.gyro_bias_rad_s if self._cal is not None else (0.0, 0.0, 0.0)
+        self.ekf.reset(q=tuple(euler_to_quat(roll, pitch, 0.0)), bg=bg)
+        self._att_needs_init = False
+        self._heading_source = "none"
+        self._rest.clear()
+
+    # ------------------------------------------------------------ magnetometer
+    def _learn_mag_ref(self, samples: list) -> None:
+        r = self.ekf
+        rot = rotmat_from_quat(*r.q)
+        down_body = (rot[6], rot[7], rot[8])  # third row of R = NED down in body
+        norms, dips = [], []
+        for m in samples:
+            n = float(np.linalg.norm(m))
+            if n <= 0:
+                continue
+            norms.append(n)
+            dips.append(math.asin(max(-1.0, min(1.0, float(np.dot(m, down_body)) / n))))
+        if norms:
+            self._mag_ref = (float(np.mean(norms)), float(np.mean(dips)))
+
+    def _fuse_mag(self, t_ns: int, m: np.ndarray) -> None:
+        s = self.settings
+        if self._cal is None:
+            self._mag_cal_sum += m
+            self._mag_cal_n += 1
+            return
+        if self._att_needs_init:
+            return
+        ekf = self.ekf
+        if self._mag_ref is None:
+            self._mag_ref_acc.append(m)
+            if len(self._mag_ref_acc) >= s.mag_learn_samples:
+                self._learn_mag_ref(self._mag_ref_acc)
+                self._mag_ref_acc = []
+            return
+        rot = rotmat_from_quat(*ekf.q)
+        n = float(np.linalg.norm(m))
+        if n <= 0:
+            return
+        dip = math.asin(max(-1.0, min(1.0, (m[0] * rot[6] + m[1] * rot[7] + m[2] * rot[8]) / n)))
+        n0, dip0 = self._mag_ref
+        disturbed = abs(n - n0) > s.mag_field_tolerance * n0 or abs(dip - dip0) > math.radians(
+            s.mag_dip_tolerance_deg
+        )
+        self._mag_disturbed = disturbed
+        if disturbed:
+            self._n_mag_dist += 1
+            return
+        if (t_ns - self._t_last_mag_upd) * _NS < s.mag_update_interval_s:
+            return
+        self._t_last_mag_upd = t_ns
+        roll, pitch, _ = quat_to_euler(np.array(ekf.q))
+        h = true_heading_rad(m, roll, pitch, s.declination_deg, s.quadrant)
+        if not math.isfinite(h):
+            return
+        if self._heading_source == "none":
+            ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
+            self._heading_source = "mag"
+            return
+        r = ekf.fuse_yaw(h, s.mag_yaw_std_rad**2, self._gate_mag)
+        if not r.accepted:
+            self._n_mag_gated += 1
+        elif self._heading_source != "mag":
+            self._heading_source = "mag"
+
+    # ------------------------------------------------------------ GPS
+    def _gps_vel(self, fix: GpsFix) -> tuple[float, float, float | None] | None:
+        vn = ve = vd = None
+        if fix.vel_ned_m_s is not None:
+            vn, ve, vd = fix.vel_ned_m_s
+        elif fix.speed_m_s is not None and fix.course_deg is not None:
+            c = math.radians(fix.course_deg)
+            vn, ve = fix.speed_m_s * math.cos(c), fix.speed_m_s * math.sin(c)
+        if vn is None or ve is None or not (math.isfinite(vn) and math.isfinite(ve)):
+            return None
+        if vd is not None and not math.isfinite(vd):
+            vd = None
+        return (float(vn), float(ve), None if vd is None else float(vd))
+
+    def _fuse_gps(self, t_meas_ns: int, fix: GpsFix, at_rest: bool = False) -> None:
+        s = self.settings
+        if self._cal is None:
+            self._pending_fix = fix
+            return
+        if self._att_needs_init:
+            return
+        ekf = self.ekf
+        lat, lon = float(fix.lat_deg), float(fix.lon_deg)  # type: ignore[arg-type]
+        alt = fix.alt_msl_m if fix.fix_type >= GpsFixType.FIX_3D else None
+        if self._origin is None:
+            self._origin = (lat, lon, 0.0 if alt is None else float(alt))
+            if s.gravity_m_s2 is None:
+                g_new = normal_gravity_m_s2(lat, self._origin[2])
+                dg = g_new - self._g
+                # keep |f| at rest consistent: shift the accel bias along "up" (body)
+                rot = rotmat_from_quat(*ekf.q)
+                for i, k in enumerate((6, 7, 8)):
+                    ekf.ba[i] += dg * rot[k]
+                self._g = ekf.g = g_new
+        o = self._origin
+        z = list(geodetic_to_ned(lat, lon, o[2] if alt is None else float(alt), o[0], o[1], o[2]))
+        h_acc = fix.h_acc_m if fix.h_acc_m is not None and math.isfinite(fix.h_acc_m) else s.gps_h_acc_default_m
+        v_acc = fix.v_acc_m if fix.v_acc_m is not None and math.isfinite(fix.v_acc_m) else s.gps_v_acc_default_m
+        sh = max(h_acc / math.sqrt(2.0), s.gps_min_std_m)
+        sv = max(v_acc, s.gps_min_std_m)
+        var_p = (sh * sh, sh * sh, sv * sv)
+        s_acc = fix.s_acc_m_s if fix.s_acc_m_s is not None and math.isfinite(fix.s_acc_m_s) else s.gps_s_acc_default_m_s
+        ss = max(s_acc, 0.01)
+        var_v = (ss * ss, ss * ss, ss * ss)
+        vel = self._gps_vel(fix) if s.gps_use_velocity else None
+        lever = s.lever_arm_body_m
+        rot = np.array(rotmat_from_quat(*ekf.q)).reshape(3, 3)
+        rl = rot @ np.asarray(lever, float)
+        # the fix was measured at t_meas, the filter is at t_filt (<= one IMU period later)
+        lag = 0.0 if self._t_filt_ns is None else max(0.0, (self._t_filt_ns - t_meas_ns) * _NS)
+        z = [z[i] + ekf.v[i] * lag for i in range(3)]
+        use_down = alt is not None
+
+        def reset_to_fix() -> None:
+            pz = tuple(z[i] - rl[i] for i in range(3))
+            if not use_down:
+                pz = (pz[0], pz[1], ekf.p[2])
+            ekf.reset_position(pz, (var_p[0], var_p[1], var_p[2] if use_down else ekf.P[2, 2] + 100.0))
+            if vel is not None:
+                vv = (vel[0], vel[1], ekf.v[2] if vel[2] is None else vel[2])
+                ekf.reset_velocity(vv, var_v)
+
+        if not self._navigating:
+            reset_to_fix()
+            if vel is None and at_rest:
+                ekf.reset_velocity((0.0, 0.0, 0.0), (0.05**2,) * 3)
+            self._navigating = True
+            self._accept_fix(fix)
+            return
+        # GPS course heading initialisation (no usable magnetometer heading).
+        if self._heading_source == "none":
+            if vel is not None and math.hypot(vel[0], vel[1]) >= s.course_init_min_speed_m_s:
+                ekf.reset_yaw(math.atan2(vel[1], vel[0]), s.course_init_yaw_std_rad**2)
+                reset_to_fix()
+                self._heading_source = "gps_course"
+                self._accept_fix(fix)
+                return
+        rows = None if self._heading_source != "none" else slice(0, 6)
+        gate = self._gate_pos[3 if use_down else 2]
+        r = ekf.fuse_position(tuple(z), var_p, gate, lever, use_down=use_down, correct_rows=rows)
+        self._gps_gated = not r.accepted
+        if r.accepted:
+            self._consec_rej = 0
+            self._t_first_rej_ns = None
+            self._accept_fix(fix)
+        else:
+            self._n_pos_gated += 1
+            self._consec_rej += 1
+            if self._t_first_rej_ns is None:
+                self._t_first_rej_ns = fix.t_mono_ns
+            if (
+                self._consec_rej >= s.gps_reset_min_rejections
+                and (fix.t_mono_ns - self._t_first_rej_ns) * _NS >= s.gps_reset_after_s
+            ):
+                reset_to_fix()
+                self._n_gps_resets += 1
+                self._consec_rej = 0
+                self._t_first_rej_ns = None
+                self._gps_gated = False
+                self._accept_fix(fix)
+            return  # a gated position: its velocity is not trusted either
+        if vel is not None:
+            wb = tuple(self._last_gyro_filt()[i] - ekf.bg[i] for i in range(3))
+            rv = ekf.fuse_velocity(vel, var_v, self._gate_pos[3 if vel[2] is not None else 2], lever, wb, correct_rows=rows)
+            if not rv.accepted:
+                self._n_vel_gated += 1
+        if not ekf.is_healthy():
+            self._reset_filter("non-finite or exploded state after a GPS update")
+
+    def _last_gyro_filt(self) -> tuple[float, float, float]:
+        return self._w_filt
+
+    def _accept_fix(self, fix: GpsFix) -> None:
+        self._n_fix += 1
+        self._t_fused_ns = fix.t_mono_ns
+        self._pos_fix_type = int(fix.fix_type)
+
+    # ------------------------------------------------------------ resets
+    def _reset_filter(self, reason: str) -> None:
+        """Keep the calibration and the NED origin; restart the EKF (attitude from the next
+        accelerometer sample, position from the next fix)."""
+        self._n_resets += 1
+        self._reset_reason = reason
+        self._att_needs_init = True
+        self._navigating = False
+        self._heading_source = "none"
+        self._consec_rej = 0
+        self._t_first_rej_ns = None
+        self._rest.clear()
+
+    def _is_dead_reckoning(self, t_ns: int) -> bool:
+        t = self._t_fused_ns
+        return t is None or (t_ns - t) * _NS > self.settings.gps_timeout_s
+
+    # ------------------------------------------------------------ output
+    def _predict_output(self) -> tuple[list, list, list, tuple]:
+        """Nominal state forward-integrated from the delayed horizon to the newest sample."""
+        ekf = self.ekf
+        p, v, q = list(ekf.p), list(ekf.v), list(ekf.q)
+        bg, ba = ekf.bg, ekf.ba
+        t = self._t_filt_ns
+        for t_k, a, w in self._buf:
+            if t is not None and t_k > t:
+                dt = (t_k - t) * _NS
+                if dt <= self.settings.max_imu_gap_s:
+                    integrate_nominal(
+                        p, v, q, w[0] - bg[0], w[1] - bg[1], w[2] - bg[2],
+                        a[0] - ba[0], a[1] - ba[1], a[2] - ba[2], ekf.g, dt,
+                    )  # fmt: skip
+            t = t_k
+        g = self._last_gyro
+        rate = (g[0] - bg[0], g[1] - bg[1], g[2] - bg[2])
+        return p, v, q, rate
+
+    def attitude_wxyz(self) -> tuple[float, float, float, float] | None:
+        """Output-predicted attitude (body FRD -> NED) in any phase after calibration, or
+        None (for attitude-only use and benchmarks; ``estimate()`` needs a position)."""
+        if self._cal is None or self._att_needs_init:
+            return None
+        _, _, q, _ = self._predict_output()
+        if not all(math.isfinite(x) for x in q):
+            return None
+        return (q[0], q[1], q[2], q[3])
+
+    def estimate(self) -> NavEstimate | None:
+        """The current estimate, or None until calibrated and a first position fix is in."""
+        if self.phase != "navigating" or self._att_needs_init or self._origin is None:
+            return None
+        s = self.settings
+        ekf = self.ekf
+        t = self._t_in_ns if self._t_in_ns is not None else 0
+        p, v, q, rate = self._predict_output()
+        ekf.flush_covariance()
+        o = self._origin
+        lat, lon, h = ned_to_geodetic(p[0], p[1], p[2], o[0], o[1], o[2])
+        roll, pitch, yaw = quat_to_euler(np.array(q))
+        yaw = wrap_pi(yaw)
+        pos_std = ekf.std(IP)
+        vel_std = ekf.std(IV)
+        age_s = math.inf if self._t_fused_ns is None else (t - self._t_fused_ns) * _NS
+        dead = age_s > s.gps_timeout_s
+        fix_type = self._pos_fix_type
+        if dead:
+            fix_type = (
+                min(fix_type, int(GpsFixType.FIX_2D)) if age_s <= s.dead_reckoning_2d_s else int(GpsFixType.NO_FIX)
+            )
+        meta = self._meta_fix
+        time_utc = None
+        if self._time_fix is not None and self._time_fix.time_utc is not None:
+            time_utc = self._time_fix.time_utc + timedelta(microseconds=(t - self._time_fix.t_mono_ns) / 1000.0)
+        yaw_std = ekf.yaw_std_rad()
+        tilt_std = max(ekf.std(ITH)[:2])
+        vals = (lat, lon, h, *v, *q, roll, pitch, yaw, *rate, *pos_std, *vel_std, yaw_std)
+        if not all(math.isfinite(x) for x in vals):
+            self._reset_filter("non-finite estimate")
+            return None
+        return NavEstimate(
+            t_mono_ns=int(t),
+            lat_deg=lat,
+            lon_deg=lon,
+            alt_msl_m=h,
+            vel_ned_m_s=(v[0], v[1], v[2]),
+            quat_wxyz=(q[0], q[1], q[2], q[3]),
+            roll_rad=roll,
+            pitch_rad=pitch,
+            yaw_rad=yaw,
+            rate_body_rad_s=rate,
+            pos_std_ned_m=pos_std,
+            vel_std_ned_m_s=vel_std,
+            fix_type=int(fix_type),
+            satellites=None if meta is None else meta.satellites,
+            hdop=None if meta is None else meta.hdop,
+            vdop=None if meta is None else meta.vdop,
+            time_utc=time_utc,
+            heading_valid=self._heading_source != "none" and yaw_std < s.heading_valid_max_std_rad,
+            attitude_valid=tilt_std < math.radians(10.0),
+            dead_reckoning=dead,
+            profile="robust",
+        )
+
+    # ------------------------------------------------------------ introspection
+    @property
+    def gyro_bias_rad_s(self) -> tuple[float, float, float]:
+        b = self.ekf.bg
+        return (b[0], b[1], b[2])
+
+    @property
+    def accel_bias_m_s2(self) -> tuple[float, float, float]:
+        b = self.ekf.ba
+        return (b[0], b[1], b[2])
+
+    def covariance(self) -> np.ndarray:
+        """A copy of the 15x15 error-state covariance (order: p, v, theta, bg, ba)."""
+        self.ekf.flush_covariance()
+        return self.ekf.P.copy()
+
+
+__all__ = ["RobustHealth", "RobustNavigator", "RobustSettings"]
