@@ -51,6 +51,8 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--log-dir", default="./logs", help="where the MCAP log goes (default ./logs)")
     d.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
     d.add_argument("--seed", type=int, default=0, help="simulator random seed")
+    d.add_argument("--profile", choices=("paper", "robust"), default="paper",
+                   help="fusion profile (default paper)")
     d.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="IMU sample rate (default 100)")
     d.add_argument("--gps-rate", type=float, default=5.0, metavar="HZ", help="simulated GPS rate (default 5)")
 
@@ -58,6 +60,12 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help=f"config file (default {DEFAULT_CONFIG_PATH})")
     r.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     r.add_argument("--check", action="store_true", help="validate the config and devices, then exit")
+
+    from companion import gps_decode, logtools, review
+
+    gps_decode.add_parser(sub)
+    logtools.add_parser(sub)
+    review.add_parser(sub)
     return p
 
 
@@ -68,6 +76,7 @@ def _demo_config(args) -> Config:
         base,
         imu=dataclasses.replace(ImuConfig(), backend="sim", sample_rate_hz=args.imu_rate),
         gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=115200),
+        fusion=dataclasses.replace(base.fusion, profile=args.profile),
         mavlink=dataclasses.replace(MavlinkConfig(), endpoints=args.endpoint or ["udpout:127.0.0.1:14550"]),
         log=LogConfig(enabled=not args.no_log, dir=args.log_dir),
         sim=SimConfig(scenario=args.scenario, origin=origin, seed=args.seed, gps_rate_hz=args.gps_rate),
@@ -129,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    if hasattr(args, "func"):  # log salvage, review: self-contained commands
+        return args.func(args)
     try:
         if args.command == "demo":
             cfg = _demo_config(args)

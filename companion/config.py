@@ -48,7 +48,7 @@ class GpsConfig:
 
 @dataclass(frozen=True)
 class FusionConfig:
-    profile: str = "paper"  # "paper": Kwon 2015 equation by equation
+    profile: str = "paper"  # "paper": Kwon 2015 equation by equation; "robust": 15-state error-state EKF
     declination_deg: float = 0.0  # magnetic declination, east positive (configured value)
     calibration_s: float = 3.0  # rest period at start-up used for bias calibration
 
@@ -92,7 +92,7 @@ class Config:
 _CHOICES: dict[str, tuple] = {
     "imu.backend": ("i2c", "sim"),
     "gps.backend": ("serial", "sim"),
-    "fusion.profile": ("paper",),
+    "fusion.profile": ("paper", "robust"),
     "imu.accel_range_g": (2, 4, 8, 16),
     "imu.gyro_range_dps": (250, 500, 1000, 2000),
 }

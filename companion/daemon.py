@@ -122,9 +122,15 @@ class Daemon:
         return GpsSerialSource(port, baudrate=self.cfg.gps.baudrate, clock_ns=self.clock_ns)
 
     def _make_navigator(self):
+        f = self.cfg.fusion
+        if f.profile == "robust":
+            from fusion.robust import RobustNavigator, RobustSettings
+
+            return RobustNavigator(
+                RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg)
+            )
         from fusion.navigator import PaperNavigator, PaperSettings
 
-        f = self.cfg.fusion
         return PaperNavigator(
             PaperSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg)
         )

@@ -22,6 +22,7 @@ import serial
 
 from drivers.errors import DeviceNotFound
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
+from drivers.gps_stream import GnssFixAssembler
 from drivers.samples import GpsFix
 
 READ_TIMEOUT_S = 0.05
@@ -51,7 +52,14 @@ class GpsSerialSource:
         baudrate: int = 9600,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         read_timeout_s: float = READ_TIMEOUT_S,
+        protocol: str = "nmea",
     ):
+        """``protocol``: "nmea" (line reader, the default) or "auto" (NMEA + UBX + RTCM3
+        mixed stream via ``drivers.gps_stream.GnssFixAssembler``; UBX fixes preferred)."""
+        if protocol not in ("nmea", "auto"):
+            raise ValueError(f"protocol must be 'nmea' or 'auto', not {protocol!r}")
+        self.protocol = protocol
+        self.gnss = GnssFixAssembler() if protocol == "auto" else None
         self.port = port
         self.baudrate = baudrate
         self.clock_ns = clock_ns
@@ -78,6 +86,8 @@ class GpsSerialSource:
         self._buf.clear()
         self._line_t0_ns = None
         self.assembler.reset()
+        if self.gnss is not None:
+            self.gnss.reset()
 
     def close(self) -> None:
         ser, self._ser = self._ser, None
@@ -102,6 +112,8 @@ class GpsSerialSource:
 
     def feed_bytes(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
         """Split ``data`` (received at ``t_rx_ns``) into lines and process them."""
+        if self.gnss is not None:
+            return self._feed_mixed(data, t_rx_ns)
         fixes: list[GpsFix] = []
         for byte_chunk in data.splitlines(keepends=True):
             if self._line_t0_ns is None:
@@ -116,6 +128,19 @@ class GpsSerialSource:
                 self._buf.clear()
                 self._line_t0_ns = None
                 self.stats.rejected += 1
+        return fixes
+
+    def _feed_mixed(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
+        """protocol "auto": a frame is stamped with the receive time of the chunk that
+        completed it (not its first byte, unlike the line reader)."""
+        st = self.gnss.stats
+        before_items = sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3"))
+        before_rej, before_com = sum(st.rejected.values()), st.accepted["comment"]
+        fixes = self.gnss.feed_bytes(data, t_rx_ns)
+        self.stats.lines += sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3")) - before_items
+        self.stats.rejected += sum(st.rejected.values()) - before_rej
+        self.stats.comments += st.accepted["comment"] - before_com
+        self.stats.fixes += len(fixes)
         return fixes
 
     def _line(self, raw: bytes, t_rx_ns: int) -> list[GpsFix]:
@@ -170,6 +195,8 @@ class GpsSerialSource:
                     self.stats.disconnects += 1
                     self.close()
                     self.assembler.reset()
+                    if self.gnss is not None:
+                        self.gnss.reset()
                     stop_event.wait(backoff)  # a port that opens but fails must not spin
                     backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
                     continue
