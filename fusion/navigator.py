@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from datetime import timedelta
 
 import numpy as np
 
@@ -41,6 +40,7 @@ from .calibration import (
     correct_mag_iron,
 )
 from .estimate import NavEstimate
+from .gps_input import FixMeta, dead_reckoning_fix_type, gps_velocity_ned, position_fix_ok
 from .frames import euler_to_quat, quat_to_euler, wrap_pi
 from .geodesy import normal_gravity_m_s2
 from .heading import QuadrantCorrection, true_heading_rad
@@ -184,8 +184,7 @@ class PaperNavigator:
         # GPS
         self._t_pos_fix_ns: int | None = None
         self._pos_fix_type = int(GpsFixType.NO_FIX)
-        self._meta_fix: GpsFix | None = None  # latest fix (satellites, dop)
-        self._time_fix: GpsFix | None = None  # latest fix with a time_utc
+        self._fix_meta = FixMeta()  # latest fix (satellites, dop) and latest timed fix
         self._vd_from_gps = False
         self._t_anchor_h_ns: int | None = None
         self._t_anchor_v_ns: int | None = None
@@ -368,25 +367,13 @@ class PaperNavigator:
         """One GPS solution. Fixes with a position (fix_type >= 2D) update the KF (eq 22);
         a velocity (``vel_ned_m_s`` or speed/course) re-anchors the integrated velocity."""
         s = self.settings
-        self._meta_fix = fix
-        if fix.time_utc is not None:
-            self._time_fix = fix
+        self._fix_meta.observe(fix)
         if not fix.has_position:
             return
-        lat, lon, alt = fix.lat_deg, fix.lon_deg, fix.alt_msl_m
-        ok = (
-            lat is not None
-            and lon is not None
-            and math.isfinite(lat)
-            and math.isfinite(lon)
-            and abs(lat) <= 90.0
-            and abs(lon) <= 360.0
-            and (alt is None or math.isfinite(alt))
-            and (self._t_pos_fix_ns is None or fix.t_mono_ns > self._t_pos_fix_ns)
-        )
-        if not ok:
+        if not position_fix_ok(fix, self._t_pos_fix_ns):
             self._n_fix_rej += 1
             return
+        lat, lon, alt = fix.lat_deg, fix.lon_deg, fix.alt_msl_m
         if fix.fix_type < GpsFixType.FIX_3D:
             alt = None  # a 2D fix's altitude is not a measurement
         std = self._kf.measurement_std_m(fix.h_acc_m, fix.v_acc_m, alt is not None)
@@ -412,21 +399,12 @@ class PaperNavigator:
 
     def _anchor_velocity(self, fix: GpsFix, first: bool) -> None:
         s = self.settings
-        vn = ve = vd = None
-        if fix.vel_ned_m_s is not None:
-            vn, ve, vd = fix.vel_ned_m_s
-        elif fix.speed_m_s is not None and fix.course_deg is not None:
-            c = math.radians(fix.course_deg)
-            vn, ve = fix.speed_m_s * math.cos(c), fix.speed_m_s * math.sin(c)
-        if vn is not None and not (math.isfinite(vn) and math.isfinite(ve)):
-            vn = ve = None
-        if vd is not None and not math.isfinite(vd):
-            vd = None
+        horiz, vd = gps_velocity_ned(fix)
         t = fix.t_mono_ns
         s_acc = fix.s_acc_m_s if fix.s_acc_m_s is not None and math.isfinite(fix.s_acc_m_s) else None
         std = s.gps_speed_std_m_s if s_acc is None else max(s_acc, 0.01)
-        if vn is not None:
-            self._vel.anchor(vn, ve, None)
+        if horiz is not None:
+            self._vel.anchor(horiz[0], horiz[1], None)
             self._t_anchor_h_ns, self._anchor_std_h = t, std
         elif first:
             # First fix without velocity: most likely still at rest after power-up.
@@ -480,18 +458,10 @@ class PaperNavigator:
         yaw = wrap_pi(yaw)
         # Dead reckoning and the fix type we can vouch for.
         age_s = math.inf if self._t_pos_fix_ns is None else (t - self._t_pos_fix_ns) * _NS
-        dead = age_s > s.gps_timeout_s
-        fix_type = self._pos_fix_type
-        if dead:
-            fix_type = min(fix_type, int(GpsFixType.FIX_2D)) if age_s <= s.dead_reckoning_2d_s else int(
-                GpsFixType.NO_FIX
-            )
-        meta = self._meta_fix
-        time_utc = None
-        if self._time_fix is not None and self._time_fix.time_utc is not None:
-            time_utc = self._time_fix.time_utc + timedelta(
-                microseconds=(t - self._time_fix.t_mono_ns) / 1000.0
-            )
+        fix_type, dead = dead_reckoning_fix_type(
+            self._pos_fix_type, age_s, s.gps_timeout_s, s.dead_reckoning_2d_s
+        )
+        meta = self._fix_meta
         # Velocity sigma: GPS accuracy at the last anchor, growing linearly since.
         def vstd(t_anchor: int | None, std0: float) -> float:
             age = 0.0 if t_anchor is None else max(0.0, (t - t_anchor) * _NS)
@@ -519,10 +489,10 @@ class PaperNavigator:
             pos_std_ned_m=pos_std,
             vel_std_ned_m_s=(sh, sh, sv),
             fix_type=int(fix_type),
-            satellites=None if meta is None else meta.satellites,
-            hdop=None if meta is None else meta.hdop,
-            vdop=None if meta is None else meta.vdop,
-            time_utc=time_utc,
+            satellites=meta.satellites,
+            hdop=meta.hdop,
+            vdop=meta.vdop,
+            time_utc=meta.utc_at(t),
             heading_valid=self._heading_recent(t),
             attitude_valid=True,
             dead_reckoning=dead,

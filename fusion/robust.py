@@ -48,7 +48,6 @@ import heapq
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from datetime import timedelta
 
 import numpy as np
 
@@ -64,6 +63,7 @@ from .calibration import (
 )
 from .ekf import IP, ITH, IV, EkfSettings, ErrorStateEkf, chi2_ppf, integrate_nominal, rotmat_from_quat
 from .estimate import NavEstimate
+from .gps_input import FixMeta, dead_reckoning_fix_type, gps_velocity_ned, position_fix_ok
 from .frames import euler_to_quat, quat_to_euler, wrap_pi
 from .geodesy import geodetic_to_ned, ned_to_geodetic, normal_gravity_m_s2
 from .heading import QuadrantCorrection, true_heading_rad
@@ -324,8 +324,7 @@ class RobustNavigator:
         self._t_pos_in_ns: int | None = None  # last accepted (ordered) fix arrival
         self._t_fused_ns: int | None = None  # arrival time of the last fused position fix
         self._pos_fix_type = int(GpsFixType.NO_FIX)
-        self._meta_fix: GpsFix | None = None
-        self._time_fix: GpsFix | None = None
+        self._fix_meta = FixMeta()
         self._pending_fix: GpsFix | None = None  # last fix seen while calibrating
         self._consec_rej = 0
         self._t_first_rej_ns: int | None = None
@@ -433,23 +432,10 @@ class RobustNavigator:
 
     def on_gps(self, fix: GpsFix) -> None:
         """One GPS solution; fused at its measurement time (arrival - ``gps_latency_s``)."""
-        self._meta_fix = fix
-        if fix.time_utc is not None:
-            self._time_fix = fix
+        self._fix_meta.observe(fix)
         if not fix.has_position:
             return
-        lat, lon, alt = fix.lat_deg, fix.lon_deg, fix.alt_msl_m
-        ok = (
-            lat is not None
-            and lon is not None
-            and math.isfinite(lat)
-            and math.isfinite(lon)
-            and abs(lat) <= 90.0
-            and abs(lon) <= 360.0
-            and (alt is None or math.isfinite(alt))
-            and (self._t_pos_in_ns is None or fix.t_mono_ns > self._t_pos_in_ns)
-        )
-        if not ok:
+        if not position_fix_ok(fix, self._t_pos_in_ns):
             self._n_fix_rej += 1
             return
         self._t_pos_in_ns = fix.t_mono_ns
@@ -716,17 +702,8 @@ class RobustNavigator:
 
     # ------------------------------------------------------------ GPS
     def _gps_vel(self, fix: GpsFix) -> tuple[float, float, float | None] | None:
-        vn = ve = vd = None
-        if fix.vel_ned_m_s is not None:
-            vn, ve, vd = fix.vel_ned_m_s
-        elif fix.speed_m_s is not None and fix.course_deg is not None:
-            c = math.radians(fix.course_deg)
-            vn, ve = fix.speed_m_s * math.cos(c), fix.speed_m_s * math.sin(c)
-        if vn is None or ve is None or not (math.isfinite(vn) and math.isfinite(ve)):
-            return None
-        if vd is not None and not math.isfinite(vd):
-            vd = None
-        return (float(vn), float(ve), None if vd is None else float(vd))
+        horiz, vd = gps_velocity_ned(fix)
+        return None if horiz is None else (horiz[0], horiz[1], vd)
 
     def _fuse_gps(self, t_meas_ns: int, fix: GpsFix, at_rest: bool = False) -> None:
         s = self.settings
@@ -894,16 +871,10 @@ class RobustNavigator:
         pos_std = ekf.std(IP)
         vel_std = ekf.std(IV)
         age_s = math.inf if self._t_fused_ns is None else (t - self._t_fused_ns) * _NS
-        dead = age_s > s.gps_timeout_s
-        fix_type = self._pos_fix_type
-        if dead:
-            fix_type = (
-                min(fix_type, int(GpsFixType.FIX_2D)) if age_s <= s.dead_reckoning_2d_s else int(GpsFixType.NO_FIX)
-            )
-        meta = self._meta_fix
-        time_utc = None
-        if self._time_fix is not None and self._time_fix.time_utc is not None:
-            time_utc = self._time_fix.time_utc + timedelta(microseconds=(t - self._time_fix.t_mono_ns) / 1000.0)
+        fix_type, dead = dead_reckoning_fix_type(
+            self._pos_fix_type, age_s, s.gps_timeout_s, s.dead_reckoning_2d_s
+        )
+        meta = self._fix_meta
         yaw_std = ekf.yaw_std_rad()
         tilt_std = max(ekf.std(ITH)[:2])
         vals = (lat, lon, h, *v, *q, roll, pitch, yaw, *rate, *pos_std, *vel_std, yaw_std)
@@ -924,10 +895,10 @@ class RobustNavigator:
             pos_std_ned_m=pos_std,
             vel_std_ned_m_s=vel_std,
             fix_type=int(fix_type),
-            satellites=None if meta is None else meta.satellites,
-            hdop=None if meta is None else meta.hdop,
-            vdop=None if meta is None else meta.vdop,
-            time_utc=time_utc,
+            satellites=meta.satellites,
+            hdop=meta.hdop,
+            vdop=meta.vdop,
+            time_utc=meta.utc_at(t),
             heading_valid=self._heading_source != "none" and yaw_std < s.heading_valid_max_std_rad,
             attitude_valid=tilt_std < math.radians(10.0),
             dead_reckoning=dead,

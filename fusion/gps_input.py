@@ -1,0 +1,88 @@
+"""What both navigators take from a GPS fix, written once: validation, velocity, fix
+bookkeeping and the fix type an estimate can vouch for in dead reckoning. Pure code."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime, timedelta
+
+from drivers.samples import GpsFix, GpsFixType
+
+
+def position_fix_ok(fix: GpsFix, t_last_pos_ns: int | None) -> bool:
+    """A fix with a usable position: finite lat/lon in range, finite or absent altitude,
+    and newer than the last position fix taken (``t_last_pos_ns``)."""
+    lat, lon, alt = fix.lat_deg, fix.lon_deg, fix.alt_msl_m
+    return (
+        lat is not None
+        and lon is not None
+        and math.isfinite(lat)
+        and math.isfinite(lon)
+        and abs(lat) <= 90.0
+        and abs(lon) <= 360.0
+        and (alt is None or math.isfinite(alt))
+        and (t_last_pos_ns is None or fix.t_mono_ns > t_last_pos_ns)
+    )
+
+
+def gps_velocity_ned(fix: GpsFix) -> tuple[tuple[float, float] | None, float | None]:
+    """((vn, ve) or None, vd or None) in m/s from ``vel_ned_m_s``, else from RMC/VTG
+    speed and course; non-finite parts are reported as unknown."""
+    vn = ve = vd = None
+    if fix.vel_ned_m_s is not None:
+        vn, ve, vd = fix.vel_ned_m_s
+    elif fix.speed_m_s is not None and fix.course_deg is not None:
+        c = math.radians(fix.course_deg)
+        vn, ve = fix.speed_m_s * math.cos(c), fix.speed_m_s * math.sin(c)
+    horiz = None
+    if vn is not None and ve is not None and math.isfinite(vn) and math.isfinite(ve):
+        horiz = (float(vn), float(ve))
+    if vd is not None and not math.isfinite(vd):
+        vd = None
+    return horiz, None if vd is None else float(vd)
+
+
+def dead_reckoning_fix_type(
+    fix_type: int, age_s: float, gps_timeout_s: float, dead_reckoning_2d_s: float
+) -> tuple[int, bool]:
+    """(fix type to report, dead reckoning?) ``age_s`` after the last fused position:
+    the fix's own type while fresh, at most 2D up to ``dead_reckoning_2d_s``, then NO_FIX."""
+    if age_s <= gps_timeout_s:
+        return int(fix_type), False
+    if age_s <= dead_reckoning_2d_s:
+        return min(int(fix_type), int(GpsFixType.FIX_2D)), True
+    return int(GpsFixType.NO_FIX), True
+
+
+class FixMeta:
+    """The latest fix (satellites, DOPs) and the latest fix that carried a UTC time."""
+
+    __slots__ = ("latest", "timed")
+
+    def __init__(self) -> None:
+        self.latest: GpsFix | None = None
+        self.timed: GpsFix | None = None
+
+    def observe(self, fix: GpsFix) -> None:
+        self.latest = fix
+        if fix.time_utc is not None:
+            self.timed = fix
+
+    def utc_at(self, t_mono_ns: int) -> datetime | None:
+        """UTC at ``t_mono_ns``, carried from the latest timed fix."""
+        f = self.timed
+        if f is None or f.time_utc is None:
+            return None
+        return f.time_utc + timedelta(microseconds=(t_mono_ns - f.t_mono_ns) / 1000.0)
+
+    @property
+    def satellites(self) -> int | None:
+        return None if self.latest is None else self.latest.satellites
+
+    @property
+    def hdop(self) -> float | None:
+        return None if self.latest is None else self.latest.hdop
+
+    @property
+    def vdop(self) -> float | None:
+        return None if self.latest is None else self.latest.vdop
