@@ -229,7 +229,3 @@ def check_devices(cfg: Config) -> None:
     if cfg.gps.backend == "serial" and not os.path.exists(cfg.gps.port):
         raise ConfigError("gps.port", f"serial device {cfg.gps.port} does not exist")
 
-
-def replace(cfg, **changes):
-    """dataclasses.replace, re-exported for callers building configs in code."""
-    return dataclasses.replace(cfg, **changes)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import math
 import queue
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -74,14 +73,12 @@ class Daemon:
         sim_vehicle=None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         status_out=None,
-        endpoints_override: list[str] | None = None,
         notifier=None,
     ):
         self.cfg = cfg
         self.sim = sim_vehicle
         self.clock_ns = clock_ns
         self.status_out = status_out
-        self.endpoint_urls = endpoints_override or list(cfg.mavlink.endpoints)
         self.stop_event = threading.Event()
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX_SAMPLES)
         self.dropped = 0
@@ -141,7 +138,7 @@ class Daemon:
         m = self.cfg.mavlink
         eps = [
             MavlinkEndpoint(url, source_system=m.system_id, source_component=m.component_id)
-            for url in self.endpoint_urls
+            for url in m.endpoints
         ]
         return MavlinkBridge(
             eps,
@@ -205,6 +202,7 @@ class Daemon:
         next_wd = t_start
         next_truth = t_start
         last_sent: dict[str, int] = {}
+        truth_err: tuple[float, float] | None = None  # (horizontal m, attitude deg), sim only
         pos_err_sq, pos_err_n = 0.0, 0
         max_pos, max_att = 0.0, 0.0
         mount = self._mount
@@ -269,6 +267,7 @@ class Daemon:
                     if est is not None:
                         perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
                         aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
+                        truth_err = (perr, aerr)
                         if nav.status.phase == "navigating":
                             pos_err_sq += perr * perr
                             pos_err_n += 1
@@ -277,7 +276,7 @@ class Daemon:
 
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
-                    line = self._status_line(now, t_start, est, nav, s, last_sent)
+                    line = self._status_line(now, t_start, est, nav, s, last_sent, truth_err)
                     last_sent = dict(s.sent)
                     if self.status_out is not None:
                         self.status_out(line)
@@ -297,17 +296,11 @@ class Daemon:
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:
-                rec.close()
-                from companion.recorder import read_mcap_counts
-
-                s.log_counts = read_mcap_counts(rec.final_path)
+                s.log_counts = dict(rec.close()["counts"])
         return s
 
     def _truth_record(self, truth, now_ns: int, time_boot_ms: int) -> dict:
-        week, week_ms = (0, 0)
-        utc = self.sim.utc_at(now_ns) if hasattr(self.sim, "utc_at") else None
-        if utc is not None:
-            week, week_ms = utc_to_gps_week_ms(utc)
+        week, week_ms = utc_to_gps_week_ms(self.sim.utc_at(now_ns))
         return {
             "t_mono_ns": now_ns,
             "time_boot_ms": time_boot_ms,
@@ -323,7 +316,7 @@ class Daemon:
             "vel_ned_m_s": [float(v) for v in truth.vel_ned_m_s],
         }
 
-    def _status_line(self, now, t_start, est, nav, s, last_sent) -> str:
+    def _status_line(self, now, t_start, est, nav, s, last_sent, truth_err) -> str:
         rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
         parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}"]
         if est is not None:
@@ -335,11 +328,8 @@ class Daemon:
         parts.append(f"GPS_INPUT={rate['GPS_INPUT']}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
         if est is not None:
             parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/{math.degrees(est.yaw_rad):+6.1f}deg")
-            if self.sim is not None:
-                truth = self.sim.truth_at(now)
-                perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
-                aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
-                parts.append(f"err pos={perr:.2f}m att={aerr:.2f}deg")
+            if truth_err is not None:
+                parts.append(f"err pos={truth_err[0]:.2f}m att={truth_err[1]:.2f}deg")
         if self.dropped:
             parts.append(f"dropped={self.dropped}")
         return " ".join(parts)
