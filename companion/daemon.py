@@ -296,7 +296,14 @@ class Daemon:
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:
-                s.log_counts = dict(rec.close()["counts"])
+                closed = rec.close()
+                s.log_path = Path(closed["path"])
+                if closed["complete"]:
+                    s.log_counts = dict(closed["counts"])
+                else:  # a failed write: count what is really on disk
+                    from companion.recorder import read_mcap_counts
+
+                    s.log_counts = read_mcap_counts(s.log_path)
         return s
 
     def _truth_record(self, truth, now_ns: int, time_boot_ms: int) -> dict:

@@ -14,8 +14,8 @@ import json
 import sys
 from datetime import datetime
 from pathlib import Path
-from typing import Iterable
 
+from companion.recorder import to_jsonable
 from drivers.gps_stream import GnssFixAssembler
 from drivers.samples import GpsFix
 
@@ -30,13 +30,14 @@ def _iso(t: datetime | None) -> str | None:
 
 
 def fix_to_json(f: GpsFix) -> dict:
-    vel = f.vel_ned_m_s
-    return {
+    """Plain JSON types (``recorder.to_jsonable``: non-finite floats -> None, tuples ->
+    lists, the fix-type enum -> int); the time is ISO 8601 with a ``Z``."""
+    return to_jsonable({
         "time": _iso(f.time_utc),
         "lat": f.lat_deg,
         "lon": f.lon_deg,
         "alt_msl": f.alt_msl_m,
-        "fix_type": int(f.fix_type),
+        "fix_type": f.fix_type,
         "satellites": f.satellites,
         "hdop": f.hdop,
         "vdop": f.vdop,
@@ -45,9 +46,9 @@ def fix_to_json(f: GpsFix) -> dict:
         "s_acc": f.s_acc_m_s,
         "speed": f.speed_m_s,
         "course": f.course_deg,
-        "vel_ned": None if vel is None else list(vel),
+        "vel_ned": f.vel_ned_m_s,
         "source": f.source,
-    }
+    })
 
 
 def decode_bytes(data: bytes, prefer_ubx: bool = False) -> tuple[list[GpsFix], dict]:
@@ -80,9 +81,8 @@ def _build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _build_parser(argparse.ArgumentParser(prog="gps-decode", description=__doc__.splitlines()[0])).parse_args(
-        sys.argv[1:] if argv is None else argv)
-    return _run(args)
+    parser = argparse.ArgumentParser(prog="gps-decode", description=__doc__.splitlines()[0])
+    return _run(_build_parser(parser).parse_args(sys.argv[1:] if argv is None else argv))
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -100,22 +100,13 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``gps-decode CAPTURE`` on an ``argparse`` subparsers object; the handler
-    (``func``) calls :func:`main`."""
+    """Register ``gps-decode CAPTURE`` on an ``argparse`` subparsers object; the command
+    is in ``args.func`` (returns the exit code)."""
     p = subparsers.add_parser("gps-decode", help="decode a raw GNSS capture to JSON fixes",
                               description=__doc__.splitlines()[0])
     _build_parser(p)
-
-    def handler(args: argparse.Namespace) -> int:
-        argv = [args.capture] + (["--prefer-ubx"] if args.prefer_ubx else [])
-        return main(argv)
-
-    p.set_defaults(func=handler)
+    p.set_defaults(func=_run)
     return p
-
-
-def iter_json(fixes: Iterable[GpsFix]) -> Iterable[dict]:
-    return (fix_to_json(f) for f in fixes)
 
 
 if __name__ == "__main__":

@@ -222,12 +222,11 @@ def salvage(src: Path, dst: Path) -> SalvageReport:
                 elif isinstance(record, Channel):
                     if record.id not in channel_map:
                         ensure_started()
-                        sid = schema_map.get(record.schema_id)
-                        if sid is None:  # its schema was lost: keep the channel schemaless
-                            sid = 0
+                        # a channel whose schema was lost is kept schemaless (id 0)
                         channel_map[record.id] = writer.register_channel(
                             topic=record.topic, message_encoding=record.message_encoding,
-                            schema_id=sid, metadata=dict(record.metadata))
+                            schema_id=schema_map.get(record.schema_id, 0),
+                            metadata=dict(record.metadata))
                         topics[record.id] = record.topic
                         report.channels += 1
                 elif isinstance(record, Message):
@@ -288,10 +287,7 @@ def _cmd_salvage(args) -> int:
     dst = Path(args.output) if args.output else default_output(src)
     try:
         report = salvage(src, dst)
-    except SalvageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    except OSError as e:
+    except (SalvageError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     for line in report.lines():
@@ -314,16 +310,22 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m companion.logtools salvage FILE [-o OUT]`` (also accepts a leading ``log``)."""
+def run_subcommand(add_parser_fn, command: str, argv: list[str] | None = None) -> int:
+    """Run one ``companion`` sub-command standalone (``python -m companion.X``): register it
+    with ``add_parser_fn`` on a ``companion`` parser, prepend ``command`` to ``argv`` unless
+    it is already there, and return ``args.func(args)``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="companion")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    if argv[:1] != ["log"]:
-        argv = ["log", *argv]
+    add_parser_fn(parser.add_subparsers(dest="command", required=True))
+    if argv[:1] != [command]:
+        argv = [command, *argv]
     args = parser.parse_args(argv)
     return args.func(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m companion.logtools salvage FILE [-o OUT]`` (also accepts a leading ``log``)."""
+    return run_subcommand(add_parser, "log", argv)
 
 
 if __name__ == "__main__":
@@ -338,6 +340,7 @@ __all__ = [
     "default_output",
     "iter_messages_robust",
     "main",
+    "run_subcommand",
     "salvage",
     "walk_records",
 ]

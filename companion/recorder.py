@@ -29,10 +29,9 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from mcap.reader import make_reader
-from mcap.records import Channel, Message
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+
+from companion.logtools import iter_messages_robust
 
 TOPIC_IMU = "/imu/raw"
 TOPIC_MAG = "/mag/raw"
@@ -409,15 +408,13 @@ class McapRecorder:
                     except OSError as e:
                         self._fail(e)
                     self._writer = None
-                rename_error = None
                 if self.tmp_path.exists():
                     try:
                         os.replace(self.tmp_path, self.final_path)
                     except OSError as e:
-                        rename_error = e
-                if rename_error is not None and not self.failed:
-                    self.failed = True
-                    self.failure_reason = f"rename: {rename_error}"
+                        if not self.failed:
+                            self.failed = True
+                            self.failure_reason = f"rename: {e}"
             return self.summary()
 
     def summary(self) -> dict:
@@ -441,34 +438,10 @@ class McapRecorder:
 
 
 def read_mcap_counts(path: Path) -> dict[str, int]:
-    """Messages per topic. A file cut before its footer is read chunk by chunk instead
-    (``StreamReader``: every whole chunk counts). A missing file gives ``{}``."""
+    """Messages per topic of a complete, truncated or still-open log, read sequentially by
+    :func:`companion.logtools.iter_messages_robust` (every whole chunk counts; a damaged
+    chunk is skipped). A missing file gives ``{}``."""
     path = Path(path)
     if not path.exists():
         return {}
-    counts: Counter[str] = Counter()
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            for _schema, channel, _message in reader.iter_messages():
-                counts[channel.topic] += 1
-        return dict(counts)
-    except Exception:  # noqa: BLE001 - truncated or damaged: fall back to streaming
-        pass
-    return read_mcap_counts_streaming(path)
-
-
-def read_mcap_counts_streaming(path: Path) -> dict[str, int]:
-    """Messages per topic by a sequential read that stops at the first damaged record."""
-    counts: Counter[str] = Counter()
-    topics: dict[int, str] = {}
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f).records:
-                if isinstance(record, Message):
-                    counts[topics.get(record.channel_id, f"#{record.channel_id}")] += 1
-                elif isinstance(record, Channel):
-                    topics[record.id] = record.topic
-        except Exception:  # noqa: BLE001 - McapError, EndOfFile, struct/zstd errors
-            pass
-    return dict(counts)
+    return dict(Counter(channel.topic for channel, _message in iter_messages_robust(path)))

@@ -24,9 +24,9 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.logtools import WalkResult, iter_messages_robust
+from companion.logtools import WalkResult, iter_messages_robust, run_subcommand
+from fusion.geodesy import geodetic_to_ned
 
-EARTH_R_M = 6_378_137.0
 OUTAGE_S = 1.0
 FIGURES = (
     ("fig-accel-calibration", "Accelerometer at rest"),
@@ -170,9 +170,10 @@ class _Data:
 
 
 # --- geometry / summary --------------------------------------------------------------------
-def _local_ne(lat, lon, lat0, lon0):
-    k = math.pi / 180.0 * EARTH_R_M
-    return (lat - lat0) * k, (lon - lon0) * k * math.cos(math.radians(lat0))
+def _local_ne(lat, lon, lat0, lon0) -> tuple[float, float]:
+    """North, east [m] of (lat, lon) about (lat0, lon0) on the WGS-84 ellipsoid (height 0)."""
+    n, e, _d = geodetic_to_ned(lat, lon, 0.0, lat0, lon0, 0.0)
+    return n, e
 
 
 def _fmt_s(x: float) -> str:
@@ -553,14 +554,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m companion.review LOG.mcap [-o OUT.html]`` (a leading ``review`` is ok)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="companion")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    if argv[:1] != ["review"]:
-        argv = ["review", *argv]
-    args = parser.parse_args(argv)
-    return args.func(args)
+    return run_subcommand(add_parser, "review", argv)
 
 
 if __name__ == "__main__":

@@ -172,7 +172,7 @@ class NmeaFixAssembler:
         if tod is not None:
             if e is None or e.emitted or e.tod is None or tod != e.tod:
                 if e is not None and not e.emitted:
-                    out.extend(self._emit(e, ended_by_ender=False))
+                    out.extend(self._emit(e))
                 if e is not None:
                     self._learn(e)
                 first_rx = min([t for _, t in self._orphans] + [t_rx_ns])
@@ -186,7 +186,7 @@ class NmeaFixAssembler:
             return out
         self._apply(e, msg)
         if key is not None and self.cycle_ender is not None and key == self.cycle_ender:
-            out.extend(self._emit(e, ended_by_ender=True))
+            out.extend(self._emit(e))
         return out
 
     def flush(self) -> list[GpsFix]:
@@ -194,7 +194,7 @@ class NmeaFixAssembler:
         e = self._epoch
         if e is None or e.emitted:
             return []
-        return self._emit(e, ended_by_ender=False)
+        return self._emit(e)
 
     # -- internals ------------------------------------------------------------------------
     def _learn(self, e: _Epoch) -> None:
@@ -255,7 +255,7 @@ class NmeaFixAssembler:
             self._last_tod_s = tod_s
         return self._date
 
-    def _emit(self, e: _Epoch, ended_by_ender: bool) -> list[GpsFix]:
+    def _emit(self, e: _Epoch) -> list[GpsFix]:
         e.emitted = True
         fix = self._build(e)
         if fix is None:

@@ -72,6 +72,12 @@ def crc24q(data: bytes) -> int:
     return crc
 
 
+def _incomplete(final: bool) -> tuple[int, None]:
+    """A frame not complete yet: wait for more bytes (step 0), or, at the end of input,
+    give up on this start byte (step 1)."""
+    return (1, None) if final else (0, None)
+
+
 @dataclass(frozen=True, slots=True)
 class StreamItem:
     kind: str  # "nmea" or "ubx"
@@ -139,6 +145,10 @@ class GnssStreamParser:
 
     def _reject(self, kind: str) -> None:
         self.stats.rejected[kind] += 1
+        self._in_garbage = False
+
+    def _accept(self, kind: str) -> None:
+        self.stats.accepted[kind] += 1
         self._in_garbage = False
 
     def _scan(self, final: bool) -> list[StreamItem]:
@@ -220,26 +230,25 @@ class GnssStreamParser:
         if not checksum_ok(msg):
             self._reject("nmea_checksum")
             return step, None
-        self._in_garbage = False
-        self.stats.accepted["nmea"] += 1
+        self._accept("nmea")
         return step, StreamItem("nmea", msg, line)
 
     def _ubx(self, buf: bytearray, j: int, final: bool) -> tuple[int, StreamItem | None]:
         n = len(buf)
         if n - j < 2:
-            return (0, None) if not final else (1, None)
+            return _incomplete(final)
         if buf[j + 1] != 0x62:
             self._garbage(1)
             return 1, None
         if n - j < 6:
-            return (0, None) if not final else (1, None)
+            return _incomplete(final)
         length = buf[j + 4] | (buf[j + 5] << 8)
         if length > MAX_UBX_PAYLOAD:
             self._reject("ubx_length")
             return 1, None
         total = 8 + length
         if n - j < total:
-            return (0, None) if not final else (1, None)
+            return _incomplete(final)
         frame = bytes(buf[j:j + total])
         if ubx_checksum(frame[2:-2]) != frame[-2:]:
             self._reject("ubx_checksum")
@@ -251,27 +260,25 @@ class GnssStreamParser:
         if msg is None:
             self._reject("ubx_unparsed")
             return total, None
-        self._in_garbage = False
-        self.stats.accepted["ubx"] += 1
+        self._accept("ubx")
         return total, StreamItem("ubx", msg, frame)
 
     def _rtcm3(self, buf: bytearray, j: int, final: bool) -> tuple[int, StreamItem | None]:
         n = len(buf)
         if n - j < 3:
-            return (0, None) if not final else (1, None)
+            return _incomplete(final)
         if buf[j + 1] & 0xFC:
             self._garbage(1)
             return 1, None
         length = ((buf[j + 1] & 0x03) << 8) | buf[j + 2]
         total = 3 + length + 3
         if n - j < total:
-            return (0, None) if not final else (1, None)
+            return _incomplete(final)
         frame = bytes(buf[j:j + total])
         if crc24q(frame[:-3]) != int.from_bytes(frame[-3:], "big"):
             self._garbage(1)  # 0xD3 is a common byte in binary data: not worth a count
             return 1, None
-        self._in_garbage = False
-        self.stats.accepted["rtcm3"] += 1  # corrections for the receiver: not decoded
+        self._accept("rtcm3")  # corrections for the receiver: not decoded
         return total, None
 
     def _comment(self, buf: bytearray, j: int, final: bool, line_start: bool) -> tuple[int, StreamItem | None]:
@@ -291,8 +298,7 @@ class GnssStreamParser:
         if k >= j + MAX_COMMENT_BYTES:
             self._garbage(1)
             return 1, None
-        self._in_garbage = False
-        self.stats.accepted["comment"] += 1
+        self._accept("comment")
         return k - j, None
 
 

@@ -41,6 +41,7 @@ from pyubx2 import SET, UBXMessage
 
 from drivers.gps_time import GPS_UTC_LEAP_S, gps_week_ms_to_utc
 from drivers.samples import GpsFix, GpsFixType
+from fusion.geodesy import ecef_to_geodetic
 
 # u-blox gpsFix/fixType -> MAVLink fix type (before flags are applied)
 UBX_FIX_TYPE: dict[int, GpsFixType] = {
@@ -55,33 +56,6 @@ OLD_EPOCH_IDS = frozenset(
     {"NAV-SOL", "NAV-POSLLH", "NAV-VELNED", "NAV-DOP", "NAV-TIMEUTC", "NAV-STATUS"}
 )
 
-# WGS-84
-_A = 6378137.0
-_F = 1 / 298.257223563
-_E2 = _F * (2 - _F)
-_B = _A * (1 - _F)
-_EP2 = (_A * _A - _B * _B) / (_B * _B)
-
-
-def ecef_to_llh(x: float, y: float, z: float) -> tuple[float, float, float]:
-    """WGS-84 ECEF (m) -> geodetic lat, lon (deg), ellipsoidal height (m). Bowring's
-    formula with two refinements: sub-millimetre for terrestrial positions."""
-    p = math.hypot(x, y)
-    lon = math.atan2(y, x)
-    if p < 1e-9:
-        lat = math.copysign(math.pi / 2, z)
-        return math.degrees(lat), math.degrees(lon), abs(z) - _B
-    theta = math.atan2(z * _A, p * _B)
-    lat = math.atan2(z + _EP2 * _B * math.sin(theta) ** 3, p - _E2 * _A * math.cos(theta) ** 3)
-    for _ in range(2):
-        n = _A / math.sqrt(1 - _E2 * math.sin(lat) ** 2)
-        h = p / math.cos(lat) - n
-        lat = math.atan2(z, p * (1 - _E2 * n / (n + h)))
-    n = _A / math.sqrt(1 - _E2 * math.sin(lat) ** 2)
-    h = p / math.cos(lat) - n
-    return math.degrees(lat), math.degrees(lon), h
-
-
 def _g(msg, name, default=None):
     v = getattr(msg, name, default)
     if isinstance(v, bool):
@@ -89,6 +63,28 @@ def _g(msg, name, default=None):
     if isinstance(v, (int, float)) and not (isinstance(v, float) and not math.isfinite(v)):
         return v
     return default
+
+
+def _scaled(msg, name, divisor: float) -> float | None:
+    """Field ``name`` divided by ``divisor`` (a unit conversion), None when absent."""
+    v = _g(msg, name)
+    return None if v is None else v / divisor
+
+
+def _llh(msg) -> tuple[float | None, float | None, float | None, float | None]:
+    """(lat deg, lon deg, alt MSL m, geoid separation m) of NAV-PVT/HNR-PVT/NAV-POSLLH
+    (heights in mm)."""
+    h_msl, h_ell = _g(msg, "hMSL"), _g(msg, "height")
+    sep = None if h_msl is None or h_ell is None else (h_ell - h_msl) / 1000.0
+    return _g(msg, "lat"), _g(msg, "lon"), _scaled(msg, "hMSL", 1000.0), sep
+
+
+def _vel_ned(msg, divisor: float) -> tuple[float, float, float | None] | None:
+    """velN/velE/velD divided by ``divisor``; None without the horizontal components."""
+    vn, ve, vd = _g(msg, "velN"), _g(msg, "velE"), _g(msg, "velD")
+    if vn is None or ve is None:
+        return None
+    return (vn / divisor, ve / divisor, None if vd is None else vd / divisor)
 
 
 def map_fix_type(gps_fix: int | None, fix_ok: int | None, diff: int | None, carr: int | None = 0) -> GpsFixType:
@@ -217,11 +213,7 @@ class UbxFixAssembler:
             ft = map_fix_type(fix_type_raw, _g(m, "gnssFixOk"), _g(m, "diffSoln"), _g(m, "carrSoln", 0))
         lat = lon = alt = sep = None
         if fix_type_raw not in (None, 0) and not _g(m, "invalidLlh", 0):
-            lat, lon = _g(m, "lat"), _g(m, "lon")
-            h_msl, h_ell = _g(m, "hMSL"), _g(m, "height")
-            alt = None if h_msl is None else h_msl / 1000.0
-            if h_msl is not None and h_ell is not None:
-                sep = (h_ell - h_msl) / 1000.0
+            lat, lon, alt, sep = _llh(m)
         if lat is None or lon is None:
             lat = lon = None
             ft = min(ft, GpsFixType.NO_FIX)
@@ -231,12 +223,9 @@ class UbxFixAssembler:
                             _g(m, "min"), _g(m, "second"), _g(m, "nano", 0))
         if time_utc is None:
             time_utc = self._gps_time(_g(m, "iTOW"))
-        vel = None
-        vn, ve, vd = _g(m, "velN"), _g(m, "velE"), _g(m, "velD")
+        vel = _vel_ned(m, 1000.0)
         gs, head = _g(m, "gSpeed"), _g(m, "headMot")
-        if vn is not None and ve is not None:
-            vel = (vn / 1000.0, ve / 1000.0, None if vd is None else vd / 1000.0)
-        elif hnr and gs is not None and head is not None:  # HNR-PVT: no NED components
+        if vel is None and hnr and gs is not None and head is not None:  # HNR-PVT: no NED
             c = math.radians(head)
             vel = (gs / 1000.0 * math.cos(c), gs / 1000.0 * math.sin(c), None)
         return GpsFix(
@@ -253,9 +242,9 @@ class UbxFixAssembler:
             satellites=_g(m, "numSV"),
             hdop=None,  # NAV-PVT carries only pDOP
             vdop=None,
-            h_acc_m=None if _g(m, "hAcc") is None else m.hAcc / 1000.0,
-            v_acc_m=None if _g(m, "vAcc") is None else m.vAcc / 1000.0,
-            s_acc_m_s=None if _g(m, "sAcc") is None else m.sAcc / 1000.0,
+            h_acc_m=_scaled(m, "hAcc", 1000.0),
+            v_acc_m=_scaled(m, "vAcc", 1000.0),
+            s_acc_m_s=_scaled(m, "sAcc", 1000.0),
             source=f"ubx:{m.identity}",
         )
 
@@ -277,38 +266,31 @@ class UbxFixAssembler:
             gps_fix = fix_ok = diff = None  # POSLLH alone does not say whether it is a fix
         ft = map_fix_type(gps_fix, fix_ok, diff)
         lat = lon = alt = sep = None
-        h_acc = v_acc = s_acc = None
+        h_acc = v_acc = None
         source = "ubx:NAV-SOL"
         if pos is not None:
             source = "ubx:NAV-POSLLH"
-            lat, lon = _g(pos, "lat"), _g(pos, "lon")
-            h_msl, h_ell = _g(pos, "hMSL"), _g(pos, "height")
-            alt = None if h_msl is None else h_msl / 1000.0
-            if h_msl is not None and h_ell is not None:
-                sep = (h_ell - h_msl) / 1000.0
-            h_acc = None if _g(pos, "hAcc") is None else pos.hAcc / 1000.0
-            v_acc = None if _g(pos, "vAcc") is None else pos.vAcc / 1000.0
+            lat, lon, alt, sep = _llh(pos)
+            h_acc, v_acc = _scaled(pos, "hAcc", 1000.0), _scaled(pos, "vAcc", 1000.0)
         elif sol is not None:
             xyz = [_g(sol, k) for k in ("ecefX", "ecefY", "ecefZ")]
             if all(v is not None for v in xyz) and any(xyz):
-                lat, lon, _h = ecef_to_llh(*(v / 100.0 for v in xyz))
+                lat, lon, _h = ecef_to_geodetic(*(v / 100.0 for v in xyz))
         if gps_fix == 0 or lat is None or lon is None or (lat == 0 and lon == 0):
             lat = lon = alt = sep = None  # no fix: the receiver outputs zeros
             ft = min(ft, GpsFixType.NO_FIX)
         sats = _g(sol, "numSV") if sol is not None else None
-        if sol is not None and _g(sol, "sAcc") is not None:
-            s_acc = sol.sAcc / 100.0
+        s_acc = _scaled(sol, "sAcc", 100.0) if sol is not None else None
         vel = speed = course = None
         vel_msg = e.msgs.get("NAV-VELNED")
         if vel_msg is not None:
-            vn, ve, vd = _g(vel_msg, "velN"), _g(vel_msg, "velE"), _g(vel_msg, "velD")
-            if vn is not None and ve is not None:
-                vel = (vn / 100.0, ve / 100.0, None if vd is None else vd / 100.0)
-            gs, head = _g(vel_msg, "gSpeed"), _g(vel_msg, "heading")
-            speed = None if gs is None else gs / 100.0
+            vel = _vel_ned(vel_msg, 100.0)
+            speed = _scaled(vel_msg, "gSpeed", 100.0)
+            head = _g(vel_msg, "heading")
             course = None if head is None else head % 360.0
-            if _g(vel_msg, "sAcc") is not None:
-                s_acc = vel_msg.sAcc / 100.0
+            vel_s_acc = _scaled(vel_msg, "sAcc", 100.0)
+            if vel_s_acc is not None:
+                s_acc = vel_s_acc
         hdop = vdop = None
         dop = e.msgs.get("NAV-DOP")
         if dop is not None:

@@ -40,12 +40,6 @@ from drivers import mpu9150_regs as R
 from drivers.errors import BusError, DeviceNotFound, DriverError, WrongDevice
 from drivers.samples import ImuFlags, ImuSample, MagSample
 
-from drivers.mpu9150_regs import (  # noqa: F401  (re-exported datasheet transcript)
-    ACCEL_LSB_PER_G,
-    AK_UT_PER_LSB,
-    GYRO_LSB_PER_DPS,
-)
-
 STANDARD_GRAVITY_M_S2 = 9.80665
 DEG_TO_RAD = math.pi / 180.0
 NS_PER_S = 1_000_000_000
@@ -66,6 +60,10 @@ POLL_MIN_WAIT_S = 0.0005
 POLL_MAX_WAIT_S = 0.02
 DEFAULT_STUCK_SAMPLES = 50
 ABSENT_ERRNOS = (errno.ENXIO, errno.EREMOTEIO, errno.ENODEV)
+AK_CONVERSION_MAX_NS = R.AK_CONVERSION_MAX_S * NS_PER_S
+MAG_DRDY_TIMEOUT_NS = MAG_DRDY_TIMEOUT_FACTOR * R.AK_CONVERSION_MAX_S * NS_PER_S
+MAG_STAMP_OFFSET_NS = round(R.AK_CONVERSION_TYP_S * NS_PER_S / 2)  # middle of the measurement
+_INT16_LIMITS = (INT16_MIN, INT16_MAX)
 
 ImuOrMag = ImuSample | MagSample
 
@@ -222,7 +220,13 @@ class Mpu9150Driver:
         self.has_magnetometer = False
         self.asa: tuple[int, int, int] | None = None
         self._addr = self.config.address
+        # Derived from the (frozen) config once, not per sample.
         self._period_nom_ns = self.config.sample_period_ns
+        self._accel_lsb_per_g = self.config.accel_lsb_per_g
+        self._gyro_lsb_per_dps = self.config.gyro_lsb_per_dps
+        self._stuck_samples = self.config.stuck_samples
+        self._no_data_timeout_ns = max(NO_DATA_TIMEOUT_MIN_S * NS_PER_S, 20 * self._period_nom_ns)
+        self._mag_period_ns = NS_PER_S / self.config.mag_rate_hz if self.config.mag_rate_hz else None
         self._ready = False
         self._ever_opened = False
         self._reinit_due_ns = 0
@@ -426,14 +430,11 @@ class Mpu9150Driver:
                 self._poll_registers(out)
             self._poll_mag(out)
             now = self.clock_ns()
-            if now - self._last_data_ns > self._no_data_timeout_ns():
+            if now - self._last_data_ns > self._no_data_timeout_ns:
                 raise BusError("no samples from the chip: it may have reset")
         except BusError:
             self._fail(self.clock_ns())
         return out
-
-    def _no_data_timeout_ns(self) -> float:
-        return max(NO_DATA_TIMEOUT_MIN_S * NS_PER_S, 20 * self._period_nom_ns)
 
     def _poll_fifo(self, out: list[ImuOrMag]) -> None:
         t1 = self.clock_ns()
@@ -484,23 +485,23 @@ class Mpu9150Driver:
         self._emit_imu(out, data, (t1 + t2) / 2.0, resync)
 
     def _emit_imu(self, out: list[ImuOrMag], data: bytes, t_ns_f: float, resync: bool) -> None:
-        cfg = self.config
         words = struct.unpack(">7h", data)
-        accel, temp_c, gyro = _words_to_si(words, cfg.accel_lsb_per_g, cfg.gyro_lsb_per_dps)
+        accel, temp_c, gyro = _words_to_si(words, self._accel_lsb_per_g, self._gyro_lsb_per_dps)
         flags = ImuFlags.NONE
-        if any(w in (INT16_MIN, INT16_MAX) for w in words[0:3]):
+        if any(w in _INT16_LIMITS for w in words[0:3]):
             flags |= ImuFlags.ACCEL_SATURATED
-        if any(w in (INT16_MIN, INT16_MAX) for w in words[4:7]):
+        if any(w in _INT16_LIMITS for w in words[4:7]):
             flags |= ImuFlags.GYRO_SATURATED
         axes = words[0:3] + words[4:7]
         stuck = False
+        limit = self._stuck_samples
         for i, w in enumerate(axes):
             if w == self._stuck_words[i]:
                 self._stuck_counts[i] += 1
             else:
                 self._stuck_words[i] = w
                 self._stuck_counts[i] = 1
-            if cfg.stuck_samples and self._stuck_counts[i] >= cfg.stuck_samples:
+            if limit and self._stuck_counts[i] >= limit:
                 stuck = True
         if stuck:
             flags |= ImuFlags.STUCK_AXIS
@@ -528,20 +529,19 @@ class Mpu9150Driver:
                 self._mag_trigger_ns = (now + t) // 2
             return
         trigger = self._mag_trigger_ns
-        if now < trigger + R.AK_CONVERSION_MAX_S * NS_PER_S:
+        if now < trigger + AK_CONVERSION_MAX_NS:
             return
         st1 = self._read_byte(R.AK8975_ADDR, R.AK_ST1)
         if not st1 & R.AK_ST1_DRDY:
-            if now > trigger + MAG_DRDY_TIMEOUT_FACTOR * R.AK_CONVERSION_MAX_S * NS_PER_S:
+            if now > trigger + MAG_DRDY_TIMEOUT_NS:
                 self.stats.mag_timeouts += 1
                 self._mag_trigger_ns = None  # trigger again
             return
         data = self._read_block(R.AK8975_ADDR, R.AK_HXL, 7)  # HXL..HZH + ST2 ends the read
         mag, flags = decode_ak8975(data, self.asa)
         self._mag_trigger_ns = None
-        period_ns = NS_PER_S / self.config.mag_rate_hz
-        self._mag_next_ns = max(round(trigger + period_ns), now)
-        t_ns = trigger + round(R.AK_CONVERSION_TYP_S * NS_PER_S / 2)
+        self._mag_next_ns = max(round(trigger + self._mag_period_ns), now)
+        t_ns = trigger + MAG_STAMP_OFFSET_NS
         self.stats.mag_samples += 1
         out.append(MagSample(t_ns, mag, flags))
 
@@ -557,7 +557,7 @@ class Mpu9150Driver:
             if self._mag_trigger_ns is None:
                 due = min(due, self._mag_next_ns)
             else:
-                due = min(due, self._mag_trigger_ns + R.AK_CONVERSION_MAX_S * NS_PER_S)
+                due = min(due, self._mag_trigger_ns + AK_CONVERSION_MAX_NS)
         return max(POLL_MIN_WAIT_S, (due - now) / NS_PER_S)
 
     def run(self, stop_event: threading.Event, emit: Callable[[ImuOrMag], None]) -> None:

@@ -17,13 +17,10 @@ sent there) and ``rates={ATTITUDE=20}`` (Hz, overriding the bridge's rate for th
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
-import mavlink_bridge  # noqa: F401  (MAVLINK20=1 before pymavlink)
-
-os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402
+# the package __init__ (run before this module) has set MAVLINK20=1 for pymavlink
+from pymavlink import mavutil
 
 DEFAULT_SERIAL_BAUD = 115_200
 MAX_RATE_HZ = 1000.0

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import math
 import os
 import select
 import socket
@@ -30,9 +31,8 @@ from collections import Counter, deque
 from dataclasses import asdict, dataclass
 from typing import Callable, Iterable
 
-import mavlink_bridge  # noqa: F401  (sets MAVLINK20=1 before pymavlink is imported)
 from fusion.estimate import NavEstimate
-from mavlink_bridge.config import EndpointConfig, parse_endpoint_config
+from mavlink_bridge.config import DEFAULT_SERIAL_BAUD, EndpointConfig, parse_endpoint_config
 from mavlink_bridge.messages import (
     COMPANION_COMPONENT_ID,
     DEFAULT_SOURCE_SYSTEM_ID,
@@ -61,7 +61,7 @@ from mavlink_bridge.signing import (
     SigningTimestampStore,
 )
 
-os.environ["MAVLINK20"] = "1"
+# pymavlink after the package __init__, which has set MAVLINK20=1
 from pymavlink import mavutil  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
@@ -75,7 +75,6 @@ TCP_CONNECT_TIMEOUT_S = 3.0  # a pending non-blocking connect older than this is
 TCP_TX_BUFFER_MAX_BYTES = 64 * 1024  # whole frames queued while the kernel buffer is full
 SERIAL_TX_BUFFER_MAX_BYTES = 8 * 1024  # ~0.7 s at 115200 baud: older data is not worth sending
 POLL_MAX_MESSAGES = 256  # per poll() call, so a flood cannot stall the caller
-DEFAULT_SERIAL_BAUD = 115_200
 
 _WOULD_BLOCK = (errno.EAGAIN, errno.EWOULDBLOCK)
 
@@ -147,14 +146,11 @@ class _TcpClient(mavutil.mavtcp):
         mavutil.set_close_on_exec(self.port.fileno())
         self.port.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
-    def handle_disconnect(self):
-        self.peer_closed = True
-
-    def handle_eof(self):
-        self.peer_closed = True
-
     def reconnect(self):  # the endpoint reconnects, with backoff
         self.peer_closed = True
+
+    # pymavlink's versions print to stdout, then call reconnect()
+    handle_disconnect = handle_eof = reconnect
 
     def recv(self, n=None):
         if self.peer_closed:
@@ -471,13 +467,16 @@ class MavlinkEndpoint:
         self.stats.disconnects += 1
         self.last_error = reason
         self.signing_timestamp  # keep the last one for the next connection  # noqa: B018
+        self._close_conn()
+        self._schedule_reopen()
+
+    def _close_conn(self) -> None:
         conn, self.conn = self.conn, None
         if conn is not None:
             try:
                 conn.close()
             except Exception:  # noqa: BLE001
                 pass
-        self._schedule_reopen()
 
     def close(self) -> None:
         self._closed = True
@@ -487,12 +486,7 @@ class MavlinkEndpoint:
             except OSError:
                 pass
             self._pending_sock = None
-        conn, self.conn = self.conn, None
-        if conn is not None:
-            try:
-                conn.close()
-            except Exception:  # noqa: BLE001
-                pass
+        self._close_conn()
 
     # -- I/O -----------------------------------------------------------------------------
     def send(self, name: str, fields: dict) -> bool:
@@ -565,38 +559,21 @@ class MavlinkEndpoint:
             self._drop_connection("TCP peer closed")
         return out
 
+    def is_own(self, msg) -> bool:
+        """``msg`` carries this endpoint's own (system, component): an echo of ours."""
+        return (msg.get_srcSystem(), msg.get_srcComponent()) == (self.source_system,
+                                                                 self.source_component)
+
     def _learn(self, msg) -> None:
-        if msg.get_type() != "HEARTBEAT":
-            return
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if src == (self.source_system, self.source_component):
+        if msg.get_type() != "HEARTBEAT" or self.is_own(msg):
             return
         if getattr(msg, "autopilot", MAV_AUTOPILOT_INVALID) == MAV_AUTOPILOT_INVALID:
             return
-        self.autopilot_system_id, self.autopilot_component_id = src
+        self.autopilot_system_id = msg.get_srcSystem()
+        self.autopilot_component_id = msg.get_srcComponent()
 
     def __repr__(self) -> str:
         return f"MavlinkEndpoint({self.name!r}, connected={self.connected})"
-
-
-class _Schedule:
-    """Evenly spaced due times on the caller's clock (re-anchored when far behind)."""
-
-    def __init__(self, rate_hz: float) -> None:
-        if not rate_hz > 0.0:
-            raise ValueError(f"rate must be > 0 Hz, got {rate_hz}")
-        self.period_ns = max(1, round(NS_PER_S / rate_hz))
-        self.next_due_ns: int | None = None
-
-    def due(self, t_mono_ns: int) -> bool:
-        if self.next_due_ns is None or self.next_due_ns - t_mono_ns > 2 * self.period_ns:
-            self.next_due_ns = t_mono_ns  # first call, or the clock jumped back
-        if t_mono_ns < self.next_due_ns:
-            return False
-        self.next_due_ns += self.period_ns
-        if self.next_due_ns <= t_mono_ns:  # more than a period behind: re-anchor
-            self.next_due_ns = t_mono_ns + self.period_ns
-        return True
 
 
 PROFILES = ("ardupilot", "px4", "standalone")
@@ -781,12 +758,15 @@ class MavlinkBridge:
             self.rates[name.upper()] = float(hz)
         self.message_order = [n for n, _, _ in _PROFILE_MESSAGES[profile]]
         self.message_order += [n for n in self.rates if n not in self.message_order]
-        self._schedules: dict[tuple[int, str], _Schedule] = {}
-        for i, ep in enumerate(self.endpoints):
+        # per endpoint (same order as self.endpoints): its (name, schedule), in message_order
+        self._schedules: list[list[tuple[str, _Schedule]]] = []
+        for ep in self.endpoints:
+            scheds = []
             for name in self.message_order:
                 hz = ep.rates.get(name, self.rates.get(name, 0.0))
                 if hz > 0.0 and ep.allows(name):
-                    self._schedules[(i, name)] = _Schedule(hz)
+                    scheds.append((name, _Schedule(hz)))
+            self._schedules.append(scheds)
 
         if profile == "standalone":
             for ep in self.endpoints:
@@ -936,41 +916,26 @@ class MavlinkBridge:
         self._adopt_system_id()
         self._signing_tick(t_mono_ns)
         if est is not None and self.home_alt_msl_m is None and est.fix_type >= GPS_FIX_TYPE_3D:
-            try:
-                alt = float(est.alt_msl_m)
-                if alt == alt and abs(alt) != float("inf"):
-                    self.home_alt_msl_m = alt
-            except (TypeError, ValueError):
-                pass
+            self._set_home_alt(est)
 
-        due_by_ep: list[list[str]] = []
-        wanted: set[str] = set()
-        for i, _ep in enumerate(self.endpoints):
-            names = [n for n in self.message_order
-                     if (i, n) in self._schedules and self._schedules[(i, n)].due(t_mono_ns)]
-            due_by_ep.append(names)
-            wanted.update(names)
-
-        built: dict[str, dict] = {}
-        for name in self.message_order:
-            if name in wanted:
-                fields = self._build(name, est, t_mono_ns, time_boot_ms)
-                if fields is not None:
-                    built[name] = fields
+        due_by_ep = [{n for n, sched in scheds if sched.due(t_mono_ns)}
+                     for scheds in self._schedules]
+        wanted = set().union(*due_by_ep)
 
         sent: list[tuple[str, dict]] = []
         self.last_endpoint_counts = {}
         for name in self.message_order:
-            if name not in built:
+            if name not in wanted:
                 continue
-            n = 0
-            for i, ep in enumerate(self.endpoints):
-                if name in due_by_ep[i] and ep.send(name, built[name]):
-                    n += 1
+            fields = self._build(name, est, t_mono_ns, time_boot_ms)  # once, for all endpoints
+            if fields is None:
+                continue
+            n = sum(1 for ep, due in zip(self.endpoints, due_by_ep)
+                    if name in due and ep.send(name, fields))
             self.last_endpoint_counts[name] = n
             if n:
                 self.counts[name] += 1
-                sent.append((name, built[name]))
+                sent.append((name, fields))
 
         text = self._due_statustext(t_mono_ns)
         if text is not None:
@@ -980,6 +945,15 @@ class MavlinkBridge:
                 self.statustext_stats["sent"] += 1
                 sent.append(("STATUSTEXT", text))
         return sent
+
+    def _set_home_alt(self, est: NavEstimate) -> None:
+        """The first finite 3D-fix altitude is home (GLOBAL_POSITION_INT.relative_alt)."""
+        try:
+            alt = float(est.alt_msl_m)
+        except (TypeError, ValueError):
+            return
+        if math.isfinite(alt):
+            self.home_alt_msl_m = alt
 
     def _build(self, name: str, est: NavEstimate | None, t_mono_ns: int,
                time_boot_ms: int) -> dict | None:
@@ -1024,13 +998,9 @@ class MavlinkBridge:
         return None
 
     # -- incoming --------------------------------------------------------------------------------
-    def _is_own(self, ep: MavlinkEndpoint, msg) -> bool:
-        return (msg.get_srcSystem(), msg.get_srcComponent()) == (ep.source_system,
-                                                                 ep.source_component)
-
     def _handle_incoming(self, ep: MavlinkEndpoint, msg, t_mono_ns: int) -> None:
         name = msg.get_type()
-        if self._is_own(ep, msg):
+        if ep.is_own(msg):
             return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if (name == "HEARTBEAT" and self._autopilot_system_id is None

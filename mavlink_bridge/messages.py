@@ -40,6 +40,7 @@ from datetime import datetime, timezone
 
 from drivers.gps_time import utc_to_gps_week_ms
 from fusion.estimate import NavEstimate
+from fusion.geodesy import wrap_lon_deg  # [-180, 180), re-exported for callers of this module
 
 # --- identities -----------------------------------------------------------------------
 COMPANION_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -106,7 +107,6 @@ class GpsInputIgnoreFlags(enum.IntFlag):
     VERTICAL_ACCURACY = 128
 
 
-GPS_FIX_TYPE_NO_FIX = 1
 GPS_FIX_TYPE_2D = 2
 GPS_FIX_TYPE_3D = 3
 GPS_FIX_TYPE_MAX = 8  # GPS_FIX_TYPE_PPP
@@ -157,7 +157,11 @@ def deg_to_deg_e7(angle_deg: float) -> int:
 
 
 def wrap_pi(angle_rad: float) -> float:
-    """Wrap an angle into (-pi, pi]."""
+    """Wrap an angle into (-pi, pi]; an angle already in range is returned unchanged.
+
+    Not ``fusion.frames.wrap_pi``: that one shifts by pi and back, which moves in-range
+    angles by an ulp (0.1 -> 0.10000000000000009); ATTITUDE passes them through exactly.
+    """
     a = math.fmod(angle_rad, 2.0 * math.pi)  # (-2pi, 2pi)
     if a > math.pi:
         a -= 2.0 * math.pi
@@ -166,15 +170,14 @@ def wrap_pi(angle_rad: float) -> float:
     return a
 
 
-def wrap_lon_deg(lon_deg: float) -> float:
-    """Wrap a longitude into [-180, 180)."""
-    return (lon_deg + 180.0) % 360.0 - 180.0
+def _deg_to_cdeg_0_35999(angle_deg: float) -> int:
+    """An angle in deg -> cdeg in 0..35999 (359.999 rounds to 0, never to 36000)."""
+    return round_half_away(angle_deg % 360.0 * CDEG_PER_DEG) % CDEG_FULL
 
 
 def heading_rad_to_cdeg(yaw_rad: float) -> int:
     """True heading in rad -> GPS_INPUT.yaw cdeg in 1..36000 (north is 36000, never 0)."""
-    cdeg = round_half_away(math.degrees(yaw_rad) % 360.0 * CDEG_PER_DEG) % CDEG_NORTH
-    return CDEG_NORTH if cdeg == 0 else cdeg
+    return _deg_to_cdeg_0_35999(math.degrees(yaw_rad)) or CDEG_NORTH
 
 
 def utc_to_unix_us(t_utc: datetime) -> int:
@@ -197,21 +200,12 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
     """
     if not 0 <= gps_id <= 255:
         raise ValueError(f"gps_id must be 0..255, got {gps_id}")
-    lat_deg = _finite("lat_deg", est.lat_deg)
-    lon_deg = _finite("lon_deg", est.lon_deg)
-    alt_msl_m = _finite("alt_msl_m", est.alt_msl_m)
-    vn, ve, vd = _finite_seq("vel_ned_m_s", est.vel_ned_m_s)
-    _finite_seq("pos_std_ned_m", est.pos_std_ned_m)
-    _finite_seq("vel_std_ned_m_s", est.vel_std_ned_m_s)
-    if est.heading_valid:
-        _finite("yaw_rad", est.yaw_rad)
-    if not -90.0 <= lat_deg <= 90.0:
-        raise ValueError(f"latitude out of range: {lat_deg}")
+    lat_deg, lon_deg, alt_msl_m, (vn, ve, vd) = _checked_position(est)
     h_acc_m = est.h_acc_m
     v_acc_m = est.v_acc_m
     s_acc_m_s = est.s_acc_m_s
 
-    fix_type = min(max(int(est.fix_type), 0), GPS_FIX_TYPE_MAX)
+    fix_type = _fix_type(est)
     flags = GpsInputIgnoreFlags.NONE
     if fix_type < GPS_FIX_TYPE_3D:
         flags |= GpsInputIgnoreFlags.ALT | GpsInputIgnoreFlags.VEL_VERT
@@ -246,21 +240,13 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
     # AP_GPS_MAV.cpp uses time_week/time_week_ms (jitter-corrected sample time) only when
     # fix_type >= 3 and time_week > 0, else the arrival time: unknown time is sent as 0/0.
     # Monotonicity between consecutive sends is enforced by the bridge (it holds state).
+    time_usec = _time_usec(est)  # first: its error names the field (time_utc)
     if est.time_utc is not None:
-        time_usec = utc_to_unix_us(est.time_utc)
         time_week, time_week_ms = utc_to_gps_week_ms(est.time_utc)
         if not 0 <= time_week <= UINT16_MAX:
             raise ValueError(f"GPS week out of range: {time_week}")
     else:
-        time_usec, time_week, time_week_ms = 0, 0, 0
-
-    if est.satellites is None:
-        satellites_visible = SATELLITES_UNKNOWN
-    else:
-        satellites_visible = min(max(int(est.satellites), 0), SATELLITES_MAX_KNOWN)
-
-    # AP_GPS_MAV.cpp: yaw != 0 is a heading (used with EK3_SRC1_YAW = 2 or 3); 0 = none.
-    yaw_cdeg = heading_rad_to_cdeg(est.yaw_rad) if est.heading_valid else CDEG_UNKNOWN
+        time_week, time_week_ms = 0, 0
 
     return {
         "time_usec": time_usec,
@@ -271,7 +257,7 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         "time_week": time_week,
         "fix_type": fix_type,
         "lat": deg_to_deg_e7(lat_deg),
-        "lon": deg_to_deg_e7(wrap_lon_deg(lon_deg)),
+        "lon": deg_to_deg_e7(lon_deg),
         "alt": alt_msl_m,
         # AP_GPS_MAV.cpp multiplies hdop/vdop by 100 into a uint16 (hence DOP_MAX).
         "hdop": float(hdop),
@@ -282,8 +268,9 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         "speed_accuracy": float(s_acc_m_s),
         "horiz_accuracy": float(h_acc_m),
         "vert_accuracy": float(v_acc_m),
-        "satellites_visible": satellites_visible,
-        "yaw": yaw_cdeg,
+        "satellites_visible": _satellites(est),
+        # AP_GPS_MAV.cpp: yaw != 0 is a heading (used with EK3_SRC1_YAW = 2 or 3); 0 = none.
+        "yaw": heading_rad_to_cdeg(est.yaw_rad) if est.heading_valid else CDEG_UNKNOWN,
     }
 
 
@@ -346,7 +333,20 @@ def _u16_or_unknown(value: float | None, scale: float) -> int:
     return _clamp_int(value * scale, 0, UINT16_MAX_VALID)
 
 
+def _cm_s_int16(v_m_s: float) -> int:
+    """A velocity component in m/s -> int16 cm/s (clamped symmetric)."""
+    return _clamp_int(v_m_s * CM_PER_M, -INT16_MAX, INT16_MAX)
+
+
+def _ground_speed_cm_s(vn: float, ve: float, fix_type: int) -> int:
+    """Ground speed as uint16 cm/s, UINT16_MAX (unknown) without a 2D fix."""
+    if fix_type < GPS_FIX_TYPE_2D:
+        return UINT16_MAX
+    return _clamp_int(ground_speed_m_s(vn, ve) * CM_PER_M, 0, UINT16_MAX_VALID)
+
+
 def _checked_position(est: NavEstimate) -> tuple[float, float, float, tuple[float, float, float]]:
+    """Validate what every position message reads; -> (lat, lon wrapped, alt, vel NED)."""
     lat = _finite("lat_deg", est.lat_deg)
     lon = _finite("lon_deg", est.lon_deg)
     alt = _finite("alt_msl_m", est.alt_msl_m)
@@ -379,14 +379,14 @@ def course_cdeg(vn: float, ve: float, fix_type: int) -> int:
     """Course over ground in cdeg 0..35999, UINT16_MAX when unknown (slow or no 2D fix)."""
     if fix_type < GPS_FIX_TYPE_2D or ground_speed_m_s(vn, ve) < COG_MIN_SPEED_M_S:
         return UINT16_MAX
-    return round_half_away(math.degrees(math.atan2(ve, vn)) % 360.0 * CDEG_PER_DEG) % CDEG_FULL
+    return _deg_to_cdeg_0_35999(math.degrees(math.atan2(ve, vn)))
 
 
 def heading_cdeg_0_35999(est: NavEstimate) -> int:
     """GLOBAL_POSITION_INT.hdg: 0..35999 cdeg, UINT16_MAX when the heading is not valid."""
     if not est.heading_valid:
         return UINT16_MAX
-    return round_half_away(math.degrees(est.yaw_rad) % 360.0 * CDEG_PER_DEG) % CDEG_FULL
+    return _deg_to_cdeg_0_35999(math.degrees(est.yaw_rad))
 
 
 def _time_usec(est: NavEstimate) -> int:
@@ -411,11 +411,6 @@ def hil_gps_fields(est: NavEstimate, gps_id: int = 0) -> dict:
     lat, lon, alt, (vn, ve, vd) = _checked_position(est)
     fix_type = _fix_type(est)
     v_acc = est.v_acc_m if fix_type >= GPS_FIX_TYPE_3D else None
-    vel = (
-        _clamp_int(ground_speed_m_s(vn, ve) * CM_PER_M, 0, UINT16_MAX_VALID)
-        if fix_type >= GPS_FIX_TYPE_2D
-        else UINT16_MAX
-    )
     return {
         "time_usec": _time_usec(est),
         "fix_type": fix_type,
@@ -424,10 +419,10 @@ def hil_gps_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         "alt": round_half_away(alt * MM_PER_M),
         "eph": _u16_or_unknown(est.h_acc_m, CM_PER_M),
         "epv": _u16_or_unknown(v_acc, CM_PER_M),
-        "vel": vel,
-        "vn": _clamp_int(vn * CM_PER_M, -INT16_MAX, INT16_MAX),
-        "ve": _clamp_int(ve * CM_PER_M, -INT16_MAX, INT16_MAX),
-        "vd": _clamp_int(vd * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "vel": _ground_speed_cm_s(vn, ve, fix_type),
+        "vn": _cm_s_int16(vn),
+        "ve": _cm_s_int16(ve),
+        "vd": _cm_s_int16(vd),
         "cog": course_cdeg(vn, ve, fix_type),
         "satellites_visible": _satellites(est),
         "id": int(gps_id),
@@ -484,9 +479,9 @@ def global_position_int_fields(
         "lon": deg_to_deg_e7(lon),
         "alt": round_half_away(alt * MM_PER_M),
         "relative_alt": rel,
-        "vx": _clamp_int(vn * CM_PER_M, -INT16_MAX, INT16_MAX),
-        "vy": _clamp_int(ve * CM_PER_M, -INT16_MAX, INT16_MAX),
-        "vz": _clamp_int(vd * CM_PER_M, -INT16_MAX, INT16_MAX),
+        "vx": _cm_s_int16(vn),
+        "vy": _cm_s_int16(ve),
+        "vz": _cm_s_int16(vd),
         "hdg": heading_cdeg_0_35999(est),
     }
 
@@ -513,11 +508,7 @@ def gps_raw_int_fields(est: NavEstimate) -> dict:
         "alt": round_half_away(alt * MM_PER_M),
         "eph": _u16_or_unknown(hdop, 100),
         "epv": _u16_or_unknown(vdop, 100),
-        "vel": (
-            _clamp_int(ground_speed_m_s(vn, ve) * CM_PER_M, 0, UINT16_MAX_VALID)
-            if fix_type >= GPS_FIX_TYPE_2D
-            else UINT16_MAX
-        ),
+        "vel": _ground_speed_cm_s(vn, ve, fix_type),
         "cog": course_cdeg(vn, ve, fix_type),
         "satellites_visible": _satellites(est),
         "alt_ellipsoid": 0,

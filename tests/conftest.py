@@ -1,7 +1,12 @@
+import math
 import os
 import socket
 import sys
+import time
+from datetime import datetime, timezone
 from pathlib import Path
+
+import pytest
 
 # pymavlink picks its MAVLink version at import: the tests listen with MAVLink 2 like the daemon.
 os.environ.setdefault("MAVLINK20", "1")
@@ -31,3 +36,57 @@ def free_tcp_port() -> int:
 
 def companion_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "companion.cli", *args]
+
+
+def demo_cmd(log_dir: Path, duration_s: float) -> list[str]:
+    """``companion demo`` recording into ``log_dir``, MAVLink out to a free local UDP port."""
+    return companion_cmd("demo", "--duration", f"{duration_s:g}", "--endpoint",
+                         f"udpout:127.0.0.1:{free_udp_port()}", "--log-dir", str(log_dir))
+
+
+# --- MAVLink tests (tests/test_mavlink_*.py) ---------------------------------------------
+NAV_T0_UTC = datetime(2026, 3, 1, 12, 0, 0, 250_000, tzinfo=timezone.utc)
+
+
+def make_nav_estimate(**kw):
+    """A healthy 3D-fix ``NavEstimate`` (Sydney, 5 m/s NE, heading 135 deg); ``kw`` overrides."""
+    from fusion.estimate import NavEstimate
+
+    base = dict(
+        t_mono_ns=1, lat_deg=-33.8567844, lon_deg=151.2152967, alt_msl_m=12.25,
+        vel_ned_m_s=(3.0, 4.0, -0.5), quat_wxyz=(1.0, 0.0, 0.0, 0.0), roll_rad=0.1,
+        pitch_rad=-0.05, yaw_rad=math.radians(135.0), rate_body_rad_s=(0.01, 0.02, -0.03),
+        pos_std_ned_m=(0.9, 1.2, 2.0), vel_std_ned_m_s=(0.1, 0.2, 0.2), fix_type=3,
+        satellites=12, hdop=0.7, vdop=1.1, time_utc=NAV_T0_UTC,
+        heading_valid=True, attitude_valid=True, dead_reckoning=False, profile="robust",
+    )
+    base.update(kw)
+    return NavEstimate(**base)
+
+
+def drain(conn, timeout_s: float = 0.5, want: int | None = None) -> list:
+    """Receive MAVLink messages (BAD_DATA left out) until ``want`` arrived or nothing came
+    for ``timeout_s``."""
+    out = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = conn.recv_match(blocking=True, timeout=0.05)
+        if m is None:
+            continue
+        if m.get_type() != "BAD_DATA":
+            out.append(m)
+            deadline = time.monotonic() + timeout_s
+        if want is not None and len(out) >= want:
+            break
+    return out
+
+
+def assert_fields_equal(got: dict, expected: dict, rel=1e-6):
+    """Decoded MAVLink fields vs the built ones: floats to float32 precision, NaN as NaN."""
+    for k, v in expected.items():
+        if isinstance(v, float) and math.isnan(v):
+            assert math.isnan(got[k]), k
+        elif isinstance(v, float):
+            assert got[k] == pytest.approx(v, rel=rel, abs=1e-6), k  # float32 on the wire
+        else:
+            assert got[k] == v, k

@@ -1,5 +1,6 @@
 """NMEA epoch assembly, the pyserial source over a real pty, and the simulated receiver."""
 
+import contextlib
 import json
 import math
 import os
@@ -316,12 +317,20 @@ def _wait(pred, timeout_s=10.0):
     return pred()
 
 
-def _run_source(port):
+@contextlib.contextmanager
+def _running_source(port):
+    """A ``GpsSerialSource.run`` thread on ``port``; stopped (and checked to have ended)
+    when the block is left."""
     src = GpsSerialSource(port, baudrate=115200)
     fixes, stop = [], threading.Event()
     th = threading.Thread(target=src.run, args=(stop, fixes.append), daemon=True)
     th.start()
-    return src, fixes, stop, th
+    try:
+        yield src, fixes
+    finally:
+        stop.set()
+        th.join(timeout=5)
+    assert not th.is_alive()
 
 
 def test_serial_source_over_a_real_pty():
@@ -329,13 +338,8 @@ def test_serial_source_over_a_real_pty():
     sim.start()
     try:
         assert sim.port_path and os.path.exists(sim.port_path)
-        src, fixes, stop, th = _run_source(sim.port_path)
-        try:
+        with _running_source(sim.port_path) as (src, fixes):
             assert _wait(lambda: len(fixes) >= 10), src.stats
-        finally:
-            stop.set()
-            th.join(timeout=5)
-        assert not th.is_alive()
     finally:
         sim.stop()
     assert src.stats.rejected == 0
@@ -356,8 +360,7 @@ def test_serial_source_survives_unplug_and_replug_through_the_stable_link(tmp_pa
     try:
         first_path = sim.port_path
         assert os.path.realpath(link) == first_path
-        src, fixes, stop, th = _run_source(str(link))
-        try:
+        with _running_source(str(link)) as (src, fixes):
             assert _wait(lambda: len(fixes) >= 3), src.stats
             sim.close_port()
             assert _wait(lambda: src.stats.disconnects >= 1)
@@ -378,10 +381,6 @@ def test_serial_source_survives_unplug_and_replug_through_the_stable_link(tmp_pa
             assert _wait(lambda: len(fixes) >= n + 3)
             assert len({f.time_utc for f in fixes[n:]}) == 1
             sim.set_frozen(False)
-        finally:
-            stop.set()
-            th.join(timeout=5)
-        assert not th.is_alive()
     finally:
         sim.stop()
     assert src.stats.opens >= 2 and src.stats.disconnects >= 1

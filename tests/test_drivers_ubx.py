@@ -10,8 +10,9 @@ from hypothesis import strategies as st
 from pyubx2 import GET, SET, UBXMessage, UBXReader
 
 from drivers.gps_stream import GnssFixAssembler, GnssStreamParser, crc24q, ubx_checksum
-from drivers.gps_ubx import UbxFixAssembler, cfg_rate_m8, cfg_valset_rate, ecef_to_llh, map_fix_type
+from drivers.gps_ubx import UbxFixAssembler, cfg_rate_m8, cfg_valset_rate, map_fix_type
 from drivers.samples import GpsFixType
+from fusion.geodesy import ecef_to_geodetic
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -84,7 +85,7 @@ def test_old_receiver_epoch_grouped_by_itow():
     asm = UbxFixAssembler()
     itow = 300_000
     x, y, z = -2_694_685.473, -4_293_642.366, 3_857_878.924  # some point in California
-    lat, lon, _ = ecef_to_llh(x, y, z)
+    lat, lon, _ = ecef_to_geodetic(x, y, z)
     msgs = [
         UBXMessage("NAV", "NAV-SOL", GET, iTOW=itow, week=1800, gpsFix=3, gpsfixOK=1, wknSet=1,
                    towSet=1, ecefX=round(x * 100), ecefY=round(y * 100), ecefZ=round(z * 100),
@@ -105,14 +106,14 @@ def test_old_receiver_epoch_grouped_by_itow():
     assert fix.time_utc is not None and fix.time_utc.year == 2014
 
 
-def test_ecef_to_llh_round_trip():
+def test_nav_sol_ecef_conversion_round_trip():
     lat, lon, h = 46.4046486, -117.0204620, 232.96
     a, e2 = 6378137.0, 6.69437999014e-3
     n = a / math.sqrt(1 - e2 * math.sin(math.radians(lat)) ** 2)
     x = (n + h) * math.cos(math.radians(lat)) * math.cos(math.radians(lon))
     y = (n + h) * math.cos(math.radians(lat)) * math.sin(math.radians(lon))
     z = (n * (1 - e2) + h) * math.sin(math.radians(lat))
-    assert ecef_to_llh(x, y, z) == pytest.approx((lat, lon, h), abs=1e-6)
+    assert ecef_to_geodetic(x, y, z) == pytest.approx((lat, lon, h), abs=1e-6)
 
 
 def test_map_fix_type_gnss_plus_dr_is_3d():
@@ -242,9 +243,12 @@ def test_fuzz_mutated_real_capture_never_raises(start, length, edits):
     asm.flush()
 
 
-@pytest.mark.skipif(UBX_CAPTURE is None, reason="gpsd corpus not available")
+NEO_M8N_CAPTURE = shared_capture("ubx/ublox-neo-m8n.log")  # UBX only
+
+
+@pytest.mark.skipif(NEO_M8N_CAPTURE is None, reason="gpsd corpus not available")
 def test_capture_with_every_ubx_checksum_corrupted_gives_no_ubx_fix():
-    data = shared_capture("ubx/ublox-neo-m8n.log")  # UBX only
+    data = NEO_M8N_CAPTURE
     asm = GnssFixAssembler()
     assert [f for f in asm.feed_bytes(data, 0) + asm.flush() if f.source.startswith("ubx:")]
     bad = _corrupt_every_frame_checksum(data)

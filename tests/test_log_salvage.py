@@ -14,7 +14,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from companion import logtools
 from companion.logtools import SalvageError, default_output, salvage
-from conftest import REPO, companion_cmd, free_udp_port
+from conftest import REPO, demo_cmd
 
 RECORD_S = 12.0
 
@@ -51,11 +51,8 @@ def read_all(path: Path):
 def killed_log(tmp_path_factory) -> Path:
     """A .mcap.tmp left by SIGKILL after ~12 s of recording."""
     logdir = tmp_path_factory.mktemp("killed")
-    proc = subprocess.Popen(
-        companion_cmd("demo", "--duration", "600", "--endpoint",
-                      f"udpout:127.0.0.1:{free_udp_port()}", "--log-dir", str(logdir)),
-        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )
+    proc = subprocess.Popen(demo_cmd(logdir, 600), cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 20
         while not list(logdir.glob("*.mcap.tmp")) and time.monotonic() < deadline:
@@ -120,7 +117,7 @@ def test_killed_log_is_unreadable_but_salvageable(killed_log, tmp_path):
 
 def test_hand_truncated_mid_chunk(killed_log, tmp_path):
     chunks = whole_chunks(killed_log)
-    (s0, e0, n0), (s1, e1, _n1) = chunks[0], chunks[1]
+    (_, e0, n0), (s1, e1, _) = chunks[0], chunks[1]
     cut = tmp_path / "cut.mcap"
     data = killed_log.read_bytes()
     cut.write_bytes(data[: (s1 + e1) // 2])  # in the middle of the second chunk

@@ -1,6 +1,7 @@
 """Endpoints: mavlink-router-style config, several at once, slow/dead/restarted peers, fuzz."""
 
 import os
+import select
 import pty
 import socket
 import time
@@ -11,13 +12,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import free_tcp_port, free_udp_port
+from conftest import assert_fields_equal, drain, free_tcp_port, free_udp_port
+from conftest import make_nav_estimate as make_est
 from mavlink_bridge.config import parse_endpoint_config
 from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
 from mavlink_bridge.messages import gps_input_fields
 from pymavlink import mavutil
-
-from test_mavlink_profiles import assert_fields_equal, drain, make_est
 
 MS = 1_000_000
 
@@ -117,6 +117,9 @@ def test_serial_endpoint_over_pty_full_gps_input():
         deadline = time.monotonic() + 1.0
         msgs = []
         while time.monotonic() < deadline and len(msgs) < 3:
+            # wait with a timeout: nothing arriving must fail the test, not hang it
+            if not select.select([master], [], [], max(0.0, deadline - time.monotonic()))[0]:
+                break
             data = os.read(master, 4096)
             msgs += parser.parse_buffer(data) or []
         assert [m.get_type() for m in msgs] == ["HEARTBEAT", "GPS_INPUT", "ATTITUDE"]
@@ -248,6 +251,19 @@ def _run_until(bridge, predicate, timeout_s, est):
     return None
 
 
+def _gps_input_arrived(conn):
+    """A predicate for ``_run_until``: has ``conn`` received a GPS_INPUT yet?"""
+    got = []
+
+    def received():
+        while (m := conn.recv_match(blocking=False)) is not None:
+            if m.get_type() == "GPS_INPUT":
+                got.append(m)
+        return bool(got)
+
+    return received
+
+
 def test_tcp_server_peer_restarted_resumes_within_2s():
     port = free_tcp_port()
     ep = MavlinkEndpoint(f"tcp:127.0.0.1:{port}")
@@ -256,15 +272,7 @@ def test_tcp_server_peer_restarted_resumes_within_2s():
     try:
         for _round in range(2):
             server = mavutil.mavlink_connection(f"tcpin:127.0.0.1:{port}")
-            got = []
-
-            def received():
-                while (m := server.recv_match(blocking=False)) is not None:
-                    if m.get_type() == "GPS_INPUT":
-                        got.append(m)
-                return bool(got)
-
-            dt = _run_until(bridge, received, 5.0, est)
+            dt = _run_until(bridge, _gps_input_arrived(server), 5.0, est)
             assert dt is not None and dt < 2.0, (dt, ep.last_error)
             # kill the peer mid-run, keep ticking for a while with nobody there
             server.close()
@@ -282,15 +290,7 @@ def test_udpin_listener_rebound_resumes_within_2s():
     try:
         for _round in range(2):
             rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
-            got = []
-
-            def received():
-                while (m := rx.recv_match(blocking=False)) is not None:
-                    if m.get_type() == "GPS_INPUT":
-                        got.append(m)
-                return bool(got)
-
-            dt = _run_until(bridge, received, 5.0, est)
+            dt = _run_until(bridge, _gps_input_arrived(rx), 5.0, est)
             assert dt is not None and dt < 2.0
             rx.close()
             _run_until(bridge, lambda: False, 1.0, est)  # ICMP unreachable: counted, no raise

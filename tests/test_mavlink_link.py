@@ -1,6 +1,5 @@
 """The bridge on real sockets, checked by independent pymavlink peers."""
 
-import math
 import os
 import pty
 import socket
@@ -8,13 +7,12 @@ import subprocess
 import sys
 import time
 from collections import Counter
-from datetime import datetime, timezone
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import REPO, free_tcp_port, free_udp_port
+from conftest import REPO, drain, free_tcp_port, free_udp_port, make_nav_estimate
 from fusion.estimate import NavEstimate
 from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
 from mavlink_bridge.messages import attitude_fields, gps_input_fields, heartbeat_fields
@@ -24,17 +22,8 @@ MS = 1_000_000  # ns per ms
 
 
 def make_est(**kw) -> NavEstimate:
-    base = dict(
-        t_mono_ns=1, lat_deg=-33.8567844, lon_deg=151.2152967, alt_msl_m=12.25,
-        vel_ned_m_s=(1.0, 2.0, -0.5), quat_wxyz=(1.0, 0.0, 0.0, 0.0), roll_rad=0.1,
-        pitch_rad=-0.05, yaw_rad=math.radians(135.0), rate_body_rad_s=(0.01, 0.02, -0.03),
-        pos_std_ned_m=(0.9, 1.2, 2.0), vel_std_ned_m_s=(0.1, 0.1, 0.15), fix_type=3,
-        satellites=12, hdop=0.7, vdop=1.1,
-        time_utc=datetime(2026, 3, 1, 12, 0, 0, 250_000, tzinfo=timezone.utc),
-        heading_valid=True, attitude_valid=True, dead_reckoning=False, profile="robust",
-    )
-    base.update(kw)
-    return NavEstimate(**base)
+    return make_nav_estimate(**{"vel_ned_m_s": (1.0, 2.0, -0.5),
+                                "vel_std_ned_m_s": (0.1, 0.1, 0.15), **kw})
 
 
 class FakeClock:
@@ -46,22 +35,6 @@ class FakeClock:
 
     def advance(self, s: float) -> None:
         self.t_ns += int(s * 1e9)
-
-
-def drain(conn, timeout_s: float = 0.5, want: int | None = None) -> list:
-    """Receive messages until ``want`` arrived or nothing came for ``timeout_s``."""
-    out = []
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        m = conn.recv_match(blocking=True, timeout=0.05)
-        if m is None:
-            continue
-        if m.get_type() != "BAD_DATA":
-            out.append(m)
-            deadline = time.monotonic() + timeout_s
-        if want is not None and len(out) >= want:
-            break
-    return out
 
 
 @pytest.fixture

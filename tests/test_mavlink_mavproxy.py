@@ -7,12 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from conftest import free_udp_port
+from conftest import assert_fields_equal, free_udp_port
+from conftest import make_nav_estimate as make_est
 from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
 from mavlink_bridge.messages import gps_input_fields
 from pymavlink import mavutil
-
-from test_mavlink_profiles import assert_fields_equal, make_est
 
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 pytestmark = pytest.mark.skipif(

@@ -7,12 +7,13 @@ field compared with the estimate that produced it.
 import math
 import time
 from collections import Counter
-from datetime import datetime, timedelta, timezone
+from datetime import timedelta
 
 import pytest
 
-from conftest import free_udp_port
-from fusion.estimate import NavEstimate
+from conftest import NAV_T0_UTC as T0
+from conftest import assert_fields_equal, drain, free_udp_port
+from conftest import make_nav_estimate as make_est
 from mavlink_bridge.link import HEALTH_TEXTS, MavlinkBridge, MavlinkEndpoint
 from mavlink_bridge.messages import (
     GpsInputIgnoreFlags as F,
@@ -26,45 +27,6 @@ from mavlink_bridge.messages import (
 from pymavlink import mavutil
 
 MS = 1_000_000
-T0 = datetime(2026, 3, 1, 12, 0, 0, 250_000, tzinfo=timezone.utc)
-
-
-def make_est(**kw) -> NavEstimate:
-    base = dict(
-        t_mono_ns=1, lat_deg=-33.8567844, lon_deg=151.2152967, alt_msl_m=12.25,
-        vel_ned_m_s=(3.0, 4.0, -0.5), quat_wxyz=(1.0, 0.0, 0.0, 0.0), roll_rad=0.1,
-        pitch_rad=-0.05, yaw_rad=math.radians(135.0), rate_body_rad_s=(0.01, 0.02, -0.03),
-        pos_std_ned_m=(0.9, 1.2, 2.0), vel_std_ned_m_s=(0.1, 0.2, 0.2), fix_type=3,
-        satellites=12, hdop=0.7, vdop=1.1, time_utc=T0,
-        heading_valid=True, attitude_valid=True, dead_reckoning=False, profile="robust",
-    )
-    base.update(kw)
-    return NavEstimate(**base)
-
-
-def drain(conn, timeout_s=0.5, want=None):
-    out = []
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        m = conn.recv_match(blocking=True, timeout=0.05)
-        if m is None:
-            continue
-        if m.get_type() != "BAD_DATA":
-            out.append(m)
-            deadline = time.monotonic() + timeout_s
-        if want is not None and len(out) >= want:
-            break
-    return out
-
-
-def assert_fields_equal(got: dict, expected: dict, rel=1e-6):
-    for k, v in expected.items():
-        if isinstance(v, float) and math.isnan(v):
-            assert math.isnan(got[k]), k
-        elif isinstance(v, float):
-            assert got[k] == pytest.approx(v, rel=rel, abs=1e-6), k  # float32 on the wire
-        else:
-            assert got[k] == v, k
 
 
 @pytest.fixture

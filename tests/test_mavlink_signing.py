@@ -8,7 +8,8 @@ from datetime import datetime, timezone
 
 import pytest
 
-from conftest import free_udp_port
+from conftest import drain, free_udp_port
+from conftest import make_nav_estimate as make_est
 from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint, SigningConfig
 from mavlink_bridge.signing import (
     SIGNING_EPOCH_UNIX_S,
@@ -17,8 +18,6 @@ from mavlink_bridge.signing import (
     load_signing_key,
 )
 from pymavlink import mavutil
-
-from test_mavlink_profiles import drain, make_est
 
 MS = 1_000_000
 KEY = bytes(range(32))

@@ -253,9 +253,7 @@ def test_flush_makes_messages_readable_before_close(tmp_path):
     for i in range(10):
         rec.write_imu(imu(i), i)
     assert rec.flush()
-    from companion.recorder import read_mcap_counts_streaming
-
-    assert read_mcap_counts_streaming(rec.tmp_path) == {"/imu/raw": 10}
+    assert read_mcap_counts(rec.tmp_path) == {"/imu/raw": 10}  # open, no footer yet
     rec.write_log("INFO", "after flush", 11)
     assert rec.close()["counts"] == {"/imu/raw": 10, "/log": 1}
     assert read_mcap_counts(tmp_path / "live.mcap") == {"/imu/raw": 10, "/log": 1}

@@ -9,7 +9,7 @@ import pytest
 
 from companion import review as review_mod
 from companion.review import FIGURES, review
-from conftest import REPO, companion_cmd, free_udp_port
+from conftest import REPO, demo_cmd
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 ROWS = ("Duration", "Distance travelled (fused)", "Fix availability", "GPS outages",
@@ -20,11 +20,8 @@ ROWS = ("Duration", "Distance travelled (fused)", "Fix availability", "GPS outag
 @pytest.fixture(scope="module")
 def demo_log(tmp_path_factory) -> Path:
     logdir = tmp_path_factory.mktemp("review")
-    r = subprocess.run(
-        companion_cmd("demo", "--duration", "12", "--endpoint",
-                      f"udpout:127.0.0.1:{free_udp_port()}", "--log-dir", str(logdir)),
-        cwd=REPO, capture_output=True, text=True, timeout=60,
-    )
+    r = subprocess.run(demo_cmd(logdir, 12), cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
     logs = list(logdir.glob("*.mcap"))
     assert len(logs) == 1, list(logdir.iterdir())
@@ -60,7 +57,8 @@ def test_review_complete_log(demo_log, tmp_path, capsys):
     assert rows["Messages /imu/raw"] == str(rep.counts["/imu/raw"]) and rep.counts["/imu/raw"] > 500
     hz = float(rows["MAVLink GPS_INPUT rate"].split()[0])
     assert 5.0 < hz < 15.0  # the demo sends GPS_INPUT at 10 Hz
-    assert "truth (/sim/truth)" in text or "/sim/truth" in text
+    # the truth is counted and overlaid (the legends are inside the PNGs, the captions say so)
+    assert "Messages /sim/truth" in text and "truth dashed" in text
     err = capsys.readouterr().err
     assert "100%" in err and "5%" in err
 

@@ -40,7 +40,6 @@ from fusion.geodesy import ned_to_geodetic
 from drivers.sim.trajectory import Trajectory
 
 NS_PER_S = 1_000_000_000
-US_PER_S = 1_000_000
 MS_PER_S = 1000
 KNOT_M_S = 1852.0 / 3600.0
 KMH_M_S = 1000.0 / 3600.0

@@ -30,6 +30,7 @@ import ctypes
 import errno
 import math
 import os
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -310,8 +311,7 @@ class Mpu9150Model:
 
     def _latch(self, t_ns: int, fifo_bytes_per_sample: int) -> None:
         acc, temp, gyr = self.measure(t_ns)
-        words = acc + [temp] + gyr
-        data = b"".join(w.to_bytes(2, "big", signed=True) for w in words)
+        data = struct.pack(">7h", *acc, temp, *gyr)
         self.regs[R.ACCEL_XOUT_H : R.ACCEL_XOUT_H + R.DATA_BURST_LEN] = data
         self.samples_latched += 1
         self.latch_times_ns.append(t_ns)
@@ -421,6 +421,8 @@ class Ak8975Model:
         self.field_ned_ut = earth_field_ned_ut(field_ned_ut, declination_deg)
         self.asa = tuple(int(a) for a in asa)
         self._sens = np.array([(a + R.AK_ASA_OFFSET) / R.AK_ASA_DIVISOR for a in self.asa])
+        self._soft_iron = np.array(self.errors.mag_soft_iron)
+        self._hard_iron_ut = np.array(self.errors.mag_hard_iron_ut)
         self.conversion_ns = round(conversion_s * NS_PER_S)
         self.saturate = False
         self.measurements = 0
@@ -449,7 +451,7 @@ class Ak8975Model:
         self.measurements += 1
         e = self.errors
         m = self.accel_to_ak_axes(self.field_sensor_ut(start + self.conversion_ns // 2))
-        m = np.array(e.mag_soft_iron) @ m + np.array(e.mag_hard_iron_ut)
+        m = self._soft_iron @ m + self._hard_iron_ut
         if e.mag_noise_ut:
             m = m + self._rng.normal(0.0, e.mag_noise_ut, 3)
         st2 = 0
