@@ -63,6 +63,27 @@ def horizontal_error_m(lat_deg, lon_deg, lat_ref_deg, lon_ref_deg) -> float:
     return math.hypot(n, e)
 
 
+class TruthScore:
+    """Estimate errors against the simulator's truth at the estimate's own time (demo)."""
+
+    def __init__(self) -> None:
+        self.last: tuple[float, float] | None = None  # (horizontal m, attitude deg)
+        self.pos_err_sq = 0.0
+        self.n = 0
+        self.max_pos_m = 0.0
+        self.max_att_deg = 0.0
+
+    def add(self, est, truth, navigating: bool) -> None:
+        perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
+        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
+        self.last = (perr, aerr)
+        if navigating:
+            self.pos_err_sq += perr * perr
+            self.n += 1
+            self.max_pos_m = max(self.max_pos_m, perr)
+            self.max_att_deg = max(self.max_att_deg, aerr)
+
+
 class Daemon:
     """Drivers -> fusion -> bridge + recorder, for a duration or until stopped."""
 
@@ -202,11 +223,22 @@ class Daemon:
         next_wd = t_start
         next_truth = t_start
         last_sent: dict[str, int] = {}
-        truth_err: tuple[float, float] | None = None  # (horizontal m, attitude deg), sim only
-        pos_err_sq, pos_err_n = 0.0, 0
-        max_pos, max_att = 0.0, 0.0
+        score = TruthScore() if self.sim is not None else None
+        last_est: list = [None]  # the latest estimate computed (for the status line)
         mount = self._mount
         s = self.summary
+
+        def estimate():
+            """Called by the bridge only when a message carrying the estimate is due: the
+            navigator's output is computed (and recorded) at the rate it is sent."""
+            est = nav.estimate()
+            last_est[0] = est
+            if est is not None:
+                if rec:
+                    rec.write_state(est, self.clock_ns())
+                if score is not None:
+                    score.add(est, self.sim.truth_at(est.t_mono_ns), nav.status.phase == "navigating")
+            return est
         try:
             while not self.stop_event.is_set():
                 now = self.clock_ns()
@@ -249,34 +281,23 @@ class Daemon:
                 if wd_period_ns and now >= next_wd:
                     next_wd = now + wd_period_ns
                     notifier.watchdog()
-                est = nav.estimate()
                 time_boot_ms = (now - t_start) // 1_000_000
-                sent = bridge.tick(now, est, time_boot_ms)
+                sent = bridge.tick(now, estimate, time_boot_ms)
                 for name, fields in sent:
                     s.sent[name] = s.sent.get(name, 0) + 1
                     if rec:
                         rec.write_mavlink(name, fields, now)
-                if est is not None and any(n == "GPS_INPUT" for n, _ in sent) and rec:
-                    rec.write_state(est, now)
 
                 if self.sim is not None and now >= next_truth:
                     next_truth += TRUTH_PERIOD_NS
                     truth = self.sim.truth_at(now)
                     if rec:
                         rec.write_truth(self._truth_record(truth, now, time_boot_ms), now)
-                    if est is not None:
-                        perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
-                        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
-                        truth_err = (perr, aerr)
-                        if nav.status.phase == "navigating":
-                            pos_err_sq += perr * perr
-                            pos_err_n += 1
-                            max_pos = max(max_pos, perr)
-                            max_att = max(max_att, aerr)
 
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
-                    line = self._status_line(now, t_start, est, nav, s, last_sent, truth_err)
+                    line = self._status_line(now, t_start, last_est[0], nav, s, last_sent,
+                                             None if score is None else score.last)
                     last_sent = dict(s.sent)
                     if self.status_out is not None:
                         self.status_out(line)
@@ -289,10 +310,10 @@ class Daemon:
             s.duration_s = (self.clock_ns() - t_start) / 1e9
             s.dropped_samples = self.dropped
             s.nav_phase = nav.status.phase
-            if pos_err_n:
-                s.rms_pos_err_m = math.sqrt(pos_err_sq / pos_err_n)
-                s.max_pos_err_m = max_pos
-                s.max_att_err_deg = max_att
+            if score is not None and score.n:
+                s.rms_pos_err_m = math.sqrt(score.pos_err_sq / score.n)
+                s.max_pos_err_m = score.max_pos_m
+                s.max_att_err_deg = score.max_att_deg
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:

@@ -623,6 +623,9 @@ INCOMING_TYPES = frozenset(
 )
 
 
+_MESSAGES_WITHOUT_ESTIMATE = frozenset({"HEARTBEAT"})
+
+
 class _Schedule:
     """Evenly spaced due times on the caller's clock (re-anchored when far behind)."""
 
@@ -902,9 +905,16 @@ class MavlinkBridge:
         return n
 
     def tick(
-        self, t_mono_ns: int, est: NavEstimate | None, time_boot_ms: int
+        self,
+        t_mono_ns: int,
+        est: NavEstimate | None | Callable[[], NavEstimate | None],
+        time_boot_ms: int,
     ) -> list[tuple[str, dict]]:
-        """Send what is due at ``t_mono_ns``; returns the (name, fields) sent to >= 1 endpoint."""
+        """Send what is due at ``t_mono_ns``; returns the (name, fields) sent to >= 1 endpoint.
+
+        ``est`` may be a zero-argument callable: it is then called at most once, and only
+        when a message that carries the estimate is due, so the caller's navigator computes
+        an output only at the rate something is sent."""
         self._last_tick_ns = t_mono_ns
         self.received = []
         self.incoming = []
@@ -915,12 +925,13 @@ class MavlinkBridge:
                 self._handle_incoming(ep, m, t_mono_ns)
         self._adopt_system_id()
         self._signing_tick(t_mono_ns)
-        if est is not None and self.home_alt_msl_m is None and est.fix_type >= GPS_FIX_TYPE_3D:
-            self._set_home_alt(est)
-
         due_by_ep = [{n for n, sched in scheds if sched.due(t_mono_ns)}
                      for scheds in self._schedules]
         wanted = set().union(*due_by_ep)
+        if callable(est):
+            est = est() if wanted - _MESSAGES_WITHOUT_ESTIMATE else None
+        if est is not None and self.home_alt_msl_m is None and est.fix_type >= GPS_FIX_TYPE_3D:
+            self._set_home_alt(est)
 
         sent: list[tuple[str, dict]] = []
         self.last_endpoint_counts = {}

@@ -117,6 +117,27 @@ def test_rates_from_synthetic_time(udp_pair):
         assert abs(counts["HEARTBEAT"] - 10) <= 1
 
 
+def test_estimate_provider_called_once_and_only_when_a_message_needs_it(udp_pair):
+    rx, ep = udp_pair
+    bridge = MavlinkBridge([ep], attitude_rate_hz=10.0, gps_input_rate_hz=5.0,
+                           heartbeat_rate_hz=1.0)
+    est = make_est()
+    calls = []
+
+    def provider():
+        calls.append(1)
+        return est
+
+    ticks_with_estimate = 0
+    for i in range(1000):  # 100 Hz for 10 s
+        sent = {n for n, _ in bridge.tick(i * 10 * MS, provider, i * 10)}
+        ticks_with_estimate += bool(sent & {"GPS_INPUT", "ATTITUDE"})
+    # ATTITUDE at 10 Hz covers GPS_INPUT's 5 Hz ticks: one call per tick that sent either
+    assert len(calls) == ticks_with_estimate
+    assert abs(len(calls) - 100) <= 1
+    assert abs(bridge.counts["GPS_INPUT"] - 50) <= 1 and abs(bridge.counts["HEARTBEAT"] - 10) <= 1
+
+
 def test_schedule_even_spacing_and_reanchor():
     ep = MavlinkEndpoint(f"udpout:127.0.0.1:{free_udp_port()}")
     bridge = MavlinkBridge([ep], gps_input_rate_hz=5.0)
