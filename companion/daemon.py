@@ -9,6 +9,8 @@ drivers open.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import math
 import queue
@@ -21,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from companion import __version__
 from companion.config import Config
 from drivers.gps_time import utc_to_gps_week_ms
 from drivers.samples import GpsFix, GpsFixType, ImuSample, MagSample
@@ -31,7 +34,8 @@ log = logging.getLogger("companion")
 QUEUE_MAX_SAMPLES = 20_000  # ~20 s at 1 kHz: the fusion loop never falls that far behind
 LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge anyway
 STATUS_PERIOD_NS = 1_000_000_000
-TRUTH_PERIOD_NS = 50_000_000  # simulator truth recorded at 20 Hz (demo only)
+TRUTH_PERIOD_NS = 50_000_000
+CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)  # simulator truth recorded at 20 Hz (demo only)
 
 
 @dataclass
@@ -208,6 +212,11 @@ class Daemon:
         nav = self._make_navigator()
         bridge = self._make_bridge()
         rec = self._make_recorder()
+        if rec is not None:
+            rec.write_metadata(CONFIG_METADATA, {
+                "config_json": json.dumps(dataclasses.asdict(self.cfg), sort_keys=True),
+                "companion_version": __version__,
+            })
         self.summary.log_path = rec.final_path if rec is not None else None
 
         t_start = self.clock_ns()

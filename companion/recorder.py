@@ -328,6 +328,19 @@ class McapRecorder:
                 pass
 
     # -- writing ------------------------------------------------------------------------
+    def write_metadata(self, name: str, data: dict[str, str]) -> bool:
+        """An MCAP Metadata record (string map), e.g. the configuration the run used."""
+        with self._lock:
+            if self._writer is None:
+                self.dropped += 1
+                return False
+            try:
+                self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+                return True
+            except OSError as e:
+                self._fail(e)
+                return False
+
     def _write(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int) -> bool:
         with self._lock:
             if self._writer is None:
