@@ -259,9 +259,8 @@ def salvage(src: Path, dst: Path) -> SalvageReport:
             report.stop_reason = None if walk.footer else (walk.stop_error or "end of file")
             if walk.header is None:
                 raise SalvageError(f"{src}: not an MCAP file ({walk.stop_error or 'empty'})")
-            if not counts and not channel_map and not report.metadata \
-                    and not report.attachments:
-                raise SalvageError(f"{src}: nothing recoverable: no whole chunk or record "
+            if not counts:  # metadata alone (the run's config) is no recording
+                raise SalvageError(f"{src}: nothing recoverable: no whole chunk of messages "
                                    f"after the header ({walk.stop_error or 'end of file'})")
             writer.finish()
             out.close()
