@@ -63,10 +63,16 @@ class FixMeta:
         self.latest: GpsFix | None = None
         self.timed: GpsFix | None = None
 
-    def observe(self, fix: GpsFix) -> None:
+    def observe(self, fix: GpsFix) -> bool:
+        """Take a fix; False for a stale one: a receiver repeating a fix (frozen output)
+        or going back in time, whose measurement time is not after the last one's."""
+        if (fix.time_utc is not None and self.timed is not None
+                and self.timed.time_utc is not None and fix.time_utc <= self.timed.time_utc):
+            return False
         self.latest = fix
         if fix.time_utc is not None:
             self.timed = fix
+        return True
 
     def utc_at(self, t_mono_ns: int) -> datetime | None:
         """UTC at ``t_mono_ns``, carried from the latest timed fix."""

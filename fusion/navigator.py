@@ -367,7 +367,9 @@ class PaperNavigator:
         """One GPS solution. Fixes with a position (fix_type >= 2D) update the KF (eq 22);
         a velocity (``vel_ned_m_s`` or speed/course) re-anchors the integrated velocity."""
         s = self.settings
-        self._fix_meta.observe(fix)
+        if not self._fix_meta.observe(fix):
+            self._n_fix_rej += 1  # stale: repeated (frozen receiver) or older than the last
+            return
         if not fix.has_position:
             return
         if not position_fix_ok(fix, self._t_pos_fix_ns):

@@ -432,7 +432,9 @@ class RobustNavigator:
 
     def on_gps(self, fix: GpsFix) -> None:
         """One GPS solution; fused at its measurement time (arrival - ``gps_latency_s``)."""
-        self._fix_meta.observe(fix)
+        if not self._fix_meta.observe(fix):
+            self._n_fix_rej += 1  # stale: repeated (frozen receiver) or older than the last
+            return
         if not fix.has_position:
             return
         if not position_fix_ok(fix, self._t_pos_in_ns):

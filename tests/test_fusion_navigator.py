@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 from drivers.samples import GpsFix, GpsFixType
 from fusion.calibration import MagIronCalibration
 from fusion.navigator import NavStatus, PaperNavigator, PaperSettings
+from fusion.robust import RobustNavigator
 
 LAT0, LON0, ALT0 = 37.5, 127.0, 50.0
 G_TRUE = 9.7997  # any constant: the calibration makes the z axis read the site's gravity
@@ -273,7 +274,8 @@ def test_non_finite_state_resets():
     nav.on_imu(t + 30_000_000, sc.imu[0][1], sc.imu[0][2])
     nav.on_imu(t + 40_000_000, sc.imu[1][1], sc.imu[1][2])
     f = sc.gps[-1]
-    nav.on_gps(GpsFix(**{**{s: getattr(f, s) for s in f.__slots__}, "t_mono_ns": t + 45_000_000}))
+    nav.on_gps(GpsFix(**{**{s: getattr(f, s) for s in f.__slots__}, "t_mono_ns": t + 45_000_000,
+                         "time_utc": f.time_utc + timedelta(seconds=1)}))  # a new epoch
     est = nav.estimate()
     assert est is not None and all(math.isfinite(v) for v in (est.lat_deg, *est.quat_wxyz))
 
@@ -363,7 +365,8 @@ def test_rmc_speed_course_reanchors_velocity_and_2d_fix_keeps_altitude():
     run(nav, sc)
     alt = nav.estimate().alt_msl_m
     t = sc.imu[-1][0]
-    f = GpsFix(t_mono_ns=t + 1, time_utc=UTC0, fix_type=GpsFixType.FIX_2D, lat_deg=LAT0,
+    f = GpsFix(t_mono_ns=t + 1, time_utc=sc.gps[-1].time_utc + timedelta(seconds=1),
+               fix_type=GpsFixType.FIX_2D, lat_deg=LAT0,
                lon_deg=LON0, alt_msl_m=ALT0 + 30.0, speed_m_s=2.0, course_deg=90.0)
     nav.on_gps(f)
     est = nav.estimate()
@@ -371,3 +374,17 @@ def test_rmc_speed_course_reanchors_velocity_and_2d_fix_keeps_altitude():
     assert est.vel_ned_m_s[1] == pytest.approx(2.0, abs=1e-9)
     assert est.alt_msl_m == pytest.approx(alt, abs=1e-3)  # a 2D fix's altitude is ignored
     assert est.fix_type == GpsFixType.FIX_2D
+
+
+def test_frozen_receiver_repeating_a_fix_is_rejected():
+    """A receiver that repeats its last epoch (same measurement time) is stale: counted, not fused."""
+    sc = make_scenario(cruise_s=1.0, accel_s=0.0)
+    for nav in (PaperNavigator(settings()), RobustNavigator()):
+        run(nav, sc)
+        used, rejected = nav.status.gps_fixes_used, nav.status.gps_rejected
+        f = sc.gps[-1]
+        t = sc.imu[-1][0]
+        for k in range(1, 4):  # the same epoch again, arriving later
+            nav.on_gps(GpsFix(**{**{s: getattr(f, s) for s in f.__slots__}, "t_mono_ns": t + k}))
+        assert nav.status.gps_fixes_used == used
+        assert nav.status.gps_rejected == rejected + 3
