@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import signal
 import sys
+import tempfile
 
 from companion.config import (
     DEFAULT_CONFIG_PATH,
@@ -18,6 +20,7 @@ from companion.config import (
     MavlinkConfig,
     SimConfig,
     check_devices,
+    check_signing_key,
     load_config,
 )
 from drivers.errors import DriverError
@@ -55,6 +58,10 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="fusion profile (default paper)")
     d.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="IMU sample rate (default 100)")
     d.add_argument("--gps-rate", type=float, default=5.0, metavar="HZ", help="simulated GPS rate (default 5)")
+    d.add_argument("--fault", action="append", default=[], metavar="KIND@START[+DUR]",
+                   help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3 "
+                        "(kinds: gps_unplug, gps_garbage, gps_freeze, gps_jump, i2c_eio, "
+                        "imu_unresponsive, imu_saturate)")
 
     r = sub.add_parser("run", help="run the daemon on the devices named in a TOML config")
     r.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help=f"config file (default {DEFAULT_CONFIG_PATH})")
@@ -83,7 +90,7 @@ def _demo_config(args) -> Config:
     )
 
 
-def _make_sim(cfg: Config):
+def _make_sim(cfg: Config, gps_link_path=None):
     from drivers.sim.vehicle import SimVehicle
 
     return SimVehicle(
@@ -94,6 +101,7 @@ def _make_sim(cfg: Config):
         seed=cfg.sim.seed,
         mounting=cfg.imu.mounting,
         declination_deg=cfg.fusion.declination_deg,
+        gps_link_path=gps_link_path,
     )
 
 
@@ -147,12 +155,24 @@ def main(argv: list[str] | None = None) -> int:
 
             if cfg.sim.scenario not in SCENARIOS:
                 raise ConfigError("--scenario", f"unknown scenario {cfg.sim.scenario!r} (known: {', '.join(sorted(SCENARIOS))})")
-            sim = _make_sim(cfg)
-            sim.start()
+            from drivers.sim.faults import FaultScript, parse_fault
+
             try:
-                return _run_daemon(cfg, args.duration, sim)
-            finally:
-                sim.stop()
+                faults = [parse_fault(f) for f in args.fault]
+            except ValueError as exc:
+                raise ConfigError("--fault", str(exc)) from None
+            with tempfile.TemporaryDirectory(prefix="companion-sim-") as tmp:
+                # a stable name for the receiver, as udev gives /dev/serial/by-id/...:
+                # the driver finds the receiver again after an unplug
+                sim = _make_sim(cfg, gps_link_path=os.path.join(tmp, "gps0"))
+                sim.start()
+                script = FaultScript(sim, faults)
+                script.start()
+                try:
+                    return _run_daemon(cfg, args.duration, sim)
+                finally:
+                    script.stop()
+                    sim.stop()
         if args.command == "run":
             cfg = load_config(args.config)
             sim = None
@@ -160,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not (cfg.imu.backend == "sim" and cfg.gps.backend == "sim"):
                     raise ConfigError("imu.backend", "the simulated vehicle provides both sensors: set imu.backend and gps.backend to \"sim\" together")
                 sim = _make_sim(cfg)
+                check_signing_key(cfg)
             else:
                 check_devices(cfg)
             if args.check:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,13 +56,26 @@ class FusionConfig:
 
 @dataclass(frozen=True)
 class MavlinkConfig:
-    endpoints: list[str] = field(default_factory=lambda: ["udpout:127.0.0.1:14550"])
-    system_id: int = 1  # the vehicle's system id (the autopilot's)
+    # each a pymavlink connection string ("udpout:127.0.0.1:14550", "/dev/ttyAMA0,921600")
+    # or a mavlink-router-style table {type="serial", device=..., baud=..., messages=[...]}
+    endpoints: list[str | dict] = field(default_factory=lambda: ["udpout:127.0.0.1:14550"])
+    profile: str = "ardupilot"  # "ardupilot" (GPS_INPUT), "px4" (HIL_GPS), "standalone"
+    system_id: int | str = 1  # the vehicle's system id, or "auto": learned from the autopilot
     component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+    vehicle_type: int = 10  # MAV_TYPE of the standalone profile (10: ground rover)
+    signing_key: str = ""  # path of a 0600 key file, or "credential:NAME" (systemd); "" = off
+    require_signed: bool = False  # reject unsigned incoming frames (needs signing_key)
+    signing_state: str = "/var/lib/gps-ins-companion/signing-timestamp.json"
     gps_id: int = 0  # zero-based GPS slot on the autopilot (ArduPilot drops a mismatch)
     attitude_rate_hz: float = 10.0
     gps_input_rate_hz: float = 10.0  # ArduPilot calls a GPS unhealthy beyond ~215 ms between updates
     heartbeat_rate_hz: float = 1.0
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    imu_stale_s: float = 0.5  # no IMU sample for longer: IMU lost, ATTITUDE stops
+    gps_stale_s: float = 2.0  # no GPS fix with a position for longer: GPS lost
 
 
 @dataclass(frozen=True)
@@ -86,6 +100,7 @@ class Config:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    health: HealthConfig = field(default_factory=HealthConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
 
@@ -93,6 +108,7 @@ _CHOICES: dict[str, tuple] = {
     "imu.backend": ("i2c", "sim"),
     "gps.backend": ("serial", "sim"),
     "fusion.profile": ("paper", "robust"),
+    "mavlink.profile": ("ardupilot", "px4", "standalone"),
     "imu.accel_range_g": (2, 4, 8, 16),
     "imu.gyro_range_dps": (250, 500, 1000, 2000),
 }
@@ -104,8 +120,10 @@ _RANGES: dict[str, tuple[float, float]] = {
     "gps.baudrate": (1200, 921600),
     "fusion.declination_deg": (-180.0, 180.0),
     "fusion.calibration_s": (0.5, 60.0),
-    "mavlink.system_id": (1, 255),
     "mavlink.component_id": (1, 255),
+    "mavlink.vehicle_type": (0, 255),
+    "health.imu_stale_s": (0.05, 10.0),
+    "health.gps_stale_s": (0.2, 60.0),
     "mavlink.gps_id": (0, 9),
     "mavlink.attitude_rate_hz": (0.1, 100.0),
     "mavlink.gps_input_rate_hz": (1.0, 20.0),
@@ -121,6 +139,18 @@ def _type_name(tp) -> str:
 def _coerce(key: str, value, tp):
     """Check ``value`` against the annotated type ``tp``; return the value to store."""
     origin = typing.get_origin(tp)
+    if origin is types.UnionType:  # the first member type that accepts the value
+        errors = []
+        for member in typing.get_args(tp):
+            try:
+                return _coerce(key, value, member)
+            except ConfigError as exc:
+                errors.append(exc.reason)
+        raise ConfigError(key, " or ".join(errors))
+    if tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"expected a table, got {value!r}")
+        return value
     if origin is list:
         (item_tp,) = typing.get_args(tp)
         if not isinstance(value, list):
@@ -190,9 +220,23 @@ def _check_semantics(cfg: Config) -> None:
         raise ConfigError("sim.origin", f"latitude/longitude out of range: {cfg.sim.origin!r}")
     if not cfg.mavlink.endpoints:
         raise ConfigError("mavlink.endpoints", "at least one endpoint is required")
-    for i, url in enumerate(cfg.mavlink.endpoints):
-        if not url.strip():
+    from mavlink_bridge.config import parse_endpoint_config
+
+    for i, ep in enumerate(cfg.mavlink.endpoints):
+        if isinstance(ep, dict):
+            try:
+                parse_endpoint_config(ep)
+            except ValueError as exc:
+                raise ConfigError(f"mavlink.endpoints[{i}]", str(exc)) from None
+        elif not ep.strip():
             raise ConfigError(f"mavlink.endpoints[{i}]", "empty endpoint")
+    sid = cfg.mavlink.system_id
+    if isinstance(sid, str) and sid != "auto":
+        raise ConfigError("mavlink.system_id", f"expected 1..255 or \"auto\", got {sid!r}")
+    if isinstance(sid, int) and not 1 <= sid <= 255:
+        raise ConfigError("mavlink.system_id", f"{sid!r} is outside [1, 255]")
+    if cfg.mavlink.require_signed and not cfg.mavlink.signing_key:
+        raise ConfigError("mavlink.require_signed", "needs mavlink.signing_key")
 
 
 def config_from_dict(data: dict) -> Config:
@@ -228,4 +272,17 @@ def check_devices(cfg: Config) -> None:
             raise ConfigError("imu.bus", f"I2C device {path} does not exist (is i2c-dev loaded and the bus enabled?)")
     if cfg.gps.backend == "serial" and not os.path.exists(cfg.gps.port):
         raise ConfigError("gps.port", f"serial device {cfg.gps.port} does not exist")
+    check_signing_key(cfg)
+
+
+def check_signing_key(cfg: Config) -> None:
+    """The MAVLink signing key must be readable, 0600 and 32 bytes (or hex / passphrase)."""
+    if not cfg.mavlink.signing_key:
+        return
+    from mavlink_bridge.signing import load_signing_key
+
+    try:
+        load_signing_key(cfg.mavlink.signing_key)
+    except (OSError, ValueError) as exc:
+        raise ConfigError("mavlink.signing_key", str(exc)) from None
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from companion import __version__
 from companion.config import Config
+from companion.health import HealthMonitor
 from drivers.gps_time import utc_to_gps_week_ms
 from drivers.samples import GpsFix, GpsFixType, ImuSample, MagSample
 from fusion.frames import mounting_matrix
@@ -35,6 +36,7 @@ QUEUE_MAX_SAMPLES = 20_000  # ~20 s at 1 kHz: the fusion loop never falls that f
 LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge anyway
 STATUS_PERIOD_NS = 1_000_000_000
 TRUTH_PERIOD_NS = 50_000_000
+HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
 CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)  # simulator truth recorded at 20 Hz (demo only)
 
 
@@ -140,7 +142,10 @@ class Daemon:
     def _make_gps(self):
         from drivers.gps_serial import GpsSerialSource
 
-        port = self.sim.gps_port_path if self.sim is not None else self.cfg.gps.port
+        if self.sim is not None:
+            port = self.sim.gps_link_path or self.sim.gps_port_path
+        else:
+            port = self.cfg.gps.port
         return GpsSerialSource(port, baudrate=self.cfg.gps.baudrate, clock_ns=self.clock_ns)
 
     def _make_navigator(self):
@@ -158,19 +163,31 @@ class Daemon:
         )
 
     def _make_bridge(self):
-        from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
+        from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint, SigningConfig
 
         m = self.cfg.mavlink
+        src = {"source_system": m.system_id if isinstance(m.system_id, int) else 1,
+               "source_component": m.component_id}
         eps = [
-            MavlinkEndpoint(url, source_system=m.system_id, source_component=m.component_id)
-            for url in m.endpoints
+            MavlinkEndpoint.from_config(ep, **src) if isinstance(ep, dict) else MavlinkEndpoint(ep, **src)
+            for ep in m.endpoints
         ]
+        signing = None
+        if m.signing_key:
+            from mavlink_bridge.signing import load_signing_key
+
+            signing = SigningConfig(load_signing_key(m.signing_key), require_signed=m.require_signed,
+                                    state_path=m.signing_state)
         return MavlinkBridge(
             eps,
             gps_id=m.gps_id,
             attitude_rate_hz=m.attitude_rate_hz,
             gps_input_rate_hz=m.gps_input_rate_hz,
             heartbeat_rate_hz=m.heartbeat_rate_hz,
+            profile=m.profile,
+            system_id=m.system_id,
+            vehicle_type=m.vehicle_type,
+            signing=signing,
         )
 
     def _make_recorder(self):
@@ -233,6 +250,9 @@ class Daemon:
         next_truth = t_start
         last_sent: dict[str, int] = {}
         score = TruthScore() if self.sim is not None else None
+        hcfg = self.cfg.health
+        health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start)
+        next_health = t_start
         last_est: list = [None]  # the latest estimate computed (for the status line)
         mount = self._mount
         s = self.summary
@@ -241,6 +261,8 @@ class Daemon:
             """Called by the bridge only when a message carrying the estimate is due: the
             navigator's output is computed (and recorded) at the rate it is sent."""
             est = nav.estimate()
+            if est is not None and not health.imu_ok:
+                est = dataclasses.replace(est, attitude_valid=False)  # IMU lost: no ATTITUDE
             last_est[0] = est
             if est is not None:
                 if rec:
@@ -261,6 +283,7 @@ class Daemon:
                     recv_ns = self.clock_ns()
                     if isinstance(item, ImuSample):
                         s.imu_samples += 1
+                        health.on_imu(recv_ns)
                         nav.on_imu(
                             item.t_mono_ns,
                             mount @ np.asarray(item.accel_m_s2),
@@ -276,6 +299,8 @@ class Daemon:
                     elif isinstance(item, GpsFix):
                         s.gps_fixes += 1
                         nav.on_gps(item)
+                        if item.has_position:
+                            health.on_position_fix(recv_ns)
                         if rec:
                             rec.write_gps(item, recv_ns)
                     try:
@@ -302,6 +327,16 @@ class Daemon:
                     truth = self.sim.truth_at(now)
                     if rec:
                         rec.write_truth(self._truth_record(truth, now, time_boot_ms), now)
+
+                if now >= next_health:
+                    next_health = now + HEALTH_PERIOD_NS
+                    nav_health = getattr(nav, "health", None)
+                    for event in health.check(
+                        now,
+                        mag_disturbed=bool(getattr(nav_health, "mag_disturbed", False)),
+                        logging_ok=rec is None or not rec.failed,
+                    ):
+                        self._report_event(event, now, bridge, rec)
 
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
@@ -336,6 +371,17 @@ class Daemon:
                     s.log_counts = read_mcap_counts(s.log_path)
         return s
 
+    def _report_event(self, event: str, now_ns: int, bridge, rec) -> None:
+        from mavlink_bridge.link import HEALTH_TEXTS
+
+        text = HEALTH_TEXTS[event][0]
+        log.warning("health: %s", text)
+        bridge.health_event(event, now_ns)
+        if rec is not None:
+            rec.write_log("warning", text, now_ns)
+        if event == "logging_stopped" and rec is not None:
+            log.error("logging stopped: %s; navigation and MAVLink go on", rec.failure_reason)
+
     def _truth_record(self, truth, now_ns: int, time_boot_ms: int) -> dict:
         week, week_ms = utc_to_gps_week_ms(self.sim.utc_at(now_ns))
         return {
@@ -355,7 +401,7 @@ class Daemon:
 
     def _status_line(self, now, t_start, est, nav, s, last_sent, truth_err) -> str:
         rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
-        parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}"]
+        parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}", self.health.summary()]
         if est is not None:
             fix = GpsFixType(est.fix_type).name if est.fix_type in GpsFixType._value2member_map_ else est.fix_type
             parts.append(f"fix={fix}")

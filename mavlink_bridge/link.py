@@ -612,6 +612,8 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "magnetic_disturbance": ("magnetic disturbance", MavSeverity.WARNING),
     "calibration_missing": ("calibration missing", MavSeverity.ERROR),
     "logging_stopped": ("logging stopped", MavSeverity.ERROR),
+    "imu_lost": ("IMU lost: attitude not published", MavSeverity.CRITICAL),
+    "imu_regained": ("IMU regained", MavSeverity.INFO),
 }
 
 STATUSTEXT_DEDUP_S = 5.0  # the same text+severity again within this is dropped

@@ -1,0 +1,66 @@
+"""Per-source staleness and the health events the daemon reports (STATUSTEXT, STATUS).
+
+Pure bookkeeping on the sample timestamps the daemon hands in; no clock of its own.
+"""
+
+from __future__ import annotations
+
+NS_PER_S = 1_000_000_000
+
+
+class HealthMonitor:
+    """Tracks when each source last delivered and turns changes into event keys
+    (``mavlink_bridge.link.HEALTH_TEXTS``): ``imu_lost``/``imu_regained``,
+    ``gps_lost``/``gps_regained``, ``magnetic_disturbance``, ``logging_stopped``."""
+
+    def __init__(self, imu_stale_s: float, gps_stale_s: float, t_start_ns: int):
+        self._imu_stale_ns = int(imu_stale_s * NS_PER_S)
+        self._gps_stale_ns = int(gps_stale_s * NS_PER_S)
+        self._t_imu: int | None = None
+        self._t_gps: int | None = None
+        self._t_start = t_start_ns
+        self.imu_ok = False
+        self.gps_ok = False
+        self.mag_disturbed = False
+        self.logging_ok = True
+        self.events: dict[str, int] = {}  # event key -> times raised
+
+    def on_imu(self, t_recv_ns: int) -> None:
+        self._t_imu = t_recv_ns
+
+    def on_position_fix(self, t_recv_ns: int) -> None:
+        self._t_gps = t_recv_ns
+
+    def check(self, now_ns: int, *, mag_disturbed: bool = False, logging_ok: bool = True) -> list[str]:
+        """Events raised since the last check, in a stable order. A source that never
+        delivered is reported lost once its staleness limit has passed since start."""
+        out: list[str] = []
+        for name, t_last, stale_ns, was_ok in (
+            ("imu", self._t_imu, self._imu_stale_ns, self.imu_ok),
+            ("gps", self._t_gps, self._gps_stale_ns, self.gps_ok),
+        ):
+            ok = t_last is not None and now_ns - t_last <= stale_ns
+            if was_ok and not ok:
+                out.append(f"{name}_lost")
+            elif ok and not was_ok and self.events.get(f"{name}_lost"):
+                out.append(f"{name}_regained")
+            elif t_last is None and now_ns - self._t_start > stale_ns and not self.events.get(f"{name}_lost"):
+                out.append(f"{name}_lost")
+            setattr(self, f"{name}_ok", ok)
+        if mag_disturbed and not self.mag_disturbed:
+            out.append("magnetic_disturbance")
+        self.mag_disturbed = mag_disturbed
+        if not logging_ok and self.logging_ok:
+            out.append("logging_stopped")
+        self.logging_ok = logging_ok
+        for e in out:
+            self.events[e] = self.events.get(e, 0) + 1
+        return out
+
+    def summary(self) -> str:
+        parts = [f"imu={'ok' if self.imu_ok else 'LOST'}", f"gps={'ok' if self.gps_ok else 'LOST'}"]
+        if self.mag_disturbed:
+            parts.append("mag=DISTURBED")
+        if not self.logging_ok:
+            parts.append("log=STOPPED")
+        return " ".join(parts)

@@ -1,0 +1,100 @@
+"""Scheduled faults on the simulated vehicle, for the fault-injection suite and demos.
+
+A fault spec is ``KIND@START[+DURATION]`` (seconds from the vehicle's start), e.g.
+``gps_unplug@12+3`` (the USB receiver vanishes at 12 s and comes back 3 s later) or
+``i2c_eio@10`` (a burst of I2C errors at 10 s). Each fault acts through the hooks the
+simulated devices already have, so the daemon meets it through its real drivers.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import re
+import threading
+from dataclasses import dataclass
+from typing import Callable
+
+NS_PER_S = 1_000_000_000
+I2C_ERROR_BURST = 200  # bus transactions that fail in one i2c_eio burst
+GPS_GARBAGE_BYTES = 4096  # random bytes in one gps_garbage burst
+GPS_JUMP_NORTH_M = 100.0  # offset of a gps_jump
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    start_s: float
+    duration_s: float = 0.0
+
+
+def _faults(vehicle) -> dict[str, tuple[Callable[[], None], Callable[[], None] | None]]:
+    """kind -> (apply, undo). ``undo`` runs after DURATION (None: a one-off)."""
+    gps, bus = vehicle.gps, vehicle.i2c_bus
+    return {
+        "gps_unplug": (gps.close_port, gps.reopen_port),
+        "gps_garbage": (lambda: gps.inject_bytes(os.urandom(GPS_GARBAGE_BYTES)), None),
+        "gps_freeze": (lambda: gps.set_frozen(True), lambda: gps.set_frozen(False)),
+        "gps_jump": (lambda: gps.set_jump_m(GPS_JUMP_NORTH_M, 0.0), lambda: gps.set_jump_m(0.0, 0.0)),
+        "i2c_eio": (lambda: bus.inject_errors(I2C_ERROR_BURST, errno.EIO), None),
+        "imu_unresponsive": (lambda: bus.set_unresponsive(True), lambda: bus.set_unresponsive(False)),
+        "imu_saturate": (lambda: bus.force_saturation(True), lambda: bus.force_saturation(False)),
+    }
+
+
+FAULT_KINDS = ("gps_unplug", "gps_garbage", "gps_freeze", "gps_jump", "i2c_eio",
+               "imu_unresponsive", "imu_saturate")
+_SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)@(?P<start>\d+(\.\d+)?)(\+(?P<dur>\d+(\.\d+)?))?$")
+
+
+def parse_fault(spec: str) -> Fault:
+    """``KIND@START[+DURATION]`` -> Fault; ValueError naming the problem."""
+    m = _SPEC.match(spec.strip())
+    if m is None:
+        raise ValueError(f"fault {spec!r}: expected KIND@START[+DURATION] (seconds)")
+    kind = m.group("kind")
+    if kind not in FAULT_KINDS:
+        raise ValueError(f"fault {spec!r}: unknown kind {kind!r} (known: {', '.join(FAULT_KINDS)})")
+    return Fault(kind, float(m.group("start")), float(m.group("dur") or 0.0))
+
+
+class FaultScript:
+    """Applies faults at their times on the vehicle's clock, from one background thread."""
+
+    def __init__(self, vehicle, faults: list[Fault], sleep: Callable[[float], None] | None = None):
+        self.vehicle = vehicle
+        self.applied: list[tuple[str, str]] = []  # (kind, "apply"|"undo") in order
+        actions = _faults(vehicle)
+        steps = []
+        for f in faults:
+            apply, undo = actions[f.kind]
+            steps.append((f.start_s, f.kind, "apply", apply))
+            if undo is not None:
+                steps.append((f.start_s + f.duration_s, f.kind, "undo", undo))
+        self._steps = sorted(steps, key=lambda s: s[0])
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        if self._steps:
+            self._thread = threading.Thread(target=self._run, name="sim-faults", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        v = self.vehicle
+        for at_s, kind, what, action in self._steps:
+            due_ns = v.t0_ns + int(at_s * NS_PER_S)
+            while not self._stop.is_set():
+                wait = (due_ns - v.clock_ns()) / NS_PER_S
+                if wait <= 0:
+                    break
+                self._stop.wait(min(wait, 0.1))
+            if self._stop.is_set():
+                return
+            action()
+            self.applied.append((kind, what))
