@@ -27,8 +27,9 @@ from companion import __version__
 from companion.config import Config
 from companion.health import HealthMonitor
 from drivers.gps_time import utc_to_gps_week_ms
-from drivers.samples import GpsFix, GpsFixType, ImuSample, MagSample
+from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
 from fusion.frames import mounting_matrix
+from fusion.gps_input import FixMeta, estimate_from_fix
 
 log = logging.getLogger("companion")
 
@@ -37,6 +38,7 @@ LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge
 STATUS_PERIOD_NS = 1_000_000_000
 TRUTH_PERIOD_NS = 50_000_000
 HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
+UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
 CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)  # simulator truth recorded at 20 Hz (demo only)
 
 
@@ -44,6 +46,7 @@ CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (
 class RunSummary:
     duration_s: float = 0.0
     imu_samples: int = 0
+    imu_rejected: int = 0  # flagged saturated or stuck: recorded, not fused
     mag_samples: int = 0
     gps_fixes: int = 0
     dropped_samples: int = 0
@@ -254,15 +257,18 @@ class Daemon:
         health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start)
         next_health = t_start
         last_est: list = [None]  # the latest estimate computed (for the status line)
+        last_fix: list = [None]  # the latest fix with a position (GPS-only degraded mode)
+        fix_meta = FixMeta()
         mount = self._mount
         s = self.summary
 
         def estimate():
             """Called by the bridge only when a message carrying the estimate is due: the
             navigator's output is computed (and recorded) at the rate it is sent."""
-            est = nav.estimate()
-            if est is not None and not health.imu_ok:
-                est = dataclasses.replace(est, attitude_valid=False)  # IMU lost: no ATTITUDE
+            if health.imu_ok or last_fix[0] is None:
+                est = nav.estimate()
+            else:  # IMU lost: the navigator stands still; pass the GPS through, no attitude
+                est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta)
             last_est[0] = est
             if est is not None:
                 if rec:
@@ -284,11 +290,14 @@ class Daemon:
                     if isinstance(item, ImuSample):
                         s.imu_samples += 1
                         health.on_imu(recv_ns)
-                        nav.on_imu(
-                            item.t_mono_ns,
-                            mount @ np.asarray(item.accel_m_s2),
-                            mount @ np.asarray(item.gyro_rad_s),
-                        )
+                        if item.flags & UNTRUSTED_IMU_FLAGS:
+                            s.imu_rejected += 1  # recorded, not fused: a clipped or stuck axis lies
+                        else:
+                            nav.on_imu(
+                                item.t_mono_ns,
+                                mount @ np.asarray(item.accel_m_s2),
+                                mount @ np.asarray(item.gyro_rad_s),
+                            )
                         if rec:
                             rec.write_imu(item, recv_ns)
                     elif isinstance(item, MagSample):
@@ -299,7 +308,8 @@ class Daemon:
                     elif isinstance(item, GpsFix):
                         s.gps_fixes += 1
                         nav.on_gps(item)
-                        if item.has_position:
+                        if item.has_position and fix_meta.observe(item):
+                            last_fix[0] = item
                             health.on_position_fix(recv_ns)
                         if rec:
                             rec.write_gps(item, recv_ns)

@@ -29,6 +29,7 @@ class HealthMonitor:
         self._t_imu = t_recv_ns
 
     def on_position_fix(self, t_recv_ns: int) -> None:
+        """A fresh fix with a position (the caller drops stale, repeated fixes)."""
         self._t_gps = t_recv_ns
 
     def check(self, now_ns: int, *, mag_disturbed: bool = False, logging_ok: bool = True) -> list[str]:

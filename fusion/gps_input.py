@@ -92,3 +92,42 @@ class FixMeta:
     @property
     def vdop(self) -> float | None:
         return None if self.latest is None else self.latest.vdop
+
+
+def estimate_from_fix(fix: GpsFix, t_mono_ns: int, meta: FixMeta, default_h_std_m: float = 5.0,
+                      default_v_std_m: float = 10.0, default_s_std_m_s: float = 1.0):
+    """GPS-only ``NavEstimate`` (the degraded mode while the IMU is lost): the fix's own
+    position, velocity and accuracies, no attitude. None if the fix has no position."""
+    from .estimate import NavEstimate
+
+    if not fix.has_position or not position_fix_ok(fix, None):
+        return None
+    horiz, vd = gps_velocity_ned(fix)
+    vn, ve = horiz if horiz is not None else (0.0, 0.0)
+    h = fix.h_acc_m if fix.h_acc_m is not None and fix.h_acc_m > 0 else default_h_std_m
+    v = fix.v_acc_m if fix.v_acc_m is not None and fix.v_acc_m > 0 else default_v_std_m
+    sp = fix.s_acc_m_s if fix.s_acc_m_s is not None and fix.s_acc_m_s > 0 else default_s_std_m_s
+    fix_type = int(fix.fix_type) if fix.alt_msl_m is not None else min(int(fix.fix_type), int(GpsFixType.FIX_2D))
+    return NavEstimate(
+        t_mono_ns=int(t_mono_ns),
+        lat_deg=float(fix.lat_deg),
+        lon_deg=float(fix.lon_deg),
+        alt_msl_m=float(fix.alt_msl_m) if fix.alt_msl_m is not None else 0.0,
+        vel_ned_m_s=(vn, ve, vd if vd is not None else 0.0),
+        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+        roll_rad=0.0,
+        pitch_rad=0.0,
+        yaw_rad=0.0,
+        rate_body_rad_s=(0.0, 0.0, 0.0),
+        pos_std_ned_m=(h / math.sqrt(2.0), h / math.sqrt(2.0), v),
+        vel_std_ned_m_s=(sp, sp, sp if vd is not None else 10.0 * sp),
+        fix_type=fix_type,
+        satellites=fix.satellites,
+        hdop=fix.hdop,
+        vdop=fix.vdop,
+        time_utc=meta.utc_at(t_mono_ns),
+        heading_valid=False,
+        attitude_valid=False,
+        dead_reckoning=False,
+        profile="gps-only",
+    )

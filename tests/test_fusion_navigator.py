@@ -388,3 +388,20 @@ def test_frozen_receiver_repeating_a_fix_is_rejected():
             nav.on_gps(GpsFix(**{**{s: getattr(f, s) for s in f.__slots__}, "t_mono_ns": t + k}))
         assert nav.status.gps_fixes_used == used
         assert nav.status.gps_rejected == rejected + 3
+
+
+def test_gps_only_estimate_carries_the_fix_and_no_attitude():
+    from fusion.gps_input import FixMeta, estimate_from_fix
+
+    f = GpsFix(t_mono_ns=10, time_utc=UTC0, fix_type=GpsFixType.FIX_3D, lat_deg=LAT0, lon_deg=LON0,
+               alt_msl_m=ALT0, vel_ned_m_s=(1.0, -2.0, 0.5), satellites=9, hdop=0.9, h_acc_m=2.0,
+               v_acc_m=3.0, s_acc_m_s=0.2)
+    meta = FixMeta()
+    meta.observe(f)
+    est = estimate_from_fix(f, 1_000_000_010, meta)
+    assert (est.lat_deg, est.lon_deg, est.alt_msl_m) == (LAT0, LON0, ALT0)
+    assert est.vel_ned_m_s == (1.0, -2.0, 0.5) and est.fix_type == GpsFixType.FIX_3D
+    assert est.h_acc_m == pytest.approx(2.0) and est.v_acc_m == 3.0
+    assert not est.attitude_valid and not est.heading_valid
+    assert est.time_utc == UTC0 + timedelta(seconds=1)  # carried to the estimate's time
+    assert estimate_from_fix(GpsFix(t_mono_ns=1, time_utc=None, fix_type=GpsFixType.NO_FIX), 2, meta) is None

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 NS_PER_S = 1_000_000_000
-I2C_ERROR_BURST = 200  # bus transactions that fail in one i2c_eio burst
+I2C_ERROR_BURST = 20  # bus transactions that fail in one i2c_eio burst (a glitch, not a dead bus)
 GPS_GARBAGE_BYTES = 4096  # random bytes in one gps_garbage burst
 GPS_JUMP_NORTH_M = 100.0  # offset of a gps_jump
 
