@@ -83,7 +83,8 @@ def _demo_config(args) -> Config:
         base,
         imu=dataclasses.replace(ImuConfig(), backend="sim", sample_rate_hz=args.imu_rate),
         gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=115200),
-        fusion=dataclasses.replace(base.fusion, profile=args.profile),
+        # the simulated receiver writes each epoch at its measurement instant: no latency
+        fusion=dataclasses.replace(base.fusion, profile=args.profile, gps_latency_s=0.0),
         mavlink=dataclasses.replace(MavlinkConfig(), endpoints=args.endpoint or ["udpout:127.0.0.1:14550"]),
         log=LogConfig(enabled=not args.no_log, dir=args.log_dir),
         sim=SimConfig(scenario=args.scenario, origin=origin, seed=args.seed, gps_rate_hz=args.gps_rate),

@@ -52,6 +52,7 @@ class FusionConfig:
     profile: str = "paper"  # "paper": Kwon 2015 equation by equation; "robust": 15-state error-state EKF
     declination_deg: float = 0.0  # magnetic declination, east positive (configured value)
     calibration_s: float = 3.0  # rest period at start-up used for bias calibration
+    gps_latency_s: float = 0.1  # receiver output delay; robust fuses each fix at arrival - this
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "gps.baudrate": (1200, 921600),
     "fusion.declination_deg": (-180.0, 180.0),
     "fusion.calibration_s": (0.5, 60.0),
+    "fusion.gps_latency_s": (0.0, 1.0),
     "mavlink.component_id": (1, 255),
     "mavlink.vehicle_type": (0, 255),
     "health.imu_stale_s": (0.05, 10.0),

@@ -157,7 +157,8 @@ class Daemon:
             from fusion.robust import RobustNavigator, RobustSettings
 
             return RobustNavigator(
-                RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg)
+                RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
+                               gps_latency_s=f.gps_latency_s)
             )
         from fusion.navigator import PaperNavigator, PaperSettings
 
