@@ -53,6 +53,8 @@ class FusionConfig:
     declination_deg: float = 0.0  # magnetic declination, east positive (configured value)
     calibration_s: float = 3.0  # rest period at start-up used for bias calibration
     gps_latency_s: float = 0.1  # receiver output delay; robust fuses each fix at arrival - this
+    # installation calibration (`companion calibrate imu|mag`); "" = none
+    calibration_file: str = "/var/lib/gps-ins-companion/calibration.json"
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,38 @@ def horizontal_error_m(lat_deg, lon_deg, lat_ref_deg, lon_ref_deg) -> float:
     return math.hypot(n, e)
 
 
+def load_calibration(path: str):
+    """(CalibrationSet or None, reason it is missing or None). Never raises: a missing or
+    bad file means running uncalibrated, which the daemon reports."""
+    import json as _json
+
+    from fusion.calibration_fit import CalibrationSet
+
+    if not path:
+        return None, "no calibration file configured"
+    try:
+        with open(path, encoding="utf-8") as f:
+            return CalibrationSet.from_dict(_json.load(f)), None
+    except FileNotFoundError:
+        return None, f"{path} does not exist (run `companion calibrate imu` and `mag`)"
+    except (OSError, ValueError) as exc:
+        return None, f"{path}: {exc}"
+
+
+def sensor_to_body_maps(mount: np.ndarray, cal):
+    """Affine maps (A, c) with ``body = A @ sensor - c`` for accel, gyro and mag: the
+    installation calibration (sensor axes) then the mounting rotation, folded into one
+    matrix each so the hot path does one product per vector. The gyro bias is left to the
+    at-rest calibration at every start (it drifts with temperature)."""
+    zero = np.zeros(3)
+    if cal is None:
+        return (mount, zero), (mount, zero), (mount, zero)
+    acc_A = mount @ np.linalg.inv(np.asarray(cal.accel_T, float))
+    mag_A = mount @ np.asarray(cal.mag_soft_iron, float)
+    return ((acc_A, acc_A @ np.asarray(cal.accel_bias_m_s2, float)), (mount, zero),
+            (mag_A, mag_A @ np.asarray(cal.mag_hard_iron_ut, float)))
+
+
 class TruthScore:
     """Estimate errors against the simulator's truth at the estimate's own time (demo)."""
 
@@ -113,7 +145,10 @@ class Daemon:
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX_SAMPLES)
         self.dropped = 0
         self._threads: list[threading.Thread] = []
-        self._mount = mounting_matrix(cfg.imu.mounting)
+        self.calibration, self.calibration_error = load_calibration(cfg.fusion.calibration_file)
+        self._accel_map, self._gyro_map, self._mag_map = sensor_to_body_maps(
+            mounting_matrix(cfg.imu.mounting), self.calibration
+        )
         self.summary = RunSummary()
         if notifier is None:
             from companion.sdnotify import Notifier
@@ -257,10 +292,17 @@ class Daemon:
         hcfg = self.cfg.health
         health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start)
         next_health = t_start
+        if self.calibration is None:
+            log.warning("calibration missing: %s", self.calibration_error)
+            bridge.health_event("calibration_missing", t_start)
+            if rec is not None:
+                rec.write_log("warning", f"calibration missing: {self.calibration_error}", t_start)
         last_est: list = [None]  # the latest estimate computed (for the status line)
         last_fix: list = [None]  # the latest fix with a position (GPS-only degraded mode)
         fix_meta = FixMeta()
-        mount = self._mount
+        accel_A, accel_c = self._accel_map
+        gyro_A, gyro_c = self._gyro_map
+        mag_A, mag_c = self._mag_map
         s = self.summary
 
         def estimate():
@@ -296,14 +338,14 @@ class Daemon:
                         else:
                             nav.on_imu(
                                 item.t_mono_ns,
-                                mount @ np.asarray(item.accel_m_s2),
-                                mount @ np.asarray(item.gyro_rad_s),
+                                accel_A @ np.asarray(item.accel_m_s2) - accel_c,
+                                gyro_A @ np.asarray(item.gyro_rad_s) - gyro_c,
                             )
                         if rec:
                             rec.write_imu(item, recv_ns)
                     elif isinstance(item, MagSample):
                         s.mag_samples += 1
-                        nav.on_mag(item.t_mono_ns, mount @ np.asarray(item.mag_ut))
+                        nav.on_mag(item.t_mono_ns, mag_A @ np.asarray(item.mag_ut) - mag_c)
                         if rec:
                             rec.write_mag(item, recv_ns)
                     elif isinstance(item, GpsFix):

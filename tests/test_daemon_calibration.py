@@ -1,0 +1,43 @@
+"""The daemon folds the installation calibration and the mounting into one affine map per
+sensor; it must equal applying CalibrationSet's corrections, then the mounting rotation."""
+
+import json
+
+import numpy as np
+
+from companion.daemon import load_calibration, sensor_to_body_maps
+from fusion.calibration_fit import CalibrationSet
+from fusion.frames import mounting_matrix
+
+
+def _cal():
+    T = ((1.01, 0.0, 0.0), (0.004, 0.99, 0.0), (-0.003, 0.002, 1.02))
+    soft = ((1.05, 0.02, 0.0), (0.02, 0.97, 0.01), (0.0, 0.01, 1.0))
+    return CalibrationSet(created_utc="2026-12-14T20:00:00Z", accel_T=T, accel_bias_m_s2=(0.05, -0.1, 0.2),
+                          gyro_bias_rad_s=(0.01, 0.0, 0.0), mag_hard_iron_ut=(12.0, -7.0, 3.0),
+                          mag_soft_iron=soft)
+
+
+def test_maps_equal_correct_then_mount():
+    cal, mount = _cal(), mounting_matrix("chip_up_x_forward")
+    (aA, ac), (gA, gc), (mA, mc) = sensor_to_body_maps(mount, cal)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        a, w, m = rng.normal(0, 10, 3), rng.normal(0, 1, 3), rng.normal(0, 40, 3)
+        np.testing.assert_allclose(aA @ a - ac, mount @ cal.correct_accel(a), atol=1e-12)
+        np.testing.assert_allclose(mA @ m - mc, mount @ cal.correct_mag(m), atol=1e-12)
+        np.testing.assert_allclose(gA @ w - gc, mount @ w, atol=1e-15)  # gyro bias: at-rest calibration
+    (aA, ac), _, _ = sensor_to_body_maps(mount, None)
+    assert np.array_equal(aA, mount) and not ac.any()
+
+
+def test_load_calibration_never_raises(tmp_path):
+    assert load_calibration("")[0] is None
+    cal, why = load_calibration(str(tmp_path / "none.json"))
+    assert cal is None and "does not exist" in why
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"version": 99}')
+    assert load_calibration(str(bad))[0] is None
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(_cal().to_dict()))
+    assert load_calibration(str(good))[0] == _cal()
