@@ -14,6 +14,21 @@ file opens in Foxglove and in any MCAP reader without custom decoders.
   ``mcap.stream_reader.StreamReader``) and ``close()`` still renames it to ``NAME.mcap``
   and reports ``complete: False``. The message whose write failed may still be in the
   file (its chunk was written, the index after it was not).
+* Crash loss: a chunk is ended (and flushed to the OS) as soon as it spans
+  ``flush_interval_s`` (default 1 s) of log time, or reaches ``chunk_size`` uncompressed
+  bytes, so a SIGKILL or power cut loses at most the last ~1 s (plus what the OS had not
+  written back: no fsync). A demo run at 100 Hz IMU records ~55 kB/s of uncompressed JSON
+  (~16 kB/s zstd): a 256 KiB chunk alone would hold ~5 s, hence the time bound.
+* Foxglove: ``write_gps`` also writes ``/gps/location`` and ``write_state`` writes
+  ``/nav/location`` (``foxglove.LocationFix``: the Map panel draws both tracks) and
+  ``/nav/pose`` (``foxglove.PoseInFrame`` in frame ``local_enu``: x east, y north, z up,
+  metres about the first state's position, recorded as metadata ``companion.pose_origin``;
+  orientation body FLU -> ENU, converted from the estimate's FRD -> NED quaternion).
+  ``foxglove=False`` leaves them out.
+* Rotation: :class:`RotatingRecorder` starts ``PREFIX-0001.mcap``, ``PREFIX-0002.mcap``...
+  when a file reaches ``max_bytes`` on disk or spans ``max_duration_s`` of log time, or on
+  ``reopen()`` (SIGHUP); the metadata is written again at the start of every file.
+* Nothing in the file depends on the wall clock: the same calls give the same bytes.
 """
 
 from __future__ import annotations
@@ -40,11 +55,20 @@ TOPIC_NAV = "/nav/state"
 TOPIC_MAVLINK = "/mavlink/out"
 TOPIC_TRUTH = "/sim/truth"
 TOPIC_LOG = "/log"
+TOPIC_NAV_NONE = "/nav/none"  # estimate() computed and None (so replay calls it too)
+TOPIC_GPS_LOCATION = "/gps/location"  # foxglove.LocationFix of each fix with a position
+TOPIC_NAV_LOCATION = "/nav/location"  # foxglove.LocationFix of each estimate
+TOPIC_NAV_POSE = "/nav/pose"  # foxglove.PoseInFrame of each estimate
+POSE_FRAME_ID = "local_enu"
+POSE_ORIGIN_METADATA = "companion.pose_origin"
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 MCAP_PROFILE = ""  # no ROS profile: plain JSON channels
+MCAP_LIBRARY = "gps-ins-companion"  # the header's library field: no version, no time
 TMP_SUFFIX = ".tmp"
+DEFAULT_CHUNK_SIZE = 256 * 1024  # uncompressed bytes: an upper bound (~4.8 s of a demo)
+DEFAULT_FLUSH_INTERVAL_S = 1.0  # the chunk is ended after this much log time: crash loss
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -183,6 +207,18 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
             },
         ),
     ),
+    TOPIC_NAV_NONE: (
+        "companion.NavNone",
+        _object(
+            "NavNone",
+            "the navigator's estimate() was computed and gave no estimate (calibrating, "
+            "no position yet, or a filter reset); recorded so that a replay calls "
+            "estimate() at the same points",
+            {
+                "phase": {"type": "string", "description": "navigator phase after the call"},
+            },
+        ),
+    ),
     TOPIC_MAVLINK: (
         "companion.MavlinkOut",
         _object(
@@ -230,6 +266,172 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
         ),
     ),
 }
+
+
+# Foxglove well-known schemas (field names and meaning as in the official JSON Schemas of
+# github.com/foxglove/foxglove-sdk, schemas/jsonschema/LocationFix.json and
+# PoseInFrame.json; only the required fields are written).
+_FOX_TIME = {
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
+    "description": "Timestamp of the message (host monotonic clock of the sample)",
+}
+_FOX_VEC3 = {
+    "title": "foxglove.Vector3",
+    "type": "object",
+    "properties": {k: {"type": "number", "description": f"{k} coordinate length"}
+                   for k in ("x", "y", "z")},
+    "required": ["x", "y", "z"],
+}
+_FOX_QUAT = {
+    "title": "foxglove.Quaternion",
+    "type": "object",
+    "properties": {k: {"type": "number", "description": f"{k} value"}
+                   for k in ("x", "y", "z", "w")},
+    "required": ["x", "y", "z", "w"],
+}
+LOCATION_FIX_SCHEMA = {
+    "title": "foxglove.LocationFix",
+    "description": "A navigation satellite fix for any Global Navigation Satellite System",
+    "type": "object",
+    "properties": {
+        "timestamp": _FOX_TIME,
+        "frame_id": {"type": "string", "description": "Frame for the sensor. Latitude and "
+                     "longitude readings are at the origin of the frame."},
+        "latitude": {"type": "number", "description": "Latitude in degrees"},
+        "longitude": {"type": "number", "description": "Longitude in degrees"},
+        "altitude": {"type": "number", "description": "Altitude in meters (MSL here; 0 "
+                     "when the fix gave none)"},
+        "position_covariance": {
+            "type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9,
+            "description": "Position covariance (m^2) defined relative to a tangential "
+                           "plane through the reported position. The components are East, "
+                           "North, and Up (ENU), in row-major order.",
+        },
+        "position_covariance_type": {
+            "title": "foxglove.PositionCovarianceType",
+            "description": "0 UNKNOWN, 1 APPROXIMATED, 2 DIAGONAL_KNOWN, 3 KNOWN",
+            "oneOf": [
+                {"title": "UNKNOWN", "const": 0},
+                {"title": "APPROXIMATED", "const": 1},
+                {"title": "DIAGONAL_KNOWN", "const": 2},
+                {"title": "KNOWN", "const": 3},
+            ],
+        },
+    },
+    "required": ["timestamp", "frame_id", "latitude", "longitude", "altitude",
+                 "position_covariance", "position_covariance_type"],
+}
+POSE_IN_FRAME_SCHEMA = {
+    "title": "foxglove.PoseInFrame",
+    "description": "A timestamped pose for an object or reference frame in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": _FOX_TIME,
+        "frame_id": {"type": "string", "description": "Frame of reference for pose position "
+                     "and orientation (local_enu: x east, y north, z up, metres about the "
+                     "first estimate, see metadata companion.pose_origin)"},
+        "pose": {
+            "title": "foxglove.Pose",
+            "description": "Pose in 3D space (orientation: body FLU -> ENU)",
+            "type": "object",
+            "properties": {"position": _FOX_VEC3, "orientation": _FOX_QUAT},
+            "required": ["position", "orientation"],
+        },
+    },
+    "required": ["timestamp", "frame_id", "pose"],
+}
+SCHEMAS[TOPIC_GPS_LOCATION] = ("foxglove.LocationFix", LOCATION_FIX_SCHEMA)
+SCHEMAS[TOPIC_NAV_LOCATION] = ("foxglove.LocationFix", LOCATION_FIX_SCHEMA)
+SCHEMAS[TOPIC_NAV_POSE] = ("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA)
+
+COV_UNKNOWN, COV_APPROXIMATED, COV_DIAGONAL_KNOWN, COV_KNOWN = 0, 1, 2, 3
+
+# q(body FLU -> ENU) = Q_NED_TO_ENU (x) q(body FRD -> NED) (x) Q_FLU_TO_FRD
+_R2 = math.sqrt(0.5)
+Q_NED_TO_ENU = (0.0, _R2, _R2, 0.0)  # 180 deg about (1, 1, 0)/sqrt2: x<->y, z -> -z
+Q_FLU_TO_FRD = (0.0, 1.0, 0.0, 0.0)  # 180 deg about x: y -> -y, z -> -z
+
+
+def _qmul(p, q) -> tuple[float, float, float, float]:
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw)
+
+
+def quat_frd_ned_to_flu_enu(q_wxyz) -> tuple[float, float, float, float]:
+    """Attitude quaternion body FRD -> NED (w first) as body FLU -> ENU (w first)."""
+    w, x, y, z = _qmul(_qmul(Q_NED_TO_ENU, tuple(float(v) for v in q_wxyz)), Q_FLU_TO_FRD)
+    if w < 0:  # one of the two signs, deterministically
+        w, x, y, z = -w, -x, -y, -z
+    return (w, x, y, z)
+
+
+def _fox_time(t_ns: int) -> dict:
+    t = max(0, int(t_ns))
+    return {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
+
+
+def _finite(v) -> bool:
+    return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def gps_location_fix(fix) -> dict | None:
+    """``foxglove.LocationFix`` of a fix with a finite position, else None. Covariance:
+    diag(h^2, h^2, v^2) from ``h_acc_m``/``v_acc_m`` (DIAGONAL_KNOWN; vertical (2 h)^2 and
+    APPROXIMATED when only ``h_acc_m`` is known), all zero and UNKNOWN without ``h_acc_m``."""
+    if not getattr(fix, "has_position", False):
+        return None
+    lat, lon, alt = fix.lat_deg, fix.lon_deg, fix.alt_msl_m
+    if not (_finite(lat) and _finite(lon)):
+        return None
+    h, v = fix.h_acc_m, fix.v_acc_m
+    if _finite(h):
+        kind = COV_DIAGONAL_KNOWN if _finite(v) else COV_APPROXIMATED
+        vv = v * v if _finite(v) else 4.0 * h * h
+        cov = [h * h, 0.0, 0.0, 0.0, h * h, 0.0, 0.0, 0.0, vv]
+    else:
+        kind, cov = COV_UNKNOWN, [0.0] * 9
+    return {"timestamp": _fox_time(fix.t_mono_ns), "frame_id": "gps", "latitude": lat,
+            "longitude": lon, "altitude": alt if _finite(alt) else 0.0,
+            "position_covariance": cov, "position_covariance_type": kind}
+
+
+def nav_location_fix(est) -> dict | None:
+    """``foxglove.LocationFix`` of an estimate: covariance diag(e^2, n^2, d^2) of
+    ``pos_std_ned_m`` (DIAGONAL_KNOWN)."""
+    if not (_finite(est.lat_deg) and _finite(est.lon_deg)):
+        return None
+    n, e, d = (float(x) for x in est.pos_std_ned_m)
+    if all(math.isfinite(x) for x in (n, e, d)):
+        kind, cov = COV_DIAGONAL_KNOWN, [e * e, 0.0, 0.0, 0.0, n * n, 0.0, 0.0, 0.0, d * d]
+    else:
+        kind, cov = COV_UNKNOWN, [0.0] * 9
+    alt = est.alt_msl_m
+    return {"timestamp": _fox_time(est.t_mono_ns), "frame_id": "nav", "latitude": est.lat_deg,
+            "longitude": est.lon_deg, "altitude": alt if _finite(alt) else 0.0,
+            "position_covariance": cov, "position_covariance_type": kind}
+
+
+def nav_pose(est, origin: tuple[float, float, float]) -> dict | None:
+    """``foxglove.PoseInFrame`` in ``local_enu`` about ``origin`` (lat, lon, alt MSL)."""
+    from fusion.geodesy import geodetic_to_ned
+
+    vals = (est.lat_deg, est.lon_deg, est.alt_msl_m, *est.quat_wxyz)
+    if not all(_finite(float(v)) for v in vals):
+        return None
+    n, e, d = geodetic_to_ned(est.lat_deg, est.lon_deg, est.alt_msl_m, *origin)
+    w, x, y, z = quat_frd_ned_to_flu_enu(est.quat_wxyz)
+    return {"timestamp": _fox_time(est.t_mono_ns), "frame_id": POSE_FRAME_ID,
+            "pose": {"position": {"x": e, "y": n, "z": -d},
+                     "orientation": {"x": x, "y": y, "z": z, "w": w}}}
 
 
 # --- JSON encoding --------------------------------------------------------------------------
@@ -280,12 +482,35 @@ class McapRecorder:
         self,
         path: Path,
         *,
-        chunk_size: int = 256 * 1024,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
         compression: str | None = "zstd",
+        flush_interval_s: float | None = DEFAULT_FLUSH_INTERVAL_S,
+        max_bytes: int | None = None,
+        max_duration_s: float | None = None,
+        foxglove: bool = True,
+        pose_origin: tuple[float, float, float] | None = None,
     ) -> None:
+        """``flush_interval_s``: end the chunk once it spans this much log time (None: only
+        by ``chunk_size``). ``max_bytes`` / ``max_duration_s``: limits after which
+        ``rotation_due`` turns true (this class only reports it; :class:`RotatingRecorder`
+        acts on it). ``pose_origin``: (lat, lon, alt MSL) of ``/nav/pose``'s frame, default
+        the first state written."""
         path = Path(path)
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be one of zstd, lz4, none; got {compression!r}")
+        for name, v in (("flush_interval_s", flush_interval_s), ("max_bytes", max_bytes),
+                        ("max_duration_s", max_duration_s)):
+            if v is not None and not (isinstance(v, (int, float)) and v > 0):
+                raise ValueError(f"{name} must be None or > 0; got {v!r}")
+        self.flush_interval_ns = None if flush_interval_s is None else int(flush_interval_s * 1e9)
+        self.max_bytes = max_bytes
+        self.max_duration_ns = None if max_duration_s is None else int(max_duration_s * 1e9)
+        self.foxglove = foxglove
+        self.pose_origin = pose_origin
+        self.metadata: list[tuple[str, dict[str, str]]] = []  # as written, in order
+        self.first_log_time_ns: int | None = None
+        self.last_log_time_ns: int | None = None
+        self._chunk_start_ns: int | None = None  # log time of the open chunk's first message
         self.final_path = path if path.suffix == ".mcap" else path.with_name(path.name + ".mcap")
         self.tmp_path = self.final_path.with_name(self.final_path.name + TMP_SUFFIX)
         self.failed = False
@@ -304,11 +529,14 @@ class McapRecorder:
             self._writer = Writer(
                 self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression]
             )
-            self._writer.start(profile=MCAP_PROFILE, library="gps-ins-companion")
+            self._writer.start(profile=MCAP_PROFILE, library=MCAP_LIBRARY)
+            schema_ids: dict[str, int] = {}
             for topic, (name, schema) in SCHEMAS.items():
-                schema_id = self._writer.register_schema(
-                    name=name, encoding=SCHEMA_ENCODING, data=encode_json(schema)
-                )
+                schema_id = schema_ids.get(name)
+                if schema_id is None:
+                    schema_id = schema_ids[name] = self._writer.register_schema(
+                        name=name, encoding=SCHEMA_ENCODING, data=encode_json(schema)
+                    )
                 self._channels[topic] = self._writer.register_channel(
                     topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema_id
                 )
@@ -335,7 +563,9 @@ class McapRecorder:
                 self.dropped += 1
                 return False
             try:
-                self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+                md = {str(k): str(v) for k, v in data.items()}
+                self._writer.add_metadata(name, md)
+                self.metadata.append((name, md))
                 return True
             except OSError as e:
                 self._fail(e)
@@ -364,7 +594,48 @@ class McapRecorder:
                 self.last_bad_record = f"{topic}: {type(e).__name__}: {e}"
                 return False
             self.counts[topic] += 1
+            t = int(log_time_ns)
+            if self.first_log_time_ns is None:
+                self.first_log_time_ns = t
+            if self.last_log_time_ns is None or t > self.last_log_time_ns:
+                self.last_log_time_ns = t
+            if self._chunk_start_ns is None:
+                self._chunk_start_ns = t
+            elif self.flush_interval_ns is not None and \
+                    t - self._chunk_start_ns >= self.flush_interval_ns:
+                try:  # end the chunk: at most ~flush_interval_s is lost on a crash
+                    self._writer.flush()
+                    self._file.flush()
+                except OSError as e:
+                    self._fail(e)
+                self._chunk_start_ns = None
             return True
+
+    # -- rotation -----------------------------------------------------------------------
+    @property
+    def bytes_on_disk(self) -> int:
+        """Bytes handed to the file so far (whole chunks; the open chunk is not counted)."""
+        f = self._file
+        if f is None:
+            return self.final_path.stat().st_size if self.final_path.exists() else 0
+        try:
+            return f.tell()
+        except (OSError, ValueError):
+            return 0
+
+    @property
+    def duration_ns(self) -> int:
+        """Log time spanned by the messages written so far."""
+        if self.first_log_time_ns is None or self.last_log_time_ns is None:
+            return 0
+        return self.last_log_time_ns - self.first_log_time_ns
+
+    @property
+    def rotation_due(self) -> bool:
+        """``max_bytes`` on disk or ``max_duration_s`` of log time reached."""
+        if self.max_bytes is not None and self.bytes_on_disk >= self.max_bytes:
+            return True
+        return self.max_duration_ns is not None and self.duration_ns >= self.max_duration_ns
 
     def write_imu(self, sample, log_time_ns: int) -> bool:
         return self._write(TOPIC_IMU, _fields_of(sample), log_time_ns, sample.t_mono_ns)
@@ -373,12 +644,50 @@ class McapRecorder:
         return self._write(TOPIC_MAG, _fields_of(sample), log_time_ns, sample.t_mono_ns)
 
     def write_gps(self, fix, log_time_ns: int) -> bool:
-        return self._write(TOPIC_GPS, _fields_of(fix), log_time_ns, fix.t_mono_ns)
+        """``/gps/fix``, and ``/gps/location`` when the fix has a finite position."""
+        ok = self._write(TOPIC_GPS, _fields_of(fix), log_time_ns, fix.t_mono_ns)
+        if ok and self.foxglove:
+            loc = gps_location_fix(fix)
+            if loc is not None:
+                self._write(TOPIC_GPS_LOCATION, loc, log_time_ns, fix.t_mono_ns)
+        return ok
 
-    def write_state(self, est, log_time_ns: int) -> bool:
+    @staticmethod
+    def state_payload(est) -> dict:
+        """The ``/nav/state`` message of an estimate (its fields + derived accuracies)."""
         payload = _fields_of(est)
         payload.update(h_acc_m=est.h_acc_m, v_acc_m=est.v_acc_m, s_acc_m_s=est.s_acc_m_s)
-        return self._write(TOPIC_NAV, payload, log_time_ns, est.t_mono_ns)
+        return payload
+
+    def write_state(self, est, log_time_ns: int) -> bool:
+        """``/nav/state``, then ``/nav/location`` and ``/nav/pose`` (Foxglove)."""
+        ok = self._write(TOPIC_NAV, self.state_payload(est), log_time_ns, est.t_mono_ns)
+        if ok and self.foxglove:
+            loc = nav_location_fix(est)
+            if loc is not None:
+                self._write(TOPIC_NAV_LOCATION, loc, log_time_ns, est.t_mono_ns)
+                if self.pose_origin is None:
+                    alt = est.alt_msl_m if _finite(est.alt_msl_m) else 0.0
+                    self.pose_origin = (float(est.lat_deg), float(est.lon_deg), float(alt))
+                    self.write_pose_origin()
+                pose = nav_pose(est, self.pose_origin)
+                if pose is not None:
+                    self._write(TOPIC_NAV_POSE, pose, log_time_ns, est.t_mono_ns)
+        return ok
+
+    def write_no_state(self, log_time_ns: int, phase: str = "") -> bool:
+        """``/nav/none``: ``estimate()`` was computed and returned None."""
+        return self._write(TOPIC_NAV_NONE, {"phase": str(phase)}, log_time_ns, log_time_ns)
+
+    def write_pose_origin(self) -> bool:
+        """Metadata ``companion.pose_origin``: the geodetic origin of ``local_enu``."""
+        if self.pose_origin is None:
+            return False
+        lat, lon, alt = self.pose_origin
+        return self.write_metadata(POSE_ORIGIN_METADATA, {
+            "frame_id": POSE_FRAME_ID, "lat_deg": repr(float(lat)),
+            "lon_deg": repr(float(lon)), "alt_msl_m": repr(float(alt)),
+            "axes": "x east, y north, z up [m]; orientation body FLU -> ENU"})
 
     def write_mavlink(
         self, name: str, fields: dict, log_time_ns: int, endpoints: int | None = None
@@ -405,6 +714,7 @@ class McapRecorder:
             except OSError as e:
                 self._fail(e)
                 return False
+            self._chunk_start_ns = None
             return True
 
     # -- closing ------------------------------------------------------------------------
@@ -444,6 +754,169 @@ class McapRecorder:
         }
 
     def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class RotatingRecorder:
+    """``McapRecorder`` API over a sequence of files ``DIR/PREFIX-0001.mcap``, ``-0002``...
+
+    After each write, if the current file reached ``max_bytes`` (bytes on disk, so a file
+    may exceed it by one chunk plus its summary) or spans ``max_duration_s`` of log time,
+    it is closed (``.tmp`` renamed to ``.mcap``) and the next one is started; the metadata
+    written so far (the run's config, the pose origin) is written again at the start of
+    every new file, and ``/nav/pose`` keeps the first file's origin. ``reopen()`` (for
+    SIGHUP) does the same at once. A failed file (disk full...) is not rotated away from:
+    writes are dropped as in ``McapRecorder`` until ``reopen()``. Other keyword arguments
+    go to every ``McapRecorder``."""
+
+    def __init__(
+        self,
+        directory: Path,
+        prefix: str,
+        *,
+        max_bytes: int | None = None,
+        max_duration_s: float | None = None,
+        **recorder_kwargs: Any,
+    ) -> None:
+        self.directory = Path(directory)
+        self.prefix = prefix
+        self.max_bytes = max_bytes
+        self.max_duration_s = max_duration_s
+        self._kwargs = dict(recorder_kwargs)
+        self._lock = threading.RLock()
+        self.seq = 0
+        self.finished: list[dict] = []  # close() summaries of the files already rotated
+        self._closed = False
+        self.current = self._open(metadata=[], pose_origin=self._kwargs.pop("pose_origin",
+                                                                              None))
+
+    def path_for(self, seq: int) -> Path:
+        return self.directory / f"{self.prefix}-{seq:04d}.mcap"
+
+    def _open(self, metadata: list, pose_origin) -> McapRecorder:
+        self.seq += 1
+        rec = McapRecorder(self.path_for(self.seq), max_bytes=self.max_bytes,
+                           max_duration_s=self.max_duration_s, pose_origin=pose_origin,
+                           **self._kwargs)
+        for name, data in metadata:
+            rec.write_metadata(name, data)
+        return rec
+
+    def _rotate(self) -> None:
+        old = self.current
+        self.finished.append(old.close())
+        self.current = self._open(list(old.metadata), old.pose_origin)
+
+    def reopen(self) -> Path:
+        """Close the current file and start the next one (SIGHUP); returns its path."""
+        with self._lock:
+            if not self._closed:
+                self._rotate()
+            return self.current.final_path
+
+    def _after(self, ok: bool) -> bool:
+        cur = self.current
+        if not cur.failed and cur.rotation_due:
+            self._rotate()
+        return ok
+
+    # -- the McapRecorder API -------------------------------------------------------------
+    @property
+    def final_path(self) -> Path:
+        return self.current.final_path
+
+    @property
+    def tmp_path(self) -> Path:
+        return self.current.tmp_path
+
+    @property
+    def paths(self) -> list[Path]:
+        """Every file of the run so far, in order (the last one may still be open)."""
+        return [self.path_for(i) for i in range(1, self.seq + 1)]
+
+    @property
+    def failed(self) -> bool:
+        return self.current.failed
+
+    @property
+    def failure_reason(self) -> str | None:
+        return self.current.failure_reason
+
+    @property
+    def counts(self) -> Counter[str]:
+        total: Counter[str] = Counter()
+        for s in self.finished:
+            total.update(s["counts"])
+        total.update(self.current.counts)
+        return total
+
+    def write_metadata(self, name: str, data: dict[str, str]) -> bool:
+        with self._lock:
+            return self.current.write_metadata(name, data)
+
+    def _call(self, method: str, *args, **kwargs) -> bool:
+        with self._lock:
+            return self._after(getattr(self.current, method)(*args, **kwargs))
+
+    def write_imu(self, sample, log_time_ns: int) -> bool:
+        return self._call("write_imu", sample, log_time_ns)
+
+    def write_mag(self, sample, log_time_ns: int) -> bool:
+        return self._call("write_mag", sample, log_time_ns)
+
+    def write_gps(self, fix, log_time_ns: int) -> bool:
+        return self._call("write_gps", fix, log_time_ns)
+
+    def write_state(self, est, log_time_ns: int) -> bool:
+        return self._call("write_state", est, log_time_ns)
+
+    def write_no_state(self, log_time_ns: int, phase: str = "") -> bool:
+        return self._call("write_no_state", log_time_ns, phase)
+
+    def write_mavlink(self, name: str, fields: dict, log_time_ns: int,
+                      endpoints: int | None = None) -> bool:
+        return self._call("write_mavlink", name, fields, log_time_ns, endpoints)
+
+    def write_truth(self, truth: dict, log_time_ns: int) -> bool:
+        return self._call("write_truth", truth, log_time_ns)
+
+    def write_log(self, level: str, text: str, log_time_ns: int) -> bool:
+        return self._call("write_log", level, text, log_time_ns)
+
+    def flush(self) -> bool:
+        with self._lock:
+            return self.current.flush()
+
+    def close(self) -> dict:
+        """Close the current file; the summary of the whole run: ``path`` the last file,
+        ``paths`` all of them, ``counts`` summed, ``complete`` only if every file is."""
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self.finished.append(self.current.close())
+            return self.summary()
+
+    def summary(self) -> dict:
+        parts = self.finished if self._closed else [*self.finished, self.current.summary()]
+        counts: Counter[str] = Counter()
+        for s in parts:
+            counts.update(s["counts"])
+        failed = [s for s in parts if s["failed"]]
+        return {
+            "path": parts[-1]["path"],
+            "paths": [s["path"] for s in parts],
+            "counts": dict(counts),
+            "complete": self._closed and not failed,
+            "failed": bool(failed),
+            "failure_reason": failed[-1]["failure_reason"] if failed else None,
+            "dropped": sum(s["dropped"] for s in parts),
+            "bad_records": sum(s["bad_records"] for s in parts),
+        }
+
+    def __enter__(self) -> RotatingRecorder:
         return self
 
     def __exit__(self, *exc) -> None:

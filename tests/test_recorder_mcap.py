@@ -77,7 +77,9 @@ def write_some(rec: McapRecorder) -> None:
 
 
 EXPECTED = {"/imu/raw": 5, "/mag/raw": 3, "/gps/fix": 2, "/nav/state": 2,
-            "/mavlink/out": 1, "/sim/truth": 1, "/log": 1}
+            "/mavlink/out": 1, "/sim/truth": 1, "/log": 1,
+            # Foxglove channels derived by write_gps / write_state
+            "/gps/location": 2, "/nav/location": 2, "/nav/pose": 2}
 
 
 def test_round_trip_counts_schemas_json(tmp_path):
