@@ -1,0 +1,464 @@
+"""``companion replay``: run a fresh navigator over a recorded log, offline.
+
+The daemon writes each raw sample (``/imu/raw``, ``/mag/raw``, ``/gps/fix``) right after
+feeding it to the navigator, and ``/nav/state`` each time the navigator's ``estimate()``
+was computed (and was not None). Reading the records in file (write) order, not sorted
+by log time, therefore gives back the exact sequence of navigator calls: every raw
+sample is rebuilt exactly from its JSON (Python's json round-trips floats exactly;
+``time_utc`` is the ``datetime.isoformat()`` string the recorder wrote, parsed back by
+``datetime.fromisoformat`` to the identical aware UTC datetime, microseconds included),
+rotated by the recorded mounting and fed to a new navigator; at each recorded
+``/nav/state`` position (and each ``/nav/none``: an ``estimate()`` that gave None live)
+``estimate()`` is called and the replayed state is written to the
+output with the recorded log time. The output also gets the raw channels (re-encoded
+from the rebuilt samples: their bytes are checked against the recorded ones) and
+``/sim/truth``, plus the Foxglove channels the recorder derives.
+
+The configuration is the recorded one (MCAP metadata ``companion.config``), or
+``--config FILE``; ``--profile`` overrides the fusion profile. With the recorded profile
+and configuration, every replayed ``/nav/state`` payload must equal the recorded one
+byte for byte: the report says whether it did. The output is deterministic: the same
+inputs and configuration give the same bytes (no wall-clock time anywhere in the file).
+
+A truncated or unclosed log (``.mcap.tmp``) replays what it has: every whole chunk.
+Several files (the segments of a rotated run, in order) replay as one run.
+
+As in the daemon, IMU samples flagged ``UNTRUSTED_IMU_FLAGS`` (saturated/stuck) are
+not fused, and a ``gps-only`` state (the daemon's pass-through while the IMU is lost:
+``estimate()`` not called) is copied as recorded.
+
+Limit: a raw value that was non-finite was recorded as ``null``; an IMU/mag ``null`` is
+fed back as NaN (the navigator rejects it either way), a GPS ``null`` as None.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from mcap.records import Channel, Message, Metadata
+
+from companion.config import Config, config_from_dict, load_config
+from companion.logtools import WalkResult, run_subcommand, walk_records
+from companion.recorder import (
+    TOPIC_GPS,
+    TOPIC_IMU,
+    TOPIC_MAG,
+    TOPIC_NAV,
+    TOPIC_NAV_NONE,
+    TOPIC_TRUTH,
+    McapRecorder,
+    encode_json,
+)
+from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
+from companion.daemon import (
+    CALIBRATION_METADATA,
+    CONFIG_METADATA,
+    feed_sample,
+    make_navigator,
+    sensor_to_body_maps,
+)
+from fusion.calibration_fit import CalibrationSet
+from fusion.frames import mounting_matrix
+
+REPLAY_METADATA = "companion.replay"
+RAW_TOPICS = (TOPIC_IMU, TOPIC_MAG, TOPIC_GPS)
+PROFILES = ("paper", "robust")
+
+
+class ReplayError(Exception):
+    """The replay could not run (no input, unreadable config, bad profile)."""
+
+
+@dataclass
+class ReplayReport:
+    logs: list[Path]
+    out: Path
+    profile: str = ""
+    recorded_profile: str | None = None
+    config_source: str = ""  # "recorded", "file", "argument" or "default"
+    config_changed: bool = False  # the configuration used differs from the recorded one
+    fed: dict[str, int] = field(default_factory=dict)  # raw samples fed, per channel
+    states_recorded: int = 0  # /nav/state records in the input (estimate() calls)
+    states_written: int = 0  # replayed estimates written (estimate() not None)
+    states_none: int = 0  # positions where the replayed estimate() returned None
+    states_equal: int = 0  # replayed payload == recorded payload, byte for byte
+    states_different: int = 0
+    states_passthrough: int = 0  # "gps-only" states (IMU lost live): copied, not replayed
+    not_fused: int = 0  # IMU samples recorded but not fused (flagged saturated/stuck)
+    nones_recorded: int = 0  # /nav/none records: estimate() computed live and None
+    nones_different: int = 0  # ... where the replayed estimate() was not None
+    first_difference: str | None = None  # "state #i (log_time t): field a != b"
+    raw_reencode_mismatches: int = 0  # raw records whose rebuilt sample encodes differently
+    undecodable: int = 0  # raw/state records whose JSON could not be rebuilt (skipped)
+    complete: bool = True  # every input had its footer
+    stop_reasons: list[str] = field(default_factory=list)  # why a truncated input ended
+
+    @property
+    def comparable(self) -> bool:
+        """Same profile and configuration as recorded: states must be identical."""
+        return not self.config_changed and self.profile == (self.recorded_profile or self.profile)
+
+    @property
+    def identical(self) -> bool:
+        """Every recorded state was replayed and is byte-identical (and no raw mismatch)."""
+        return (self.states_equal == self.states_recorded == self.states_written
+                and self.nones_different == 0
+                and self.raw_reencode_mismatches == 0 and self.undecodable == 0)
+
+    def lines(self) -> list[str]:
+        out = [f"replayed {', '.join(str(p) for p in self.logs)} -> {self.out}",
+               f"profile {self.profile} (recorded: {self.recorded_profile or 'unknown'}), "
+               f"config {self.config_source}" + (" (changed)" if self.config_changed else "")]
+        if not self.complete:
+            out.append("input truncated: replayed every whole chunk ("
+                       + "; ".join(self.stop_reasons) + ")")
+        out.append("fed: " + ", ".join(f"{t} {self.fed.get(t, 0)}" for t in RAW_TOPICS)
+                   + (f" ({self.not_fused} IMU samples not fused: flagged)"
+                      if self.not_fused else ""))
+        if self.states_passthrough:
+            out.append(f"{self.states_passthrough} gps-only states (IMU lost live) copied")
+        out.append(f"states: {self.states_written} written at {self.states_recorded} recorded "
+                   f"positions ({self.states_none} None)"
+                   + (f"; {self.nones_recorded} recorded None calls "
+                      f"({self.nones_different} not None)" if self.nones_recorded else ""))
+        if self.comparable:
+            verdict = "IDENTICAL" if self.identical else "DIFFERENT"
+            out.append(f"vs recorded: {verdict}: {self.states_equal} equal, "
+                       f"{self.states_different} different"
+                       + (f"; first: {self.first_difference}" if self.first_difference else ""))
+        else:
+            out.append(f"vs recorded (profile/config changed): {self.states_equal} equal, "
+                       f"{self.states_different} different")
+        if self.raw_reencode_mismatches or self.undecodable:
+            out.append(f"raw: {self.raw_reencode_mismatches} re-encoding mismatches, "
+                       f"{self.undecodable} undecodable records")
+        return out
+
+
+# --- rebuilding the samples -------------------------------------------------------------
+def _f(v: Any) -> Any:
+    """A recorded IMU/mag number: null (non-finite when recorded) -> NaN, else as is."""
+    return float("nan") if v is None else v
+
+
+def _vec_f(v: Sequence) -> tuple:
+    return tuple(_f(x) for x in v)
+
+
+def parse_time_utc(v: str | None) -> datetime | None:
+    """The recorder's ``datetime.isoformat()`` string back to the identical datetime."""
+    return None if v is None else datetime.fromisoformat(v)
+
+
+def imu_from_json(d: dict) -> ImuSample:
+    return ImuSample(t_mono_ns=d["t_mono_ns"], accel_m_s2=_vec_f(d["accel_m_s2"]),
+                     gyro_rad_s=_vec_f(d["gyro_rad_s"]), temp_c=_f(d["temp_c"]),
+                     flags=ImuFlags(d["flags"]), seq=d["seq"])
+
+
+def mag_from_json(d: dict) -> MagSample:
+    return MagSample(t_mono_ns=d["t_mono_ns"], mag_ut=_vec_f(d["mag_ut"]),
+                     flags=ImuFlags(d["flags"]))
+
+
+def gps_from_json(d: dict) -> GpsFix:
+    ft = d["fix_type"]
+    vel = d.get("vel_ned_m_s")
+    return GpsFix(
+        t_mono_ns=d["t_mono_ns"],
+        time_utc=parse_time_utc(d.get("time_utc")),
+        fix_type=GpsFixType(ft) if ft in GpsFixType._value2member_map_ else ft,
+        lat_deg=d.get("lat_deg"), lon_deg=d.get("lon_deg"), alt_msl_m=d.get("alt_msl_m"),
+        geoid_sep_m=d.get("geoid_sep_m"),
+        vel_ned_m_s=None if vel is None else tuple(vel),
+        speed_m_s=d.get("speed_m_s"), course_deg=d.get("course_deg"),
+        satellites=d.get("satellites"), hdop=d.get("hdop"), vdop=d.get("vdop"),
+        h_acc_m=d.get("h_acc_m"), v_acc_m=d.get("v_acc_m"), s_acc_m_s=d.get("s_acc_m_s"),
+        source=d.get("source", ""),
+    )
+
+
+_REBUILD = {TOPIC_IMU: imu_from_json, TOPIC_MAG: mag_from_json, TOPIC_GPS: gps_from_json}
+
+
+# --- the navigator, as the daemon builds and feeds it -----------------------------------
+GPS_ONLY_PROFILE = "gps-only"  # the daemon's pass-through estimate while the IMU is lost
+
+
+def state_from_json(d: dict):
+    """A recorded ``/nav/state`` back to the ``NavEstimate`` (exact, as the raw samples)."""
+    from fusion.estimate import NavEstimate
+
+    names = {f.name for f in dataclasses.fields(NavEstimate)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+    kw["time_utc"] = parse_time_utc(kw.get("time_utc"))
+    return NavEstimate(**kw)
+
+
+def _config_json(cfg: Config) -> str:
+    return json.dumps(dataclasses.asdict(cfg), sort_keys=True)
+
+
+def _first_difference(recorded: bytes, replayed: bytes) -> str:
+    try:
+        a, b = json.loads(recorded), json.loads(replayed)
+    except ValueError:
+        return "payload not JSON"
+    for k in sorted(set(a) | set(b)):
+        if a.get(k, "<absent>") != b.get(k, "<absent>"):
+            return f"{k}: recorded {a.get(k, '<absent>')!r} != replayed {b.get(k, '<absent>')!r}"
+    return "same values, different bytes"
+
+
+def _records(logs: Iterable[Path], report: ReplayReport):
+    """(kind, payload) over every input in order: ("metadata", Metadata) or
+    ("message", (topic, Message))."""
+    for log in logs:
+        walk = WalkResult()
+        channels: dict[int, Channel] = {}
+        with open(log, "rb") as f:
+            for record in walk_records(f, walk):
+                if isinstance(record, Channel):
+                    channels.setdefault(record.id, record)
+                elif isinstance(record, Metadata):
+                    yield "metadata", record
+                elif isinstance(record, Message):
+                    ch = channels.get(record.channel_id)
+                    if ch is not None:
+                        yield "message", (ch.topic, record)
+        if walk.header is None:
+            raise ReplayError(f"{log}: not an MCAP file ({walk.stop_error or 'empty'})")
+        if not walk.footer:
+            report.complete = False
+            report.stop_reasons.append(f"{log.name}: {walk.stop_error or 'end of file'}")
+
+
+# --- replay -------------------------------------------------------------------------------
+def replay(
+    log: Path | Sequence[Path],
+    out: Path,
+    *,
+    profile: str | None = None,
+    config: Config | None = None,
+    config_source: str | None = None,
+) -> ReplayReport:
+    """Replay ``log`` (one file, or the ordered segments of one run) into ``out``.
+
+    ``config``: the configuration to use instead of the recorded one (``config_source``
+    names where it came from, for the report). ``profile``: "paper" or "robust",
+    overriding the configuration's fusion profile."""
+    logs = [Path(log)] if isinstance(log, (str, Path)) else [Path(p) for p in log]
+    if not logs:
+        raise ReplayError("no input log")
+    for p in logs:
+        if not p.is_file():
+            raise ReplayError(f"{p}: no such file")
+    if profile is not None and profile not in PROFILES:
+        raise ReplayError(f"profile must be one of {', '.join(PROFILES)}; got {profile!r}")
+    out = Path(out)
+    out_final = out if out.suffix == ".mcap" else out.with_name(out.name + ".mcap")
+    if any(out_final.resolve() == p.resolve() for p in logs):
+        raise ReplayError("output must differ from the input")
+    report = ReplayReport(logs=logs, out=out_final)
+
+    recorded_cfg: Config | None = None
+    recorded_json: str | None = None
+    nav = maps = rec = None
+    calibration = None  # the recorded installation calibration (metadata), if any
+
+    def start() -> None:
+        nonlocal nav, maps, rec
+        if config is not None:
+            cfg, report.config_source = config, config_source or "argument"
+        elif recorded_cfg is not None:
+            cfg, report.config_source = recorded_cfg, "recorded"
+        else:
+            cfg, report.config_source = Config(), "default (no recorded config)"
+        if profile is not None:
+            cfg = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion,
+                                                                      profile=profile))
+        report.profile = cfg.fusion.profile
+        report.recorded_profile = recorded_cfg.fusion.profile if recorded_cfg else None
+        used_json = _config_json(cfg)
+        report.config_changed = recorded_json is None or used_json != recorded_json
+        maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), calibration)
+        nav = make_navigator(cfg)
+        rec = McapRecorder(out_final)
+        if rec.failed:
+            raise ReplayError(f"{out_final}: {rec.failure_reason}")
+        from companion import __version__
+
+        rec.write_metadata(CONFIG_METADATA, {"config_json": used_json,
+                                             "companion_version": __version__})
+        rec.write_metadata(REPLAY_METADATA, {
+            "source": ",".join(p.name for p in logs),
+            "profile": cfg.fusion.profile,
+            "config_source": report.config_source,
+        })
+
+    fed = {t: 0 for t in RAW_TOPICS}
+    try:
+        for kind, payload in _records(logs, report):
+            if kind == "metadata":
+                if payload.name == CALIBRATION_METADATA and nav is None:
+                    text = payload.metadata.get("calibration_json", "")
+                    calibration = CalibrationSet.from_dict(json.loads(text)) if text else None
+                if payload.name == CONFIG_METADATA and recorded_cfg is None and nav is None:
+                    recorded_json = payload.metadata.get("config_json")
+                    try:
+                        recorded_cfg = config_from_dict(json.loads(recorded_json))
+                    except Exception as e:  # noqa: BLE001 - reported, replay can go on
+                        if config is None:
+                            raise ReplayError(f"recorded config unreadable: {e}") from e
+                continue
+            topic, msg = payload
+            if topic not in _REBUILD and topic not in (TOPIC_NAV, TOPIC_NAV_NONE,
+                                                       TOPIC_TRUTH):
+                continue
+            if nav is None:
+                start()
+            if topic in _REBUILD:
+                try:
+                    item = _REBUILD[topic](json.loads(msg.data))
+                except (ValueError, KeyError, TypeError):
+                    report.undecodable += 1
+                    continue
+                if feed_sample(nav, maps, item):
+                    fed[topic] += 1
+                else:
+                    report.not_fused += 1
+                before = rec.counts[topic]
+                getattr(rec, {TOPIC_IMU: "write_imu", TOPIC_MAG: "write_mag",
+                              TOPIC_GPS: "write_gps"}[topic])(item, msg.log_time)
+                if rec.counts[topic] == before:  # pragma: no cover - writer refused
+                    report.undecodable += 1
+                if _reencode(topic, item) != msg.data:
+                    report.raw_reencode_mismatches += 1
+            elif topic == TOPIC_NAV:
+                report.states_recorded += 1
+                try:
+                    recorded = json.loads(msg.data)
+                except ValueError:
+                    recorded = {}
+                if recorded.get("profile") == GPS_ONLY_PROFILE:
+                    # IMU lost live: the daemon did not call estimate() but passed the GPS
+                    # through; copied as recorded (IMU health is not in the log).
+                    rec.write_state(state_from_json(recorded), msg.log_time)
+                    report.states_passthrough += 1
+                    report.states_written += 1
+                    report.states_equal += 1
+                    continue
+                est = nav.estimate()
+                if est is None:
+                    report.states_none += 1
+                    report.states_different += 1
+                    if report.first_difference is None:
+                        report.first_difference = (f"state #{report.states_recorded} "
+                                                   f"(log_time {msg.log_time}): replayed None")
+                    continue
+                rec.write_state(est, msg.log_time)
+                report.states_written += 1
+                data = encode_json(McapRecorder.state_payload(est))
+                if data == msg.data:
+                    report.states_equal += 1
+                else:
+                    report.states_different += 1
+                    if report.first_difference is None:
+                        report.first_difference = (
+                            f"state #{report.states_recorded} (log_time {msg.log_time}): "
+                            + _first_difference(msg.data, data))
+            elif topic == TOPIC_NAV_NONE:  # estimate() was computed live and was None
+                report.nones_recorded += 1
+                est = nav.estimate()
+                if est is None:
+                    rec.write_no_state(msg.log_time, nav.status.phase)
+                else:
+                    report.nones_different += 1
+                    if report.first_difference is None:
+                        report.first_difference = (f"/nav/none (log_time {msg.log_time}): "
+                                                   "replayed an estimate")
+            else:  # /sim/truth, copied as recorded
+                try:
+                    truth = json.loads(msg.data)
+                except ValueError:
+                    continue
+                rec.write_truth(truth, msg.log_time)
+        if nav is None:
+            start()  # no message at all: an empty output, still a valid MCAP
+    finally:
+        if rec is not None:
+            summary = rec.close()
+            if summary["failed"]:
+                raise ReplayError(f"{out_final}: {summary['failure_reason']}")
+    report.fed = fed
+    return report
+
+
+def _reencode(topic: str, item) -> bytes:
+    return encode_json({f.name: getattr(item, f.name) for f in dataclasses.fields(item)})
+
+
+# --- command line -------------------------------------------------------------------------
+def _cmd_replay(args) -> int:
+    cfg = None
+    source = None
+    if args.config:
+        from companion.config import ConfigError
+
+        try:
+            cfg = load_config(args.config)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        source = f"file {args.config}"
+    try:
+        report = replay([Path(p) for p in args.logs], Path(args.output), profile=args.profile,
+                        config=cfg, config_source=source)
+    except (ReplayError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    for line in report.lines():
+        print(line)
+    if args.check and not (report.comparable and report.identical):
+        return 2
+    return 0
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``replay LOG.mcap [LOG2.mcap ...] [--config FILE] [--profile paper|robust]
+    -o OUT.mcap`` on an ``add_subparsers()`` object; the command is ``args.func``."""
+    p = subparsers.add_parser(
+        "replay", help="re-run the navigator over a recorded log",
+        description="Feed the raw samples of a recorded MCAP log (in file order) to a fresh "
+                    "navigator and write the replayed /nav/state at each recorded position. "
+                    "With the recorded profile and config the states must be identical.")
+    p.add_argument("logs", nargs="+", metavar="LOG.mcap",
+                   help="the log (several: the segments of one rotated run, in order)")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="TOML config to use instead of the one recorded in the log")
+    p.add_argument("--profile", choices=PROFILES, default=None,
+                   help="fusion profile (default: the config's)")
+    p.add_argument("-o", "--output", metavar="OUT.mcap", required=True, help="output log")
+    p.add_argument("--check", action="store_true",
+                   help="exit 2 unless every replayed state equals the recorded one")
+    p.set_defaults(func=_cmd_replay)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m companion.replay LOG.mcap -o OUT.mcap``."""
+    return run_subcommand(add_parser, "replay", argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["ReplayError", "ReplayReport", "add_parser", "main", "replay"]
