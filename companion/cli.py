@@ -68,11 +68,13 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     r.add_argument("--check", action="store_true", help="validate the config and devices, then exit")
 
-    from companion import gps_decode, logtools, review
+    from companion import calibrate, gps_decode, logtools, replay, review
 
+    calibrate.add_parser(sub)
     gps_decode.add_parser(sub)
     logtools.add_parser(sub)
     review.add_parser(sub)
+    replay.add_parser(sub)
     return p
 
 
@@ -112,6 +114,7 @@ def _install_signals(daemon) -> None:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGHUP, lambda signum, frame: daemon.request_reopen())  # logrotate-style
 
 
 def _print_status(line: str) -> None:

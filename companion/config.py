@@ -85,6 +85,8 @@ class HealthConfig:
 class LogConfig:
     enabled: bool = True
     dir: str = "/var/lib/gps-ins-companion/logs"
+    max_bytes: int = 256 * 1024 * 1024  # a new file after this size
+    max_duration_s: float = 3600.0  # or after this long
 
 
 @dataclass(frozen=True)
@@ -133,6 +135,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "mavlink.gps_input_rate_hz": (1.0, 20.0),
     "mavlink.heartbeat_rate_hz": (0.1, 10.0),
     "sim.gps_rate_hz": (1.0, 10.0),
+    "log.max_bytes": (1024 * 1024, 1 << 40),
+    "log.max_duration_s": (10.0, 7 * 86400.0),
 }
 
 

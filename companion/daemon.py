@@ -39,7 +39,8 @@ STATUS_PERIOD_NS = 1_000_000_000
 TRUTH_PERIOD_NS = 50_000_000
 HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
-CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)  # simulator truth recorded at 20 Hz (demo only)
+CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)
+CALIBRATION_METADATA = "companion.calibration"  # the installation calibration in force  # simulator truth recorded at 20 Hz (demo only)
 
 
 @dataclass
@@ -70,6 +71,40 @@ def horizontal_error_m(lat_deg, lon_deg, lat_ref_deg, lon_ref_deg) -> float:
 
     n, e, _ = geodetic_to_ned(lat_deg, lon_deg, 0.0, lat_ref_deg, lon_ref_deg, 0.0)
     return math.hypot(n, e)
+
+
+def make_navigator(cfg: Config):
+    """The navigator of ``cfg.fusion.profile`` with the configured settings."""
+    f = cfg.fusion
+    if f.profile == "robust":
+        from fusion.robust import RobustNavigator, RobustSettings
+
+        return RobustNavigator(
+            RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
+                           gps_latency_s=f.gps_latency_s)
+        )
+    from fusion.navigator import PaperNavigator, PaperSettings
+
+    return PaperNavigator(
+        PaperSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg)
+    )
+
+
+def feed_sample(nav, maps, item) -> bool:
+    """One sample into the navigator, in body axes through ``maps`` (``sensor_to_body_maps``);
+    False for an IMU sample flagged untrusted (saturated or stuck), which is not fused.
+    The daemon and ``companion replay`` both feed through here."""
+    (acc_A, acc_c), (gyr_A, gyr_c), (mag_A, mag_c) = maps
+    if isinstance(item, ImuSample):
+        if item.flags & UNTRUSTED_IMU_FLAGS:
+            return False
+        nav.on_imu(item.t_mono_ns, acc_A @ np.asarray(item.accel_m_s2) - acc_c,
+                   gyr_A @ np.asarray(item.gyro_rad_s) - gyr_c)
+    elif isinstance(item, MagSample):
+        nav.on_mag(item.t_mono_ns, mag_A @ np.asarray(item.mag_ut) - mag_c)
+    elif isinstance(item, GpsFix):
+        nav.on_gps(item)
+    return True
 
 
 def load_calibration(path: str):
@@ -142,13 +177,12 @@ class Daemon:
         self.clock_ns = clock_ns
         self.status_out = status_out
         self.stop_event = threading.Event()
+        self.reopen_requested = False  # SIGHUP: start a new log file from the loop
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX_SAMPLES)
         self.dropped = 0
         self._threads: list[threading.Thread] = []
         self.calibration, self.calibration_error = load_calibration(cfg.fusion.calibration_file)
-        self._accel_map, self._gyro_map, self._mag_map = sensor_to_body_maps(
-            mounting_matrix(cfg.imu.mounting), self.calibration
-        )
+        self._maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), self.calibration)
         self.summary = RunSummary()
         if notifier is None:
             from companion.sdnotify import Notifier
@@ -186,21 +220,6 @@ class Daemon:
             port = self.cfg.gps.port
         return GpsSerialSource(port, baudrate=self.cfg.gps.baudrate, clock_ns=self.clock_ns)
 
-    def _make_navigator(self):
-        f = self.cfg.fusion
-        if f.profile == "robust":
-            from fusion.robust import RobustNavigator, RobustSettings
-
-            return RobustNavigator(
-                RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
-                               gps_latency_s=f.gps_latency_s)
-            )
-        from fusion.navigator import PaperNavigator, PaperSettings
-
-        return PaperNavigator(
-            PaperSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg)
-        )
-
     def _make_bridge(self):
         from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint, SigningConfig
 
@@ -232,12 +251,17 @@ class Daemon:
     def _make_recorder(self):
         if not self.cfg.log.enabled:
             return None
-        from companion.recorder import McapRecorder
+        from companion.recorder import RotatingRecorder
 
-        d = Path(self.cfg.log.dir)
-        d.mkdir(parents=True, exist_ok=True)
+        lc = self.cfg.log
+        d = Path(lc.dir)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # navigation goes on without a log; the health check says so
+            log.error("cannot create log directory %s: %s", d, exc)
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        return McapRecorder(d / f"companion-{stamp}.mcap")
+        return RotatingRecorder(d, f"companion-{stamp}", max_bytes=lc.max_bytes,
+                                max_duration_s=lc.max_duration_s)
 
     # -- plumbing -----------------------------------------------------------------------
     def _emit(self, sample) -> None:
@@ -260,18 +284,27 @@ class Daemon:
     def stop(self) -> None:
         self.stop_event.set()
 
+    def request_reopen(self) -> None:
+        """Signal-safe: the fusion loop closes the current log and opens the next."""
+        self.reopen_requested = True
+
     # -- the loop -----------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> RunSummary:
         imu = self._make_imu()
         imu.open()
         gps = self._make_gps()
-        nav = self._make_navigator()
+        nav = make_navigator(self.cfg)
         bridge = self._make_bridge()
         rec = self._make_recorder()
         if rec is not None:
             rec.write_metadata(CONFIG_METADATA, {
                 "config_json": json.dumps(dataclasses.asdict(self.cfg), sort_keys=True),
                 "companion_version": __version__,
+            })
+            rec.write_metadata(CALIBRATION_METADATA, {
+                "calibration_json": "" if self.calibration is None else json.dumps(
+                    self.calibration.to_dict(), sort_keys=True),
+                "missing_reason": self.calibration_error or "",
             })
         self.summary.log_path = rec.final_path if rec is not None else None
 
@@ -300,9 +333,7 @@ class Daemon:
         last_est: list = [None]  # the latest estimate computed (for the status line)
         last_fix: list = [None]  # the latest fix with a position (GPS-only degraded mode)
         fix_meta = FixMeta()
-        accel_A, accel_c = self._accel_map
-        gyro_A, gyro_c = self._gyro_map
-        mag_A, mag_c = self._mag_map
+        maps = self._maps
         s = self.summary
 
         def estimate():
@@ -310,6 +341,8 @@ class Daemon:
             navigator's output is computed (and recorded) at the rate it is sent."""
             if health.imu_ok or last_fix[0] is None:
                 est = nav.estimate()
+                if est is None and rec:  # recorded too, so a replay makes the same call
+                    rec.write_no_state(self.clock_ns(), nav.status.phase)
             else:  # IMU lost: the navigator stands still; pass the GPS through, no attitude
                 est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta)
             last_est[0] = est
@@ -333,24 +366,18 @@ class Daemon:
                     if isinstance(item, ImuSample):
                         s.imu_samples += 1
                         health.on_imu(recv_ns)
-                        if item.flags & UNTRUSTED_IMU_FLAGS:
+                        if not feed_sample(nav, maps, item):
                             s.imu_rejected += 1  # recorded, not fused: a clipped or stuck axis lies
-                        else:
-                            nav.on_imu(
-                                item.t_mono_ns,
-                                accel_A @ np.asarray(item.accel_m_s2) - accel_c,
-                                gyro_A @ np.asarray(item.gyro_rad_s) - gyro_c,
-                            )
                         if rec:
                             rec.write_imu(item, recv_ns)
                     elif isinstance(item, MagSample):
                         s.mag_samples += 1
-                        nav.on_mag(item.t_mono_ns, mag_A @ np.asarray(item.mag_ut) - mag_c)
+                        feed_sample(nav, maps, item)
                         if rec:
                             rec.write_mag(item, recv_ns)
                     elif isinstance(item, GpsFix):
                         s.gps_fixes += 1
-                        nav.on_gps(item)
+                        feed_sample(nav, maps, item)
                         if item.has_position and fix_meta.observe(item):
                             last_fix[0] = item
                             health.on_position_fix(recv_ns)
@@ -391,8 +418,14 @@ class Daemon:
                     ):
                         self._report_event(event, now, bridge, rec)
 
+                if self.reopen_requested and rec is not None:
+                    self.reopen_requested = False
+                    log.info("SIGHUP: log continues in %s", rec.reopen())
+
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
+                    if rec is not None:
+                        rec.flush()  # a quiet second still reaches the disk
                     line = self._status_line(now, t_start, last_est[0], nav, s, last_sent,
                                              None if score is None else score.last)
                     last_sent = dict(s.sent)

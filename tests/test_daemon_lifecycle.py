@@ -77,3 +77,33 @@ def test_watchdog_pid_of_another_process_disables_the_pings():
     assert Notifier({"NOTIFY_SOCKET": "/x", "WATCHDOG_USEC": "100", "WATCHDOG_PID": "1"}).watchdog_usec == 0
     assert Notifier({"NOTIFY_SOCKET": "/x", "WATCHDOG_USEC": "100"}).watchdog_usec == 100
     assert not Notifier({}).enabled and Notifier({}).ready() is False
+
+
+def test_sighup_starts_a_new_log_file_and_both_are_whole(tmp_path):
+    from mcap.reader import make_reader
+
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen(
+        companion_cmd("demo", "--duration", "600", "--endpoint", f"udpout:127.0.0.1:{free_udp_port()}",
+                      "--log-dir", str(logs)),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        time.sleep(6.0)
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(4.0)
+        assert proc.poll() is None  # SIGHUP does not stop the daemon
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    files = sorted(logs.glob("*.mcap"))
+    assert len(files) == 2 and not list(logs.glob("*.tmp")), files
+    for path in files:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            topics = {c.topic for _, c, _ in reader.iter_messages(topics=["/imu/raw", "/gps/fix"])}
+            assert topics == {"/imu/raw", "/gps/fix"}
+            assert "companion.config" in {m.name for m in reader.iter_metadata()}
