@@ -26,6 +26,12 @@ demo: $(STAMP)
 test: $(DEVSTAMP)
 	$(PY) -m pytest -q
 
+# Speed, latency and accuracy benchmarks beside their peers (imufusion, ahrs, VQF): one
+# table, JSON in benchmarks/results/latest.json. Not part of `make test`.
+bench: $(DEVSTAMP)
+	$(PY) -m pip install --quiet -e '.[dev,bench]'
+	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(PY) -m benchmarks.run_all
+
 clean:
 	rm -rf $(VENV) logs .pytest_cache
 

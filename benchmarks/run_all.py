@@ -1,0 +1,247 @@
+"""All benchmarks, one table, JSON in ``benchmarks/results/latest.json``.
+
+    python -m benchmarks.run_all [--quick] [--out PATH]
+
+Runs ``benchmarks.speed``, ``benchmarks.daemon_load`` (100 Hz and 1 kHz IMU, 10 Hz GPS),
+``benchmarks.latency`` (same rates) and, when their data are present under
+/work/shared/datasets, the accuracy benchmarks ``benchmarks.attitude_broad`` and
+``benchmarks.comma2k19``. Replay throughput is a row only once ``companion replay
+--help`` exits 0 (checked at run time); until then it is marked "not available yet".
+
+Each row: name, value, unit, target, pass/fail ("-" when the issue sets no target), and
+the command that reproduces it. Full (default): daemon runs of 30 s, latency runs of
+20 s, 5 speed repetitions; ``--quick``: 10 s, 10 s, 3 repetitions, one BROAD trial.
+Both finish well under 10 minutes on a 2-core machine (full: ~3-4 min).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+DATA = Path(os.environ.get("BENCH_DATA_DIR", "/work/shared/datasets"))
+PY = "python"
+
+
+def _row(name, value, unit, target="-", ok=None, cmd="", note="") -> dict:
+    return {"name": name, "value": value, "unit": unit, "target": target,
+            "pass": "-" if ok is None else ("PASS" if ok else "FAIL"), "command": cmd, "note": note}
+
+
+def machine() -> dict:
+    model = ""
+    try:
+        for ln in Path("/proc/cpuinfo").read_text().splitlines():
+            if ln.startswith("model name"):
+                model = ln.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"nproc": os.cpu_count(), "cpu": model, "python": platform.python_version(),
+            "platform": platform.platform(), "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE")}
+
+
+def speed_rows(reps: int) -> tuple[list[dict], dict]:
+    from benchmarks import speed
+
+    res = speed.run(reps=reps)
+    r, q = res["results"], res["ratios"]
+    cmd = f"{PY} -m benchmarks.speed --reps {reps}"
+    rows = []
+    for name, unit_note in (("mahony_update", ""), ("paper_on_imu", ""), ("robust_on_imu", ""),
+                            ("imufusion", "reference (C)"), ("ahrs_madgwick", "reference (numpy)"),
+                            ("ekf_predict", ""), ("ekf_predict_cov10", ""), ("ekf_gps_update", "per fix"),
+                            ("paper_kf_predict", ""), ("paper_kf_update", "per fix"),
+                            ("daemon_mount_matmul", ""), ("recorder_write_imu", "")):
+        if name in r:
+            unit = "us/fix" if unit_note == "per fix" else "us/sample"
+            rows.append(_row(f"speed {name}", round(r[name]["us_per_sample"], 2), unit,
+                             cmd=cmd + f" --case {name}", note=unit_note or r[name]["what"]))
+    if "mahony_vs_imufusion" in q:
+        v = q["mahony_vs_imufusion"]
+        rows.append(_row("attitude update cost / imufusion", round(v, 2), "x", "<= 5", v <= 5.0, cmd))
+    if "ahrs_vs_mahony" in q:
+        v = q["ahrs_vs_mahony"]
+        rows.append(_row("ahrs Madgwick cost / attitude update", round(v, 2), "x", ">= 5", v >= 5.0, cmd))
+    if "paper_on_imu_vs_imufusion" in q:
+        rows.append(_row("paper on_imu (whole) / imufusion", round(q["paper_on_imu_vs_imufusion"], 2), "x",
+                         cmd=cmd, note="whole navigator step, not only attitude: informational"))
+    if "ahrs_vs_paper_on_imu" in q:
+        rows.append(_row("ahrs Madgwick / paper on_imu (whole)", round(q["ahrs_vs_paper_on_imu"], 2), "x",
+                         cmd=cmd, note="informational"))
+    return rows, res
+
+
+def load_rows(duration: float) -> tuple[list[dict], dict]:
+    from benchmarks import daemon_load
+
+    res = daemon_load.run(duration_s=duration, rates=(100.0, 1000.0), gps_rate_hz=10.0)
+    rows = []
+    for r in res["runs"]:
+        hz = int(r["imu_rate_hz"])
+        cmd = f"{PY} -m benchmarks.daemon_load --duration {duration:g} --imu-rate {hz}"
+        tgt = hz >= 1000
+        rows.append(_row(f"daemon CPU steady @{hz} Hz (whole process, incl. sim)", _r(r["cpu_pct_steady"]),
+                         "% of 1 core", "<= 10" if tgt else "-",
+                         (r["cpu_pct_steady"] or 1e9) <= 10.0 if tgt else None, cmd,
+                         "threads: " + ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["steady_threads_cpu_pct"].items()))))
+        rows.append(_row(f"daemon CPU steady @{hz} Hz (daemon only, sim removed)",
+                         _r(r["steady_daemon_only_cpu_pct"]), "% of 1 core", "<= 10" if tgt else "-",
+                         (r["steady_daemon_only_cpu_pct"] or 1e9) <= 10.0 if tgt else None, cmd,
+                         "sim-gps thread and SimI2CBus share of the imu thread subtracted"))
+        rows.append(_row(f"daemon CPU whole run @{hz} Hz (incl. start-up)", _r(r["cpu_pct_total"]),
+                         "% of 1 core", cmd=cmd, note=f"wait4 rusage over {r['wall_s']:.1f} s wall"))
+        rows.append(_row(f"daemon dropped samples @{hz} Hz", r["dropped"], "samples", "0",
+                         r["dropped"] == 0, cmd))
+        rows.append(_row(f"daemon IMU received/expected @{hz} Hz", _r(r["imu_ratio"], 4), "ratio", "-", None, cmd,
+                         f"{r['imu_received']}/{r['imu_expected']}"))
+        rows.append(_row(f"daemon peak RSS @{hz} Hz", _r(r["peak_rss_mib"], 1), "MiB", cmd=cmd))
+    return rows, res
+
+
+def latency_rows(duration: float) -> tuple[list[dict], dict]:
+    from benchmarks import latency
+
+    res = latency.run(duration_s=duration, rates=(100.0, 1000.0))
+    rows = []
+    for r in res["runs"]:
+        hz = int(r["imu_rate_hz"])
+        cmd = f"{PY} -m benchmarks.latency --duration {duration:g} --imu-rate {hz}"
+        for name, parts in r["messages"].items():
+            tgt = latency.TARGET_P99_MS[name]
+            e = parts["e2e"]
+            if e["n"] == 0:
+                rows.append(_row(f"latency {name} e2e p99 @{hz} Hz", None, "ms", f"<= {tgt:g}", False, cmd,
+                                 "no matched message"))
+                continue
+            rows.append(_row(f"latency {name} e2e p50 @{hz} Hz", _r(e["p50_ms"], 3), "ms", cmd=cmd,
+                             note=f"n={e['n']}"))
+            rows.append(_row(f"latency {name} e2e p99 @{hz} Hz", _r(e["p99_ms"], 3), "ms", f"<= {tgt:g}",
+                             e["p99_ms"] <= tgt, cmd, "IMU sample instant -> receipt: includes FIFO batching"))
+            rows.append(_row(f"latency {name} e2e max @{hz} Hz", _r(e["max_ms"], 3), "ms", cmd=cmd))
+            c = parts["compute_to_wire"]
+            rows.append(_row(f"latency {name} compute->wire p99 @{hz} Hz", _r(c["p99_ms"], 3), "ms", cmd=cmd,
+                             note="estimate computed -> receipt (daemon output path only)"))
+    return rows, res
+
+
+def accuracy_rows(quick: bool) -> tuple[list[dict], dict]:
+    rows: list[dict] = []
+    out: dict = {}
+    broad = sorted(glob.glob(str(DATA / "broad" / "*.hdf5")))
+    if broad:
+        files = broad[:1] if quick else broad
+        cmd = [sys.executable, "-m", "benchmarks.attitude_broad", *files]
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+        recs = [json.loads(ln) for ln in p.stdout.splitlines() if ln.startswith("{")]
+        out["attitude_broad"] = recs
+        shown = f"{PY} -m benchmarks.attitude_broad " + " ".join(files)
+        for prof in ("paper", "robust", "vqf"):
+            v = [x["total_deg"] for x in recs if x.get("profile") == prof]
+            if v:
+                rows.append(_row(f"BROAD attitude total RMSE {prof} (mean of {len(v)} trials)",
+                                 round(statistics.fmean(v), 3), "deg", cmd=shown))
+        if p.returncode != 0:
+            rows.append(_row("BROAD attitude", None, "", cmd=shown, note="failed: " + p.stderr.strip()[-200:]))
+    else:
+        rows.append(_row("BROAD attitude", None, "", note="data not present: skipped"))
+    c2k = DATA / "comma2k19_example1"
+    if c2k.is_dir():
+        cmd = [sys.executable, "-m", "benchmarks.comma2k19", str(c2k)]
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+        recs = [json.loads(ln) for ln in p.stdout.splitlines() if ln.startswith("{")]
+        out["comma2k19"] = recs
+        shown = f"{PY} -m benchmarks.comma2k19 {c2k}"
+        for x in recs:
+            if x.get("estimator") in ("paper", "robust", "gps_only"):
+                rows.append(_row(f"comma2k19 {x['scenario']} {x['estimator']} horizontal RMS", x.get("rms_m"), "m",
+                                 cmd=shown, note=f"max {x.get('max_m')} m"))
+        if p.returncode != 0:
+            rows.append(_row("comma2k19", None, "", cmd=shown, note="failed: " + p.stderr.strip()[-200:]))
+    else:
+        rows.append(_row("comma2k19", None, "", note="data not present: skipped"))
+    return rows, out
+
+
+def replay_row() -> dict:
+    exe = shutil.which("companion") or str(Path(sys.executable).with_name("companion"))
+    try:
+        rc = subprocess.run([exe, "replay", "--help"], capture_output=True, timeout=60, cwd=ROOT).returncode
+    except (OSError, subprocess.TimeoutExpired):
+        rc = -1
+    if rc != 0:
+        return _row("replay throughput", None, "x real time", note="not available yet (companion replay --help "
+                    f"exit {rc})", cmd="companion replay --help")
+    return _row("replay throughput", None, "x real time", note="companion replay exists: benchmark not written yet",
+                cmd="companion replay --help")
+
+
+def _r(v, nd: int = 2):
+    return round(v, nd) if isinstance(v, (int, float)) else v
+
+
+def print_table(rows: list[dict], out=sys.stdout) -> None:
+    w = max(len(r["name"]) for r in rows)
+    print(f"{'name':<{w}}  {'value':>10} {'unit':<12} {'target':<7} {'pass':<5} command", file=out)
+    for r in rows:
+        v = "-" if r["value"] is None else str(r["value"])
+        note = f"  # {r['note']}" if r["note"] else ""
+        print(f"{r['name']:<{w}}  {v:>10} {r['unit']:<12} {r['target']:<7} {r['pass']:<5} {r['command']}{note}",
+              file=out)
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = ["| name | value | unit | target | pass | command | note |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        v = "-" if r["value"] is None else str(r["value"])
+        lines.append(f"| {r['name']} | {v} | {r['unit']} | {r['target']} | {r['pass']} | `{r['command']}` | {r['note']} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="shorter runs (~1.5 min)")
+    ap.add_argument("--out", default=str(RESULTS / "latest.json"))
+    ap.add_argument("--markdown", action="store_true", help="also print the table as Markdown")
+    args = ap.parse_args(argv)
+    t0 = time.monotonic()
+    reps, load_s, lat_s = (3, 10.0, 10.0) if args.quick else (5, 30.0, 20.0)
+    rows: list[dict] = []
+    raw: dict = {}
+    for key, fn in (("speed", lambda: speed_rows(reps)), ("daemon_load", lambda: load_rows(load_s)),
+                    ("latency", lambda: latency_rows(lat_s)), ("accuracy", lambda: accuracy_rows(args.quick))):
+        print(f"[run_all] {key} ...", file=sys.stderr, flush=True)
+        try:
+            rr, raw[key] = fn()
+        except Exception as exc:  # one broken benchmark must not hide the others
+            rr = [_row(key, None, "", note=f"failed: {type(exc).__name__}: {exc}")]
+        rows.extend(rr)
+    rows.append(replay_row())
+    elapsed = time.monotonic() - t0
+    doc = {"created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": args.quick,
+           "elapsed_s": round(elapsed, 1), "machine": machine(), "rows": rows, "raw": raw}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1, default=str))
+    print_table(rows)
+    if args.markdown:
+        print()
+        print(markdown_table(rows))
+    print(f"\n{len(rows)} rows in {elapsed:.0f} s; JSON: {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,88 @@
+"""Smoke test of the speed / load benchmarks: they run end to end on tiny inputs and
+return well-formed results. No timing is asserted (numbers depend on the machine)."""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from benchmarks import daemon_load, run_all, speed
+
+CSV = Path(speed.DEFAULT_CSV)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _tiny_csv(tmp_path: Path, n: int = 200) -> Path:
+    """The x-io recording's first rows if present, else a synthetic one (same columns)."""
+    if CSV.is_file():
+        return CSV
+    p = tmp_path / "sensor_data.csv"
+    rows = ["Time (s),Gx,Gy,Gz,Ax,Ay,Az,Mx,My,Mz"]
+    for k in range(n):
+        t = k * 0.01
+        rows.append(f"{t},{0.5 * math.sin(t)},0.1,-0.2,0.01,-0.02,1.0,15.3,0.4,-41.0")
+    p.write_text("\n".join(rows) + "\n")
+    return p
+
+
+def test_speed_runs_on_200_samples(tmp_path):
+    cases = [c for c in speed.CASES if not (
+        (c == "imufusion" and importlib.util.find_spec("imufusion") is None)
+        or (c == "ahrs_madgwick" and importlib.util.find_spec("ahrs") is None))]
+    res = speed.run(str(_tiny_csv(tmp_path)), samples=200, reps=2, cases=cases)
+    assert res["benchmark"] == "speed"
+    assert set(res["results"]) == set(cases)
+    for name, r in res["results"].items():
+        for key in ("us_per_sample", "min_us", "max_us"):
+            assert _finite(r[key]) and r[key] > 0, (name, key, r)
+        assert r["samples"] > 0 and r["reps"] == 2
+    assert "mahony_vs_imufusion" in res["ratios"] or "imufusion" not in cases
+    assert "ahrs_vs_mahony" in res["ratios"] or "ahrs_madgwick" not in cases
+    assert all(_finite(v) for v in res["ratios"].values())
+    buf = io.StringIO()
+    speed.print_table(res, buf)
+    assert "mahony_update" in buf.getvalue()
+    json.dumps(res)  # JSON-able
+
+
+def test_daemon_load_runs_for_3_s():
+    r = daemon_load.run_one(duration_s=3.0, imu_rate_hz=100.0, gps_rate_hz=10.0, settle_s=1.0)
+    assert r["rc"] == 0, r.get("stderr_tail")
+    for key in ("cpu_pct_total", "cpu_pct_steady", "steady_daemon_only_cpu_pct", "wall_s", "peak_rss_mib",
+                "imu_ratio", "daemon_only_cpu_pct"):
+        assert _finite(r[key]), (key, r[key])
+    assert r["dropped"] == 0 or isinstance(r["dropped"], int)
+    assert isinstance(r["imu_received"], int) and r["imu_received"] > 0
+    assert isinstance(r["imu_expected"], int) and r["imu_expected"] > 0
+    assert "MainThread" in r["threads_cpu_s"] and "imu" in r["threads_cpu_s"]
+    assert all(_finite(v) for v in r["threads_cpu_s"].values())
+    assert all(_finite(v) for v in r["steady_threads_cpu_pct"].values())
+    assert r["command"].startswith("companion demo")
+    buf = io.StringIO()
+    daemon_load.print_table({"runs": [r]}, buf)
+    assert "paper" in buf.getvalue()
+    json.dumps(r)
+
+
+def test_run_all_table_format():
+    rows = [run_all._row("a", 1.5, "ms", "<= 2", True, "python -m x"), run_all.replay_row()]
+    buf = io.StringIO()
+    run_all.print_table(rows, buf)
+    out = buf.getvalue().splitlines()
+    assert out[0].split()[:5] == ["name", "value", "unit", "target", "pass"]
+    assert "PASS" in out[1]
+    assert rows[1]["name"] == "replay throughput"
+    assert run_all.markdown_table(rows).startswith("| name |")
+
+
+@pytest.mark.parametrize("mod", ["benchmarks.latency", "benchmarks.run_all", "benchmarks.daemon_load"])
+def test_modules_import(mod):
+    assert importlib.import_module(mod).__doc__
