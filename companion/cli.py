@@ -56,6 +56,8 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="simulator random seed")
     d.add_argument("--profile", choices=("paper", "robust"), default="paper",
                    help="fusion profile (default paper)")
+    d.add_argument("--wmm", action="store_true",
+                   help="magnetic declination from the World Magnetic Model (simulated field and fusion)")
     d.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="IMU sample rate (default 100)")
     d.add_argument("--gps-rate", type=float, default=5.0, metavar="HZ", help="simulated GPS rate (default 5)")
     d.add_argument("--fault", action="append", default=[], metavar="KIND@START[+DUR]",
@@ -86,7 +88,8 @@ def _demo_config(args) -> Config:
         imu=dataclasses.replace(ImuConfig(), backend="sim", sample_rate_hz=args.imu_rate),
         gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=115200),
         # the simulated receiver writes each epoch at its measurement instant: no latency
-        fusion=dataclasses.replace(base.fusion, profile=args.profile, gps_latency_s=0.0),
+        fusion=dataclasses.replace(base.fusion, profile=args.profile, gps_latency_s=0.0,
+                                   declination_source="wmm" if args.wmm else "configured"),
         mavlink=dataclasses.replace(MavlinkConfig(), endpoints=args.endpoint or ["udpout:127.0.0.1:14550"]),
         log=LogConfig(enabled=not args.no_log, dir=args.log_dir),
         sim=SimConfig(scenario=args.scenario, origin=origin, seed=args.seed, gps_rate_hz=args.gps_rate),
@@ -96,6 +99,15 @@ def _demo_config(args) -> Config:
 def _make_sim(cfg: Config, gps_link_path=None):
     from drivers.sim.vehicle import SimVehicle
 
+    declination = cfg.fusion.declination_deg
+    if cfg.fusion.declination_source == "wmm":  # the simulated earth field follows the model
+        from datetime import datetime, timezone
+
+        from fusion.declination import declination_deg
+
+        lat, lon, alt = cfg.sim.origin
+        declination = declination_deg(lat, lon, alt, datetime.now(timezone.utc))
+
     return SimVehicle(
         scenario=cfg.sim.scenario,
         origin=tuple(cfg.sim.origin),
@@ -103,7 +115,7 @@ def _make_sim(cfg: Config, gps_link_path=None):
         gps_rate_hz=cfg.sim.gps_rate_hz,
         seed=cfg.sim.seed,
         mounting=cfg.imu.mounting,
-        declination_deg=cfg.fusion.declination_deg,
+        declination_deg=declination,
         gps_link_path=gps_link_path,
     )
 

@@ -51,6 +51,8 @@ class GpsConfig:
 class FusionConfig:
     profile: str = "paper"  # "paper": Kwon 2015 equation by equation; "robust": 15-state error-state EKF
     declination_deg: float = 0.0  # magnetic declination, east positive (configured value)
+    # "configured": declination_deg; "wmm": World Magnetic Model 2025 at the first fix
+    declination_source: str = "configured"
     calibration_s: float = 3.0  # rest period at start-up used for bias calibration
     gps_latency_s: float = 0.1  # receiver output delay; robust fuses each fix at arrival - this
     # installation calibration (`companion calibrate imu|mag`); "" = none
@@ -113,6 +115,7 @@ _CHOICES: dict[str, tuple] = {
     "imu.backend": ("i2c", "sim"),
     "gps.backend": ("serial", "sim"),
     "fusion.profile": ("paper", "robust"),
+    "fusion.declination_source": ("configured", "wmm"),
     "mavlink.profile": ("ardupilot", "px4", "standalone"),
     "imu.accel_range_g": (2, 4, 8, 16),
     "imu.gyro_range_dps": (250, 500, 1000, 2000),

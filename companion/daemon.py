@@ -379,6 +379,8 @@ class Daemon:
                         s.gps_fixes += 1
                         feed_sample(nav, maps, item)
                         if item.has_position and fix_meta.observe(item):
+                            if last_fix[0] is None:
+                                self._first_fix(item, nav, rec, recv_ns)
                             last_fix[0] = item
                             health.on_position_fix(recv_ns)
                         if rec:
@@ -456,6 +458,25 @@ class Daemon:
 
                     s.log_counts = read_mcap_counts(s.log_path)
         return s
+
+    def _first_fix(self, fix, nav, rec, now_ns: int) -> None:
+        """Things that wait for a position: the World Magnetic Model declination."""
+        if self.cfg.fusion.declination_source != "wmm":
+            return
+        from fusion.declination import declination_deg
+
+        when = fix.time_utc or datetime.now(timezone.utc)
+        try:
+            d = declination_deg(fix.lat_deg, fix.lon_deg, fix.alt_msl_m or 0.0, when)
+        except ValueError as exc:  # outside the model's life span: keep the configured value
+            log.warning("WMM declination unavailable (%s); using %.2f deg", exc,
+                        self.cfg.fusion.declination_deg)
+            return
+        nav.set_declination_deg(d)
+        text = f"declination {d:+.2f} deg (WMM-2025 at {fix.lat_deg:.4f}, {fix.lon_deg:.4f})"
+        log.info(text)
+        if rec is not None:
+            rec.write_log("info", text, now_ns)
 
     def _report_event(self, event: str, now_ns: int, bridge, rec) -> None:
         from mavlink_bridge.link import HEALTH_TEXTS

@@ -25,7 +25,7 @@ next accelerometer sample (biases kept), velocity 0, KF uninitialised (back to
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -447,6 +447,11 @@ class PaperNavigator:
         self._vd_from_gps = False
 
     # ------------------------------------------------------------ output
+    def set_declination_deg(self, declination_deg: float) -> None:
+        """Replace the magnetic declination (east positive, degrees), e.g. from the World
+        Magnetic Model once the position is known; validated like the settings."""
+        self.settings = replace(self.settings, declination_deg=float(declination_deg))
+
     def estimate(self) -> NavEstimate | None:
         """The current estimate, or None until calibrated and a first position fix is in."""
         if self._cal is None or not self._kf.initialised or self._att_needs_init:

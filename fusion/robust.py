@@ -47,7 +47,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -856,6 +856,11 @@ class RobustNavigator:
         if not all(math.isfinite(x) for x in q):
             return None
         return (q[0], q[1], q[2], q[3])
+
+    def set_declination_deg(self, declination_deg: float) -> None:
+        """Replace the magnetic declination (east positive, degrees), e.g. from the World
+        Magnetic Model once the position is known; validated like the settings."""
+        self.settings = replace(self.settings, declination_deg=float(declination_deg))
 
     def estimate(self) -> NavEstimate | None:
         """The current estimate, or None until calibrated and a first position fix is in."""

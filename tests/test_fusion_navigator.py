@@ -405,3 +405,11 @@ def test_gps_only_estimate_carries_the_fix_and_no_attitude():
     assert not est.attitude_valid and not est.heading_valid
     assert est.time_utc == UTC0 + timedelta(seconds=1)  # carried to the estimate's time
     assert estimate_from_fix(GpsFix(t_mono_ns=1, time_utc=None, fix_type=GpsFixType.NO_FIX), 2, meta) is None
+
+
+def test_declination_can_be_set_once_the_position_is_known():
+    for nav in (PaperNavigator(settings()), RobustNavigator()):
+        nav.set_declination_deg(-9.03)
+        assert nav.settings.declination_deg == -9.03
+        with pytest.raises(ValueError):
+            nav.set_declination_deg(200.0)  # validated like the settings
