@@ -474,6 +474,74 @@ def _fields_of(sample: Any) -> dict:
     return {f.name: getattr(sample, f.name) for f in dataclasses.fields(sample)}
 
 
+# Dedicated encoders for the per-sample hot path (``write_imu`` / ``write_mag``: 1 kHz).
+# They produce exactly the bytes of ``encode_json(_fields_of(sample))`` (the generic path,
+# which the replay's re-encode check still uses): ``json`` writes a float as
+# ``float.__repr__`` (which ``!r`` is for an exact ``float``), an int as ``int.__repr__``
+# and an ``IntFlag`` as its ``.value`` (== ``int(flag)``), with compact separators and the
+# fields in declaration order. Anything not of the exact expected types (numpy scalars,
+# lists, ints for floats, a subclass...) goes through the generic path instead.
+_float = float
+_int_t = int
+
+
+def _jf(v: float) -> str:
+    """One exact-``float`` value as JSON (non-finite -> ``null``)."""
+    return repr(v) if v - v == 0.0 else "null"
+
+
+def _flags_int(fl) -> int | None:
+    """``flags`` as the int the generic path writes, or None when it would differ."""
+    t = type(fl)
+    if t is _int_t:
+        return fl
+    if isinstance(fl, enum.IntFlag) and type(fl.value) is _int_t:
+        return fl.value
+    return None
+
+
+def encode_imu(sample) -> bytes:
+    """``/imu/raw`` payload of an ``ImuSample``: the same bytes as the generic encoder."""
+    try:
+        t = sample.t_mono_ns
+        ax, ay, az = a = sample.accel_m_s2
+        gx, gy, gz = g = sample.gyro_rad_s
+        tc = sample.temp_c
+        seq = sample.seq
+        fl = _flags_int(sample.flags)
+    except (AttributeError, TypeError, ValueError):
+        return encode_json(_fields_of(sample))
+    if (fl is None or type(t) is not _int_t or type(seq) is not _int_t
+            or type(a) is not tuple or type(g) is not tuple
+            or type(ax) is not _float or type(ay) is not _float or type(az) is not _float
+            or type(gx) is not _float or type(gy) is not _float or type(gz) is not _float
+            or type(tc) is not _float):
+        return encode_json(_fields_of(sample))
+    tot = ax + ay + az + gx + gy + gz + tc
+    if tot - tot == 0.0:  # all finite (a NaN or inf anywhere makes the sum non-finite)
+        return (f'{{"t_mono_ns":{t},"accel_m_s2":[{ax!r},{ay!r},{az!r}],'
+                f'"gyro_rad_s":[{gx!r},{gy!r},{gz!r}],"temp_c":{tc!r},'
+                f'"flags":{fl},"seq":{seq}}}').encode()
+    return (f'{{"t_mono_ns":{t},"accel_m_s2":[{_jf(ax)},{_jf(ay)},{_jf(az)}],'
+            f'"gyro_rad_s":[{_jf(gx)},{_jf(gy)},{_jf(gz)}],"temp_c":{_jf(tc)},'
+            f'"flags":{fl},"seq":{seq}}}').encode()
+
+
+def encode_mag(sample) -> bytes:
+    """``/mag/raw`` payload of a ``MagSample``: the same bytes as the generic encoder."""
+    try:
+        t = sample.t_mono_ns
+        mx, my, mz = m = sample.mag_ut
+        fl = _flags_int(sample.flags)
+    except (AttributeError, TypeError, ValueError):
+        return encode_json(_fields_of(sample))
+    if (fl is None or type(t) is not _int_t or type(m) is not tuple
+            or type(mx) is not _float or type(my) is not _float or type(mz) is not _float):
+        return encode_json(_fields_of(sample))
+    return (f'{{"t_mono_ns":{t},"mag_ut":[{_jf(mx)},{_jf(my)},{_jf(mz)}],'
+            f'"flags":{fl}}}').encode()
+
+
 # --- recorder ------------------------------------------------------------------------------
 class McapRecorder:
     """Writes the channels above to ``NAME.mcap.tmp``; ``close()`` renames to ``NAME.mcap``."""
@@ -571,13 +639,16 @@ class McapRecorder:
                 self._fail(e)
                 return False
 
-    def _write(self, topic: str, payload: dict, log_time_ns: int, publish_time_ns: int) -> bool:
+    def _write(self, topic: str, payload, log_time_ns: int, publish_time_ns: int,
+               encoder=None) -> bool:
+        """Write ``payload``, encoded by ``encode_json`` or, when given, by ``encoder``
+        (``encode_imu`` / ``encode_mag`` take the sample itself)."""
         with self._lock:
             if self._writer is None:
                 self.dropped += 1
                 return False
             try:
-                data = encode_json(payload)
+                data = encode_json(payload) if encoder is None else encoder(payload)
                 self._writer.add_message(
                     channel_id=self._channels[topic],
                     log_time=int(log_time_ns),
@@ -638,10 +709,10 @@ class McapRecorder:
         return self.max_duration_ns is not None and self.duration_ns >= self.max_duration_ns
 
     def write_imu(self, sample, log_time_ns: int) -> bool:
-        return self._write(TOPIC_IMU, _fields_of(sample), log_time_ns, sample.t_mono_ns)
+        return self._write(TOPIC_IMU, sample, log_time_ns, sample.t_mono_ns, encode_imu)
 
     def write_mag(self, sample, log_time_ns: int) -> bool:
-        return self._write(TOPIC_MAG, _fields_of(sample), log_time_ns, sample.t_mono_ns)
+        return self._write(TOPIC_MAG, sample, log_time_ns, sample.t_mono_ns, encode_mag)
 
     def write_gps(self, fix, log_time_ns: int) -> bool:
         """``/gps/fix``, and ``/gps/location`` when the fix has a finite position."""

@@ -126,26 +126,52 @@ class PaperKalman:
         self.initialised = True
 
     def predict(self, v_ned_m_s: tuple[float, float, float], dt_s: float) -> None:
-        """``x- = x + B u``, ``P- = P + Q`` with ``u = M_m2d v`` (eq 21) and ``B = dt I``."""
+        """``x- = x + B u``, ``P- = P + Q`` with ``u = M_m2d v`` (eq 21) and ``B = dt I``.
+
+        Specialised (the hot path: once per IMU sample, up to 1 kHz): with ``F = I``,
+        ``B = dt I`` and a diagonal ``Q``, filterpy's general ``predict`` (``F x + B u``,
+        ``F P F^T + Q``: four 3x3 products, four new arrays, plus the ``x_prior`` /
+        ``P_prior`` copies) reduces to three scalar adds on x and three on the diagonal
+        of P. It is done in place on ``self.kf.x`` / ``self.kf.P``, in the same operation
+        order as the general products (``u = f v``, then ``dt u``, then ``x + dt u``;
+        ``P_ii + Q_ii``), so the result is bit-identical to
+        ``kf.predict(u=u, B=dt I, Q=Q)`` for finite values (the products only add exact
+        zeros; a NaN in one state entry is not smeared into the others, which
+        ``is_finite`` reports either way). ``kf`` stays the state container and
+        ``update`` still uses filterpy's ``update``. ``kf.x_prior`` / ``kf.P_prior`` are
+        not refreshed by this path (nothing reads them). ``self._u``, ``self._B`` and
+        ``self._Q`` are still filled, so they hold the last step's values as before."""
         x = self.kf.x
-        lat, alt = float(x[0, 0]), float(x[2, 0])
+        lat, alt = x[0, 0], x[2, 0]
+        lat = float(lat)
+        alt = float(alt)
         f_lat, f_lon, f_alt = m2d_factors(lat, exact=self.settings.exact_m2d, alt_m=alt)
+        u0 = f_lat * v_ned_m_s[0]
+        u1 = f_lon * v_ned_m_s[1]
+        u2 = f_alt * v_ned_m_s[2]  # f_alt = -1: altitude rate = -v_down
+        s = self.settings
+        mn, me = _m_per_deg(lat, alt)
+        q0 = s.q_horiz_m2_s * dt_s / (mn * mn)
+        q1 = s.q_horiz_m2_s * dt_s / (me * me)
+        q2 = s.q_vert_m2_s * dt_s
         u = self._u
-        u[0, 0] = f_lat * v_ned_m_s[0]
-        u[1, 0] = f_lon * v_ned_m_s[1]
-        u[2, 0] = f_alt * v_ned_m_s[2]  # f_alt = -1: altitude rate = -v_down
+        u[0, 0] = u0
+        u[1, 0] = u1
+        u[2, 0] = u2
         B = self._B
         B[0, 0] = B[1, 1] = B[2, 2] = dt_s
         Q = self._Q
-        s = self.settings
-        mn, me = _m_per_deg(lat, alt)
-        Q[0, 0] = s.q_horiz_m2_s * dt_s / (mn * mn)
-        Q[1, 1] = s.q_horiz_m2_s * dt_s / (me * me)
-        Q[2, 2] = s.q_vert_m2_s * dt_s
-        self.kf.predict(u=u, B=B, Q=Q)
-        lon = float(self.kf.x[1, 0])
-        if not -180.0 <= lon < 180.0:
-            self.kf.x[1, 0] = wrap_lon_deg(lon)
+        Q[0, 0] = q0
+        Q[1, 1] = q1
+        Q[2, 2] = q2
+        x[0, 0] = lat + dt_s * u0
+        lon = float(x[1, 0]) + dt_s * u1
+        x[2, 0] = alt + dt_s * u2
+        P = self.kf.P
+        P[0, 0] += q0
+        P[1, 1] += q1
+        P[2, 2] += q2
+        x[1, 0] = lon if -180.0 <= lon < 180.0 else wrap_lon_deg(lon)
 
     def update(
         self, lat_deg: float, lon_deg: float, alt_m: float | None, std_m: tuple[float, float, float]
