@@ -54,8 +54,8 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--log-dir", default="./logs", help="where the MCAP log goes (default ./logs)")
     d.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
     d.add_argument("--seed", type=int, default=0, help="simulator random seed")
-    d.add_argument("--profile", choices=("paper", "robust"), default="paper",
-                   help="fusion profile (default paper)")
+    d.add_argument("--profile", choices=("paper", "robust"), default="robust",
+                   help="fusion profile (default robust)")
     d.add_argument("--wmm", action="store_true",
                    help="magnetic declination from the World Magnetic Model (simulated field and fusion)")
     d.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="IMU sample rate (default 100)")

@@ -49,7 +49,7 @@ class GpsConfig:
 
 @dataclass(frozen=True)
 class FusionConfig:
-    profile: str = "paper"  # "paper": Kwon 2015 equation by equation; "robust": 15-state error-state EKF
+    profile: str = "robust"  # "robust": 15-state error-state EKF (default); "paper": Kwon 2015 equation by equation
     declination_deg: float = 0.0  # magnetic declination, east positive (configured value)
     # "configured": declination_deg; "wmm": World Magnetic Model 2025 at the first fix
     declination_source: str = "configured"

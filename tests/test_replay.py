@@ -18,11 +18,25 @@ RUN_S = 12
 @pytest.fixture(scope="module")
 def demo_log(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("demo")
-    out = subprocess.run(demo_cmd(d, RUN_S), cwd=REPO, capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run(demo_cmd(d, RUN_S) + ["--profile", "paper"], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     (log,) = sorted(d.glob("*.mcap"))
     return log
+
+
+def test_robust_log_replays_bit_identical_too(tmp_path):
+    """The default profile: its estimate() also folds pending covariance, so replay must
+    call it at exactly the recorded points (/nav/state and /nav/none)."""
+    out = subprocess.run(demo_cmd(tmp_path, 10) + ["--profile", "robust"], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    (log,) = sorted(tmp_path.glob("*.mcap"))
+    rep = replay(log, tmp_path / "replayed.mcap")
+    assert rep.profile == "robust" and rep.identical, rep.lines()
+    live = [m.data for m in by_topic(log)["/nav/state"]]
+    again = [m.data for m in by_topic(tmp_path / "replayed.mcap")["/nav/state"]]
+    assert again == live and len(live) > 50
 
 
 def by_topic(path: Path) -> dict[str, list]:
