@@ -427,6 +427,7 @@ class Daemon:
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
                     if rec is not None:
+                        rec.write_health(self._health_record(nav, health), now)
                         rec.flush()  # a quiet second still reaches the disk
                     line = self._status_line(now, t_start, last_est[0], nav, s, last_sent,
                                              None if score is None else score.last)
@@ -458,6 +459,16 @@ class Daemon:
 
                     s.log_counts = read_mcap_counts(s.log_path)
         return s
+
+    @staticmethod
+    def _health_record(nav, health) -> dict:
+        flags = getattr(nav, "health", None)
+        return {
+            "status": dataclasses.asdict(nav.status),
+            "flags": None if flags is None else dataclasses.asdict(flags),
+            "sources": {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
+                        "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok},
+        }
 
     def _first_fix(self, fix, nav, rec, now_ns: int) -> None:
         """Things that wait for a position: the World Magnetic Model declination."""

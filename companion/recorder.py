@@ -55,6 +55,7 @@ TOPIC_NAV = "/nav/state"
 TOPIC_MAVLINK = "/mavlink/out"
 TOPIC_TRUTH = "/sim/truth"
 TOPIC_LOG = "/log"
+TOPIC_NAV_HEALTH = "/nav/health"
 TOPIC_NAV_NONE = "/nav/none"  # estimate() computed and None (so replay calls it too)
 TOPIC_GPS_LOCATION = "/gps/location"  # foxglove.LocationFix of each fix with a position
 TOPIC_NAV_LOCATION = "/nav/location"  # foxglove.LocationFix of each estimate
@@ -262,6 +263,21 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
             {
                 "level": {"type": "string", "description": "e.g. INFO, WARNING, ERROR"},
                 "text": {"type": "string", "description": "message"},
+            },
+        ),
+    ),
+    TOPIC_NAV_HEALTH: (
+        "companion.NavHealth",
+        _object(
+            "NavHealth",
+            "filter health as data, once a second: the navigator's status counters "
+            "(phase, samples, rejections, resets), its flags (robust: at_rest, "
+            "accel_rejected, mag_disturbed, gps_gated, NIS values) and the daemon's "
+            "per-source health",
+            {
+                "status": {"type": "object", "description": "fusion.navigator.NavStatus fields"},
+                "flags": {"type": ["object", "null"], "description": "RobustHealth fields, null for paper"},
+                "sources": {"type": "object", "description": "imu_ok, gps_ok, mag_disturbed, logging_ok"},
             },
         ),
     ),
@@ -770,6 +786,10 @@ class McapRecorder:
         publish = truth.get("t_mono_ns", log_time_ns)
         return self._write(TOPIC_TRUTH, dict(truth), log_time_ns, publish)
 
+    def write_health(self, health: dict, log_time_ns: int) -> bool:
+        """``/nav/health``: {"status": ..., "flags": ..., "sources": ...}."""
+        return self._write(TOPIC_NAV_HEALTH, health, log_time_ns, log_time_ns)
+
     def write_log(self, level: str, text: str, log_time_ns: int) -> bool:
         return self._write(TOPIC_LOG, {"level": str(level), "text": str(text)}, log_time_ns,
                            log_time_ns)
@@ -953,6 +973,9 @@ class RotatingRecorder:
 
     def write_truth(self, truth: dict, log_time_ns: int) -> bool:
         return self._call("write_truth", truth, log_time_ns)
+
+    def write_health(self, health: dict, log_time_ns: int) -> bool:
+        return self._call("write_health", health, log_time_ns)
 
     def write_log(self, level: str, text: str, log_time_ns: int) -> bool:
         return self._call("write_log", level, text, log_time_ns)

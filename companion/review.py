@@ -112,12 +112,10 @@ class _Data:
         self.imu_seq: list[int] = []
         self.gps: list[tuple[int, int, float, float]] = []  # t, fix_type, lat, lon
         self.nav: list[tuple] = []  # t, lat, lon, vn, ve, vd, roll, pitch, yaw
-        self.nav_reset_keys: Counter[str] = Counter()
+        self.health_status: dict | None = None  # the last /nav/health status (cumulative counters)
         self.att: list[tuple[int, float, float, float]] = []  # ATTITUDE t, r, p, y
         self.truth: list[tuple] = []  # t, lat, lon, vn, ve, vd, roll, pitch, yaw
         self.mav_t: dict[str, list[int]] = defaultdict(list)
-        self.log_resets = 0
-        self.log_lines = 0
 
     def add(self, topic: str, log_time: int, publish_time: int, data: bytes) -> None:
         self.counts[topic] += 1
@@ -149,13 +147,9 @@ class _Data:
             row = (t, _f(d.get("lat_deg")), _f(d.get("lon_deg")), *(_f(x) for x in v[:3]),
                    _f(d.get("roll_rad")), _f(d.get("pitch_rad")), _f(d.get("yaw_rad")))
             (self.nav if topic == "/nav/state" else self.truth).append(row)
-            if topic == "/nav/state":
-                for k, val in d.items():
-                    if "reset" in k.lower():
-                        self.nav_reset_keys[k] += 1 if val is True else 0
-                        if isinstance(val, int) and not isinstance(val, bool):
-                            self.nav_reset_keys[k + "#max"] = max(
-                                self.nav_reset_keys[k + "#max"], val)
+        elif topic == "/nav/health":
+            if isinstance(d.get("status"), dict):
+                self.health_status = d["status"]
         elif topic == "/mavlink/out":
             name = str(d.get("name", "?"))
             self.mav_t[name].append(log_time)
@@ -163,10 +157,6 @@ class _Data:
                 fl = d.get("fields") or {}
                 self.att.append((log_time, _f(fl.get("roll")), _f(fl.get("pitch")),
                                  _f(fl.get("yaw"))))
-        elif topic == "/log":
-            self.log_lines += 1
-            if "reset" in str(d.get("text", "")).lower():
-                self.log_resets += 1
 
 
 # --- geometry / summary --------------------------------------------------------------------
@@ -226,19 +216,13 @@ def _summary(d: _Data, truncated: bool, read_stop: str | None) -> list[tuple[str
         rows.append(("GPS outages (gap > 1 s between fixes with position)",
                      "no /gps/fix messages"))
     # filter resets
-    reset_fields = {k: v for k, v in d.nav_reset_keys.items() if not k.endswith("#max")}
-    if reset_fields:
-        parts = []
-        for k, v in reset_fields.items():
-            mx = d.nav_reset_keys.get(k + "#max", 0)
-            parts.append(f"{k}: {max(v, mx)}")
-        rows.append(("Filter resets", "/nav/state " + ", ".join(parts)))
-    elif d.log_resets:
-        rows.append(("Filter resets", f"{d.log_resets} /log lines mention a reset"))
+    st = d.health_status
+    if st is not None:
+        rows.append(("Filter resets", f"{st.get('resets', 0)} (calibration restarts "
+                     f"{st.get('calibration_restarts', 0)}, rejected samples "
+                     f"{st.get('rejected_samples', 0)}, GPS fixes rejected {st.get('gps_rejected', 0)})"))
     else:
-        rows.append(("Filter resets", "not recorded"
-                     + (f" (/log has {d.log_lines} lines, none about a reset)"
-                        if d.log_lines else "")))
+        rows.append(("Filter resets", "not recorded (no /nav/health channel in this log)"))
     # dropped IMU samples from seq gaps
     if d.imu_seq:
         dropped = gaps = restarts = 0

@@ -52,7 +52,7 @@ def test_review_complete_log(demo_log, tmp_path, capsys):
     text = check_html(out)
     assert rep.figures == [f for f, _ in FIGURES]
     rows = dict(rep.summary)
-    assert rows["Filter resets"].startswith("not recorded")
+    assert rows["Filter resets"].startswith("0 (calibration restarts 0")  # from /nav/health
     assert rows["Dropped samples"].startswith("0 in 0 gaps")
     assert rows["Messages /imu/raw"] == str(rep.counts["/imu/raw"]) and rep.counts["/imu/raw"] > 500
     hz = float(rows["MAVLink GPS_INPUT rate"].split()[0])
