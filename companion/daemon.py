@@ -450,6 +450,7 @@ class Daemon:
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:
+                rec.write_log("info", self._summary_text(), self.clock_ns())  # the run's summary, in the log too
                 closed = rec.close()
                 s.log_path = Path(closed["path"])
                 if closed["complete"]:
@@ -459,6 +460,13 @@ class Daemon:
 
                     s.log_counts = read_mcap_counts(s.log_path)
         return s
+
+    def _summary_text(self) -> str:
+        s = self.summary
+        sent = ", ".join(f"{k} {v}" for k, v in sorted(s.sent.items()))
+        return (f"summary: {s.duration_s:.1f} s, phase {s.nav_phase}, imu {s.imu_samples} "
+                f"({s.imu_rejected} not fused), mag {s.mag_samples}, gps {s.gps_fixes}, "
+                f"dropped {s.dropped_samples}; sent {sent}")
 
     @staticmethod
     def _health_record(nav, health) -> dict:

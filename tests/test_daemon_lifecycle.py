@@ -69,6 +69,9 @@ def test_ready_watchdog_status_and_clean_stop(notify_socket, tmp_path):
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 1000
     assert summary.chunk_indexes  # indexed
+    with open(log, "rb") as f:
+        texts = [m.data.decode() for _, _, m in make_reader(f).iter_messages(topics=["/log"])]
+    assert any('"summary: ' in t for t in texts)  # the summary is written into the log on SIGTERM
 
 
 def test_watchdog_pid_of_another_process_disables_the_pings():
