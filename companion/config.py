@@ -44,7 +44,7 @@ class ImuConfig:
 class GpsConfig:
     backend: str = "serial"  # "serial" (NMEA over a UART or USB port) or "sim"
     port: str = "/dev/ttyAMA0"
-    baudrate: int = 9600
+    baudrate: int = 9600  # 0: detect the receiver's rate on every (re)open
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,6 @@ _RANGES: dict[str, tuple[float, float]] = {
     "imu.dlpf_cfg": (0, 6),
     "imu.sample_rate_hz": (4.0, 1000.0),
     "imu.mag_rate_hz": (1.0, 100.0),
-    "gps.baudrate": (1200, 921600),
     "fusion.declination_deg": (-180.0, 180.0),
     "fusion.calibration_s": (0.5, 60.0),
     "fusion.gps_latency_s": (0.0, 1.0),
@@ -224,6 +223,8 @@ def _check_semantics(cfg: Config) -> None:
         raise ConfigError("version", f"this daemon reads config version {CONFIG_VERSION}, got {cfg.version}")
     if cfg.imu.mounting not in MOUNTINGS:
         raise ConfigError("imu.mounting", f"unknown mounting {cfg.imu.mounting!r} (known: {', '.join(sorted(MOUNTINGS))})")
+    if cfg.gps.baudrate != 0 and not 1200 <= cfg.gps.baudrate <= 921600:
+        raise ConfigError("gps.baudrate", f"{cfg.gps.baudrate!r} is outside [1200, 921600] (0: autodetect)")
     if len(cfg.sim.origin) != 3:
         raise ConfigError("sim.origin", "expected [lat_deg, lon_deg, alt_msl_m]")
     lat, lon, _ = cfg.sim.origin

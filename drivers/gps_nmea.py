@@ -7,8 +7,15 @@ without a time (GSA, VTG, GSV) belong to the epoch in progress. A fix is emitted
 end of its epoch without waiting for the next one: after the first complete cycle the
 assembler learns the cycle's last sentence type (the "cycle ender", as gpsd does) and
 emits when it arrives; until then, or when the ender goes missing, it emits when the time
-changes. Unknown sentence types (GSV, GLL, GBS, TXT, proprietary) take part in the cycle
+changes. Unknown sentence types (GSV, GBS, TXT, proprietary) take part in the cycle
 learning but carry no data. Multi-part GSV ends the cycle only on its last part.
+
+A wrongly learned ender (e.g. a GLL that starts the cycle, learned from an epoch whose
+GGA was corrupted) would cut every later epoch short. So a new sentence type that arrives
+with the time of the epoch just emitted is never dropped: the ender is forgotten (learned
+again when the time next changes), the epoch is reopened and collects the rest of its
+sentences, and when it ends it is emitted a second time only if its position differs from
+(or was missing in) the fix already emitted for it.
 
 Mapping of GGA quality to ``GpsFixType`` (MAVLink GPS_FIX_TYPE):
   0 invalid -> NO_FIX; 1 GPS and 3 PPS -> FIX_3D if an altitude is given, else FIX_2D;
@@ -18,8 +25,14 @@ Mapping of GGA quality to ``GpsFixType`` (MAVLink GPS_FIX_TYPE):
   A GSA navigation mode of 2 lowers a 3D fix to FIX_2D, a mode of 1 lowers any fix to
   NO_FIX. Without GGA, RMC status A gives FIX_2D (RMC has no altitude), or per its mode
   indicator (D -> DGPS, R -> RTK_FIXED, F -> RTK_FLOAT, E/N -> NO_FIX).
+  Without GGA, a GNS sentence comes first: its mode indicator has one character per
+  constellation (GPS, GLONASS, Galileo, BeiDou, ...; N = no fix there); the best one counts
+  (R > F > D > A/P; A/P give FIX_3D with an altitude, else FIX_2D; all N/E/M/S -> NO_FIX).
+  Without GGA, GNS and RMC, GLL gives the position: status A with mode A/D/P/R/F (or no
+  mode, NMEA < 2.3) -> FIX_2D/DGPS/RTK per the RMC table; status V or mode N/E -> NO_FIX.
+  Position precedence: GGA, GNS, RMC, GLL (the first that is valid and has lat/lon).
 
-Other fields: altitude is MSL (GGA), ``geoid_sep_m`` the GGA separation; speed and course
+Other fields: altitude is MSL (GGA, else GNS), ``geoid_sep_m`` the GGA/GNS separation; speed and course
 from RMC, else VTG; ``vel_ned_m_s = (speed cos course, speed sin course, None)``;
 ``h_acc_m = hypot(GST stdLat, stdLong)``, ``v_acc_m = GST stdAlt``; HDOP from GGA (else
 GSA), VDOP from GSA; date from RMC or ZDA (the latest seen, with a midnight roll-over);
@@ -66,6 +79,7 @@ RMC_MODE_FIX: dict[str, GpsFixType] = {
     "M": GpsFixType.NO_FIX,
     "S": GpsFixType.NO_FIX,
 }
+GNS_MODE_RANK = {"R": 4, "F": 3, "D": 2, "A": 1, "P": 1}  # best constellation mode wins
 
 
 def _num(v) -> float | None:
@@ -121,6 +135,11 @@ class _Epoch:
     gst: NMEAMessage | None = None
     vtg: NMEAMessage | None = None
     zda: NMEAMessage | None = None
+    gns: NMEAMessage | None = None
+    gll: NMEAMessage | None = None
+    emitted_fix: bool = False  # a fix was emitted for this epoch
+    emitted_pos: tuple[float, float] | None = None  # its position, if any
+    reopened: bool = False  # emitted once, then reopened by a late sentence
 
 
 def _cycle_key(msg: NMEAMessage) -> str | None:
@@ -131,6 +150,21 @@ def _cycle_key(msg: NMEAMessage) -> str | None:
         if num is not None and total is not None and num < total:
             return None
     return mid
+
+
+def _rmc_gll_fix(msg: NMEAMessage) -> GpsFixType:
+    """RMC or GLL: status A is a fix, graded by the mode indicator (NMEA 2.3+)."""
+    if getattr(msg, "status", "") != "A":
+        return GpsFixType.NO_FIX
+    return RMC_MODE_FIX.get(getattr(msg, "posMode", "") or "", GpsFixType.FIX_2D)
+
+
+def _gns_fix(msg: NMEAMessage) -> GpsFixType:
+    """GNS: one mode character per constellation; the best one counts (module doc)."""
+    mode = str(getattr(msg, "posMode", "") or "").upper()
+    best = max((GNS_MODE_RANK.get(c, 0) for c in mode), default=0)
+    return {4: GpsFixType.RTK_FIXED, 3: GpsFixType.RTK_FLOAT, 2: GpsFixType.DGPS,
+            1: GpsFixType.FIX_3D}.get(best, GpsFixType.NO_FIX)
 
 
 class NmeaFixAssembler:
@@ -165,8 +199,13 @@ class NmeaFixAssembler:
         key = _cycle_key(msg)
         if tod is not None and e is not None and e.emitted and tod == e.tod:
             if key is not None and key not in e.types:
-                # A late sentence of an epoch already emitted: too late to use.
-                e.types.append(key)
+                # A late sentence of the epoch just emitted: the ender was wrong (module
+                # doc). Forget it and reopen the epoch rather than drop the data.
+                self.cycle_ender = None
+                self._ender_misses = 0
+                e.emitted = False
+                e.reopened = True
+                self._apply(e, msg)
                 return out
             # Otherwise the receiver repeats a whole epoch (a frozen output): a new epoch.
         if tod is not None:
@@ -231,6 +270,10 @@ class NmeaFixAssembler:
             e.vtg = msg
         elif mid == "ZDA":
             e.zda = msg
+        elif mid == "GNS":
+            e.gns = msg
+        elif mid == "GLL":
+            e.gll = msg
 
     def _epoch_date(self, e: _Epoch) -> date | None:
         d = None
@@ -260,12 +303,19 @@ class NmeaFixAssembler:
         fix = self._build(e)
         if fix is None:
             return []
+        pos = (fix.lat_deg, fix.lon_deg) if fix.lat_deg is not None else None
+        if e.reopened:
+            e.reopened = False
+            if e.emitted_fix and (pos is None or pos == e.emitted_pos):
+                return []  # the amended epoch adds no position: nothing new to say
+        e.emitted_fix, e.emitted_pos = True, pos
         self.stats.fixes += 1
         return [fix]
 
     def _build(self, e: _Epoch) -> GpsFix | None:
         gga, rmc, gsa, gst, vtg = e.gga, e.rmc, e.gsa, e.gst, e.vtg
-        if gga is None and rmc is None:
+        gns, gll = e.gns, e.gll
+        if gga is None and rmc is None and gns is None and gll is None:
             return None  # nothing that says where or whether there is a fix
         lat = lon = alt = sep = None
         sats = None
@@ -280,12 +330,21 @@ class NmeaFixAssembler:
             if fix_type == GpsFixType.FIX_3D and alt is None:
                 fix_type = GpsFixType.FIX_2D
         else:
-            status = getattr(rmc, "status", "")
-            mode = getattr(rmc, "posMode", "") or ""
-            if status != "A":
-                fix_type = GpsFixType.NO_FIX
-            else:
-                fix_type = RMC_MODE_FIX.get(mode, GpsFixType.FIX_2D)
+            fix_type = GpsFixType.NO_FIX
+            if gns is not None:  # satellites and HDOP are meaningful without a fix too
+                sats, hdop = _int(getattr(gns, "numSV", None)), _num(getattr(gns, "HDOP", None))
+            for msg, kind in ((gns, "GNS"), (rmc, "RMC"), (gll, "GLL")):
+                if msg is None:
+                    continue
+                ft = _gns_fix(msg) if kind == "GNS" else _rmc_gll_fix(msg)
+                mlat, mlon = _num(getattr(msg, "lat", None)), _num(getattr(msg, "lon", None))
+                if ft != GpsFixType.NO_FIX and mlat is not None and mlon is not None:
+                    fix_type, lat, lon = ft, mlat, mlon
+                    if kind == "GNS":
+                        alt, sep = _num(getattr(msg, "alt", None)), _num(getattr(msg, "sep", None))
+                        if fix_type == GpsFixType.FIX_3D and alt is None:
+                            fix_type = GpsFixType.FIX_2D
+                    break
         if lat is None and rmc is not None and getattr(rmc, "status", "") == "A":
             lat, lon = _num(getattr(rmc, "lat", None)), _num(getattr(rmc, "lon", None))
         if lat is None or lon is None:

@@ -9,6 +9,13 @@ Timestamps: a fix's ``t_mono_ns`` is the host monotonic time at which the first 
 the epoch's first sentence arrived (the closest host event to the measurement; output
 latency and transmission time of the receiver are not removed). A read returns as soon
 as one byte is available, so the first byte of a burst is stamped when it arrives.
+
+Baud rate: ``baudrate=0`` or ``"auto"`` detects the rate (``drivers.baud.detect_baud``)
+on every (re)open; the rate in use is ``stats.baudrate``. In auto mode a port that has
+delivered no valid sentence/frame for ``redetect_after_s`` (the receiver changed its rate,
+or it was replaced by one at another rate) is closed and detected again
+(``stats.redetects``). No rate matching counts as an open failure (``stats.open_failures``
+and ``stats.baud_detect_failures``) and is retried with the reopen backoff.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ from typing import Callable
 
 import serial
 
+from drivers.baud import DEFAULT_CANDIDATES, detect_baud
 from drivers.errors import DeviceNotFound
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
 from drivers.gps_stream import GnssFixAssembler
@@ -30,6 +38,7 @@ REOPEN_BACKOFF_INITIAL_S = 0.1
 REOPEN_BACKOFF_MAX_S = 2.0
 MAX_LINE_BYTES = 256  # NMEA allows 82; longer "lines" are noise
 READ_CHUNK_MAX_BYTES = 4096
+REDETECT_AFTER_S = 3.0  # auto baud: no valid sentence for this long -> detect again
 
 
 @dataclass
@@ -41,6 +50,10 @@ class GpsSourceStats:
     disconnects: int = 0  # the open port failed under us
     open_failures: int = 0
     opens: int = 0
+    baudrate: int | None = None  # the rate the port is (or was last) open at
+    baud_detections: int = 0  # successful auto detections
+    baud_detect_failures: int = 0  # auto detection found no rate
+    redetects: int = 0  # auto mode: port closed for silence/garbage, detect again
 
 
 class GpsSerialSource:
@@ -49,15 +62,27 @@ class GpsSerialSource:
     def __init__(
         self,
         port: str,
-        baudrate: int = 9600,
+        baudrate: int | str = 9600,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         read_timeout_s: float = READ_TIMEOUT_S,
         protocol: str = "nmea",
+        baud_candidates: tuple[int, ...] = DEFAULT_CANDIDATES,
+        detect_per_baud_s: float = 1.5,
+        redetect_after_s: float = REDETECT_AFTER_S,
     ):
         """``protocol``: "nmea" (line reader, the default) or "auto" (NMEA + UBX + RTCM3
-        mixed stream via ``drivers.gps_stream.GnssFixAssembler``; UBX fixes preferred)."""
+        mixed stream via ``drivers.gps_stream.GnssFixAssembler``; UBX fixes preferred).
+        ``baudrate``: a rate, or 0 / "auto" for detection (module doc)."""
         if protocol not in ("nmea", "auto"):
             raise ValueError(f"protocol must be 'nmea' or 'auto', not {protocol!r}")
+        self.auto_baud = baudrate == 0 or baudrate == "auto"
+        if not self.auto_baud and not (isinstance(baudrate, int) and baudrate > 0):
+            raise ValueError(f"baudrate must be a positive int, 0 or 'auto', not {baudrate!r}")
+        self.baud_candidates = tuple(baud_candidates)
+        self.detect_per_baud_s = detect_per_baud_s
+        self.redetect_after_s = redetect_after_s
+        self._last_valid_ns = 0
+        self._stop_event: threading.Event | None = None
         self.protocol = protocol
         self.gnss = GnssFixAssembler() if protocol == "auto" else None
         self.port = port
@@ -78,16 +103,37 @@ class GpsSerialSource:
         """Open the port. Raises ``DeviceNotFound`` when it cannot be opened."""
         self.close()
         try:
-            self._ser = serial.Serial(self.port, self.baudrate, timeout=self.read_timeout_s)
+            baud = self._detect() if self.auto_baud else self.baudrate
+            self._ser = serial.Serial(self.port, baud, timeout=self.read_timeout_s)
         except (serial.SerialException, OSError, ValueError) as exc:
             self.stats.open_failures += 1
             raise DeviceNotFound(f"cannot open GPS port {self.port}: {exc}") from exc
         self.stats.opens += 1
+        self.stats.baudrate = baud
+        self._last_valid_ns = time.monotonic_ns()
         self._buf.clear()
         self._line_t0_ns = None
         self.assembler.reset()
         if self.gnss is not None:
             self.gnss.reset()
+
+    def _detect(self, should_stop: Callable[[], bool] | None = None) -> int:
+        baud = detect_baud(self.port, self.baud_candidates, self.detect_per_baud_s,
+                           should_stop=should_stop or self._should_stop)
+        if baud is None:
+            self.stats.baud_detect_failures += 1
+            raise serial.SerialException(
+                f"no valid NMEA/UBX at any of {self.baud_candidates} baud")
+        self.stats.baud_detections += 1
+        return baud
+
+    def _should_stop(self) -> bool:
+        return self._stop_event is not None and self._stop_event.is_set()
+
+    def needs_redetect(self) -> bool:
+        """Auto baud only: no valid sentence/frame for ``redetect_after_s``."""
+        return (self.auto_baud and self._ser is not None
+                and time.monotonic_ns() - self._last_valid_ns > self.redetect_after_s * 1e9)
 
     def close(self) -> None:
         ser, self._ser = self._ser, None
@@ -137,7 +183,10 @@ class GpsSerialSource:
         before_items = sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3"))
         before_rej, before_com = sum(st.rejected.values()), st.accepted["comment"]
         fixes = self.gnss.feed_bytes(data, t_rx_ns)
-        self.stats.lines += sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3")) - before_items
+        new_items = sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3")) - before_items
+        if new_items:
+            self._last_valid_ns = time.monotonic_ns()
+        self.stats.lines += new_items
         self.stats.rejected += sum(st.rejected.values()) - before_rej
         self.stats.comments += st.accepted["comment"] - before_com
         self.stats.fixes += len(fixes)
@@ -170,12 +219,15 @@ class GpsSerialSource:
         before = self.assembler.stats.rejected
         fixes = self.assembler.feed(msg, t_rx_ns)
         self.stats.rejected += self.assembler.stats.rejected - before
+        if self.assembler.stats.rejected == before:
+            self._last_valid_ns = time.monotonic_ns()
         self.stats.fixes += len(fixes)
         return fixes
 
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
         """Read and emit fixes until ``stop_event`` is set; reopen the port when it fails."""
         backoff = REOPEN_BACKOFF_INITIAL_S
+        self._stop_event = stop_event
         try:
             while not stop_event.is_set():
                 if self._ser is None:
@@ -202,5 +254,12 @@ class GpsSerialSource:
                     continue
                 for fix in fixes:
                     emit(fix)
+                if self.needs_redetect():
+                    self.stats.redetects += 1
+                    self.close()
+                    self.assembler.reset()
+                    if self.gnss is not None:
+                        self.gnss.reset()
         finally:
+            self._stop_event = None
             self.close()

@@ -154,6 +154,93 @@ def test_other_talkers_and_qz():
         assert fix.source == f"nmea:{talker}" and fix.has_position
 
 
+@pytest.mark.parametrize(
+    "mode,alt,expected",
+    [("AANN", "1482.5", GpsFixType.FIX_3D), ("NNNN", "1482.5", GpsFixType.NO_FIX),
+     ("NDAN", "1482.5", GpsFixType.DGPS), ("AR", "1482.5", GpsFixType.RTK_FIXED),
+     ("FA", "", GpsFixType.RTK_FLOAT), ("A", "", GpsFixType.FIX_2D), ("EN", "12.0", GpsFixType.NO_FIX)],
+)
+def test_gns_gives_the_position_without_gga(mode, alt, expected):
+    asm = NmeaFixAssembler()
+    lines = [nmea(f"GNGNS,{t},4111.59903,N,11156.54809,W,{mode},13,0.93,{alt},-016.5,,")
+             for t in ("213712.000", "213713.000")]
+    fixes = feed_all(asm, lines) + asm.flush()
+    f = fixes[0]
+    assert f.fix_type == expected and f.satellites == 13 and f.hdop == 0.93
+    if expected == GpsFixType.NO_FIX:
+        assert not f.has_position
+    else:
+        assert f.lat_deg == pytest.approx(41 + 11.59903 / 60) and f.lon_deg < -111.9
+        assert f.alt_msl_m == (float(alt) if alt else None) and f.geoid_sep_m == -16.5
+
+
+@pytest.mark.parametrize(
+    "tail,expected",
+    [("A,A", GpsFixType.FIX_2D), ("A", GpsFixType.FIX_2D), ("A,D", GpsFixType.DGPS),
+     ("V,N", GpsFixType.NO_FIX), ("A,N", GpsFixType.NO_FIX), ("A,E", GpsFixType.NO_FIX)],
+)
+def test_gll_gives_the_position_of_a_gll_only_epoch(tail, expected):
+    asm = NmeaFixAssembler()
+    lines = [nmea(f"INGLL,4426.1130,N,07140.5579,W,{t},{tail}") for t in ("194102", "194106")]
+    f = (feed_all(asm, lines) + asm.flush())[0]
+    assert f.fix_type == expected and f.alt_msl_m is None
+    assert f.has_position == (expected != GpsFixType.NO_FIX)
+    if f.has_position:
+        assert f.lat_deg == pytest.approx(44 + 26.1130 / 60) and f.source == "nmea:IN"
+
+
+def test_gga_wins_over_gns_rmc_and_gll_of_the_same_epoch():
+    asm = NmeaFixAssembler()
+    t = "123456.00"
+    lines = [nmea(f"GPGLL,3733.00000,N,12658.00000,E,{t},A,A"),
+             nmea(f"GNGNS,{t},3733.10000,N,12658.10000,E,AA,10,1.0,10.0,25.0,,"),
+             *epoch(t)[::-1]]
+    f = (feed_all(asm, lines) + asm.flush())[0]
+    assert f.lat_deg == pytest.approx(37 + 33.99074 / 60) and f.fix_type == GpsFixType.FIX_3D
+
+
+def test_a_wrongly_learned_gll_ender_does_not_drop_the_gga_rmc_that_follow():
+    """triton400: GLL starts each cycle; one epoch's GGA is corrupted, so GLL is learned as
+    the cycle ender. The GGA/RMC that follow in the same second must still be used."""
+    def cyc(t, lat, gga=True):
+        out = [nmea(f"GPGLL,{lat},N,08011.3892,W,{t}.000,A,A")]
+        if gga:
+            out.append(nmea(f"GPGGA,{t}.00,{lat},N,08011.3892,W,1,06,1.5,00016,M,-0028,M,,"))
+            out.append(nmea(f"GPRMC,{t}.0,A,{lat},N,08011.3892,W,0.00,219.6,010413,,"))
+        out.append(nmea("GPGSA,A,3,08,07,11,28,17,26,,,,,,,02.6,01.5,02.1"))
+        out.append(nmea("GPGSV,1,1,01,08,75,303,44"))
+        return out
+    asm = NmeaFixAssembler()
+    lines = cyc("030129", "2638.1726") + [nmea("GPGLL,2638.1727,N,08011.3892,W,030130.000,A,A")]
+    lines += cyc("030131", "2638.1728") + cyc("030132", "2638.1750") + cyc("030133", "2638.1760")
+    fixes = feed_all(asm, lines) + asm.flush()
+    assert asm.cycle_ender == "GSV"  # relearned after the GGA came "late"
+    lats = [round((f.lat_deg - 26) * 60, 4) for f in fixes]
+    assert lats == [38.1726, 38.1727, 38.1728, 38.175, 38.176]  # no epoch lost, none doubled
+    assert [f.fix_type for f in fixes] == [GpsFixType.FIX_3D, GpsFixType.FIX_2D,
+                                          GpsFixType.FIX_2D, GpsFixType.FIX_3D, GpsFixType.FIX_3D]
+    assert fixes[-1].alt_msl_m == 16.0 and fixes[-1].time_utc.second == 33
+
+
+def test_reopened_epoch_emits_again_only_with_a_new_position():
+    asm = NmeaFixAssembler()
+    asm.cycle_ender = "GLL"  # wrongly learned
+    asm._epochs_seen = 5
+    t = "100000"
+    out = asm.feed(parse_nmea_line(nmea(f"GPGLL,4000.0000,N,00800.0000,E,{t},V,N")), 1)
+    assert len(out) == 1 and out[0].fix_type == GpsFixType.NO_FIX  # emitted at the "ender"
+    out = asm.feed(parse_nmea_line(nmea(f"GPGGA,{t},4000.0001,N,00800.0000,E,1,08,1.0,5.0,M,0,M,,")), 2)
+    assert out == [] and asm.cycle_ender is None  # reopened, ender forgotten
+    out = asm.feed(parse_nmea_line(nmea("GPGGA,100001,4000.0002,N,00800.0000,E,1,08,1.0,5.0,M,0,M,,")), 3)
+    # The time change emits the corrected fix (it adds a position), relearns GGA as the
+    # ender, and the new epoch's GGA is emitted at once.
+    assert [f.t_mono_ns for f in out] == [1, 3] and all(f.has_position for f in out)
+    assert asm.cycle_ender == "GGA"
+    # A late sentence that adds no new position re-opens the epoch but emits nothing more.
+    out = asm.feed(parse_nmea_line(nmea("GPGLL,4000.0002,N,00800.0000,E,100001,A,A")), 4)
+    assert out == [] and asm.flush() == []
+
+
 def test_bad_checksum_never_yields_a_fix():
     with pytest.raises(Exception):
         parse_nmea_line(nmea("GNGGA,123456.00,3733.99074,N,12658.68074,E,1,12,0.90,30.12,M,25.0,M,,", bad=True))

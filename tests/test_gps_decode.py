@@ -13,19 +13,14 @@ REPO = Path(__file__).resolve().parents[1]
 MIN_FOUND = 0.95
 
 # Captures where gpsd reports positions our decoder legitimately does not (minimum share of
-# gpsd's distinct positions that must still be found). All are NMEA-assembler limits, not
-# stream-splitting errors: drivers.gps_nmea.NmeaFixAssembler builds fixes from GGA/RMC
-# only, while gpsd also takes positions from GLL and GNS sentences.
+# gpsd's distinct positions that must still be found). Both are limits of what we decode, not
+# stream-splitting errors.
 EXCEPTIONS = {
-    "bundg_zeus_9.log": 0.40,  # chart plotter: many epochs carry the position in GLL only
-    "ericsson-gru04-02-70sec.log": 0.50,  # Teseo/Trimble: positions in GNGNS/GNGLL epochs
-    "humminbird-M37.log": 0.70,  # every other epoch has INGLL but no INGGA/INRMC
-    "garmin38.log": 0.80,  # a GLL-only epoch at the start (gpsd TPV without time)
-    "gr601-w.log": 0.90,  # the first epoch's position comes from GLL before any GGA/RMC
-    # Position in a GLL sentence first; the assembler learns GLL as the cycle ender, so the
-    # GGA/RMC that follow in the same second arrive "too late" (a known NmeaFixAssembler
-    # limitation; the line 12 GGA is also glued to the next sentence and rejected).
-    "triton400.log": 0.20,
+    # Chart plotter: GGA and GLL of one epoch carry positions that differ in the last digit
+    # and gpsd reports both; drivers.gps_nmea emits one fix per epoch (GGA first). 54%.
+    "bundg_zeus_9.log": 0.54,
+    # Teseo/Trimble: one of gpsd's 4 positions comes from the proprietary $PERC,GPavp. 75%.
+    "ericsson-gru04-02-70sec.log": 0.75,
 }
 
 
