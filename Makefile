@@ -6,7 +6,7 @@ STAMP   = $(VENV)/.installed
 DEVSTAMP= $(VENV)/.installed-dev
 DURATION ?= 60
 
-.PHONY: demo test bench clean install-service
+.PHONY: demo test bench soak clean install-service
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -31,6 +31,14 @@ test: $(DEVSTAMP)
 bench: $(DEVSTAMP)
 	$(PY) -m pip install --quiet -e '.[dev,bench]'
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(PY) -m benchmarks.run_all
+
+# Accelerated-time soak of the whole pipeline (fake clock): memory, fds, covariance, resets.
+# ~45 min for 24 simulated hours at 100 Hz on this machine. Not part of `make test`.
+SOAK_HOURS    ?= 24
+SOAK_IMU_RATE ?= 100
+SOAK_PROFILE  ?= robust
+soak: $(STAMP)
+	$(PY) -m benchmarks.soak --hours $(SOAK_HOURS) --imu-rate $(SOAK_IMU_RATE) --profile $(SOAK_PROFILE) --out benchmarks/results/soak-$(SOAK_PROFILE).jsonl
 
 clean:
 	rm -rf $(VENV) logs .pytest_cache
