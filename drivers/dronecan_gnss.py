@@ -51,6 +51,7 @@ from typing import Callable
 import dronecan
 from dronecan.driver.python_can import PythonCAN
 
+from drivers.backoff import Backoff
 from drivers.errors import DeviceNotFound
 from drivers.gps_time import GPS_UTC_LEAP_S
 from drivers.samples import GpsFix, GpsFixType
@@ -336,25 +337,23 @@ class DroneCanGnssSource:
 
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
         """Emit fixes until ``stop_event`` is set; reopen the bus (backoff) when it fails."""
-        backoff = REOPEN_BACKOFF_INITIAL_S
+        backoff = Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
         try:
             while not stop_event.is_set():
                 if self._node is None:
                     try:
                         self.open()
                     except DeviceNotFound:
-                        stop_event.wait(backoff)
-                        backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                        backoff.wait(stop_event)
                         continue
                 try:
                     fixes = self.poll()
-                    backoff = REOPEN_BACKOFF_INITIAL_S
+                    backoff.reset()
                 except Exception:  # noqa: BLE001 - any bus/driver failure: reopen, never raise
                     self.stats.bus_errors += 1
                     log.debug("DroneCAN bus failed", exc_info=True)
                     self.close()
-                    stop_event.wait(backoff)
-                    backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                    backoff.wait(stop_event)
                     continue
                 for fix in fixes:
                     emit(fix)

@@ -27,6 +27,7 @@ from typing import Callable
 
 import serial
 
+from drivers.backoff import Backoff
 from drivers.baud import DEFAULT_CANDIDATES, detect_baud
 from drivers.errors import DeviceNotFound
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
@@ -226,31 +227,29 @@ class GpsSerialSource:
 
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
         """Read and emit fixes until ``stop_event`` is set; reopen the port when it fails."""
-        backoff = REOPEN_BACKOFF_INITIAL_S
+        backoff = Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
         self._stop_event = stop_event
         try:
             while not stop_event.is_set():
                 if self._ser is None:
                     try:
                         self.open()
-                        backoff = REOPEN_BACKOFF_INITIAL_S
+                        backoff.reset()
                     except DeviceNotFound:
-                        stop_event.wait(backoff)
-                        backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                        backoff.wait(stop_event)
                         continue
                 try:
                     lines_before = self.stats.lines
                     fixes = self.poll()
                     if self.stats.lines != lines_before:
-                        backoff = REOPEN_BACKOFF_INITIAL_S  # data flows: the port is healthy
+                        backoff.reset()  # data flows: the port is healthy
                 except (serial.SerialException, OSError):
                     self.stats.disconnects += 1
                     self.close()
                     self.assembler.reset()
                     if self.gnss is not None:
                         self.gnss.reset()
-                    stop_event.wait(backoff)  # a port that opens but fails must not spin
-                    backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                    backoff.wait(stop_event)  # a port that opens but fails must not spin
                     continue
                 for fix in fixes:
                     emit(fix)

@@ -56,6 +56,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Callable
 
+from drivers.backoff import Backoff
 from drivers.errors import DeviceNotFound
 from drivers.samples import GpsFix, GpsFixType
 
@@ -353,26 +354,24 @@ class GpsdSource:
 
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
         """Receive and emit fixes until ``stop_event`` is set; reconnect when gpsd fails."""
-        backoff = RECONNECT_BACKOFF_INITIAL_S
+        backoff = Backoff(RECONNECT_BACKOFF_INITIAL_S, RECONNECT_BACKOFF_MAX_S)
         try:
             while not stop_event.is_set():
                 if self._sock is None:
                     try:
                         self.open()
                     except DeviceNotFound:
-                        stop_event.wait(backoff)
-                        backoff = min(2.0 * backoff, RECONNECT_BACKOFF_MAX_S)
+                        backoff.wait(stop_event)
                         continue
                 try:
                     lines_before = self.stats.lines
                     fixes = self.poll()
                     if self.stats.lines != lines_before:
-                        backoff = RECONNECT_BACKOFF_INITIAL_S  # data flows: healthy
+                        backoff.reset()  # data flows: healthy
                 except OSError:
                     self.stats.disconnects += 1
                     self.close()
-                    stop_event.wait(backoff)  # a gpsd that accepts and drops must not spin
-                    backoff = min(2.0 * backoff, RECONNECT_BACKOFF_MAX_S)
+                    backoff.wait(stop_event)  # a gpsd that accepts and drops must not spin
                     continue
                 for fix in fixes:
                     emit(fix)

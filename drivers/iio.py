@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from drivers.backoff import Backoff
 from drivers.errors import DeviceNotFound
 from drivers.mpu9150 import ak8975_to_accel_axes
 from drivers.samples import ImuFlags, ImuSample, MagSample
@@ -384,24 +385,22 @@ class IioMpu9150Source:
 
     def run(self, stop_event: threading.Event, emit: Callable[[ImuSample | MagSample], None]) -> None:
         """Emit samples until ``stop_event`` is set; reopen (with backoff) on failures."""
-        backoff = REOPEN_BACKOFF_INITIAL_S
+        backoff = Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
         try:
             while not stop_event.is_set():
                 if self._fd is None:
                     try:
                         self.open()
-                        backoff = REOPEN_BACKOFF_INITIAL_S
+                        backoff.reset()
                     except DeviceNotFound:
-                        stop_event.wait(backoff)
-                        backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                        backoff.wait(stop_event)
                         continue
                 try:
                     samples = self.poll()
                 except OSError:
                     self.stats.read_errors += 1
                     self.close()
-                    stop_event.wait(backoff)
-                    backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                    backoff.wait(stop_event)
                     continue
                 for s in samples:
                     emit(s)

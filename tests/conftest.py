@@ -22,6 +22,18 @@ def shared_dir() -> Path | None:
     return None
 
 
+def corpus(name: str, kind: str = "nmea") -> Path:
+    """A gpsd regression capture from ``shared/corpus/gpsd/KIND/NAME``; skips with the
+    reason where the shared folder is absent."""
+    import pytest
+
+    base = shared_dir()
+    path = base / "corpus" / "gpsd" / kind / name if base else None
+    if path is None or not path.is_file():
+        pytest.skip(f"gpsd corpus capture {kind}/{name} not available (needs ../shared or /work/shared)")
+    return path
+
+
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

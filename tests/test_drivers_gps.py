@@ -15,27 +15,12 @@ from pynmeagps import VALNONE, NMEAReader
 
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
 from drivers.gps_serial import GpsSerialSource
+from conftest import corpus, shared_dir
 from drivers.samples import GpsFixType
 from drivers.sim.gps_receiver import SimGpsReceiver
 from drivers.sim.trajectory import make_trajectory
 
 KNOT = 1852.0 / 3600.0
-REPO = Path(__file__).resolve().parents[1]
-
-
-def shared_dir():
-    for cand in (REPO.parent / "shared", Path("/work/shared")):
-        if cand.is_dir():
-            return cand
-    return None
-
-
-def corpus(name: str) -> Path:
-    base = shared_dir()
-    path = base / "corpus" / "gpsd" / "nmea" / name if base else None
-    if path is None or not path.is_file():
-        pytest.skip(f"gpsd corpus capture {name} not available (needs ../shared or /work/shared)")
-    return path
 
 
 def nmea(body: str, bad: bool = False) -> bytes:

@@ -19,24 +19,9 @@ from pathlib import Path
 import pytest
 
 from drivers.gpsd_client import EP95_TO_SIGMA, GpsdSource, tpv_fix_type, tpv_to_fix
+from conftest import corpus
 from drivers.samples import GpsFixType
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def shared_dir() -> Path | None:
-    for cand in (REPO.parent / "shared", Path("/work/shared")):
-        if cand.is_dir():
-            return cand
-    return None
-
-
-def corpus(name: str) -> Path:
-    base = shared_dir()
-    path = base / "corpus" / "gpsd" / "nmea" / name if base else None
-    if path is None or not path.is_file():
-        pytest.skip(f"gpsd corpus capture {name} not available (needs ../shared or /work/shared)")
-    return path
 
 
 def free_tcp_port() -> int:

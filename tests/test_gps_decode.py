@@ -9,7 +9,8 @@ import pytest
 
 from companion.gps_decode import decode_file, fix_to_json
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import REPO
+from conftest import shared_dir as conftest_shared_dir
 MIN_FOUND = 0.95
 
 # Captures where gpsd reports positions our decoder legitimately does not (minimum share of
@@ -25,10 +26,8 @@ EXCEPTIONS = {
 
 
 def shared_dir():
-    for cand in (REPO.parent / "shared", Path("/work/shared")):
-        if (cand / "corpus" / "gpsd").is_dir():
-            return cand
-    return None
+    base = conftest_shared_dir()
+    return base if base is not None and (base / "corpus" / "gpsd").is_dir() else None
 
 
 def captures():
