@@ -45,6 +45,8 @@ class GpsConfig:
     backend: str = "serial"  # "serial" (NMEA over a UART or USB port) or "sim"
     port: str = "/dev/ttyAMA0"
     baudrate: int = 9600  # 0: detect the receiver's rate on every (re)open
+    protocol: str = "nmea"  # "nmea", or "auto": NMEA + u-blox UBX (+ RTCM3 skipped) mixed
+    ubx_rate_hz: float = 0.0  # > 0: configure a u-blox receiver to this rate + NAV-PVT on open
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,7 @@ class Config:
 _CHOICES: dict[str, tuple] = {
     "imu.backend": ("i2c", "sim"),
     "gps.backend": ("serial", "sim"),
+    "gps.protocol": ("nmea", "auto"),
     "fusion.profile": ("paper", "robust"),
     "fusion.declination_source": ("configured", "wmm"),
     "mavlink.profile": ("ardupilot", "px4", "standalone"),
@@ -127,6 +130,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "imu.mag_rate_hz": (1.0, 100.0),
     "fusion.declination_deg": (-180.0, 180.0),
     "fusion.calibration_s": (0.5, 60.0),
+    "gps.ubx_rate_hz": (0.0, 25.0),
     "fusion.gps_latency_s": (0.0, 1.0),
     "mavlink.component_id": (1, 255),
     "mavlink.vehicle_type": (0, 255),

@@ -218,7 +218,9 @@ class Daemon:
             port = self.sim.gps_link_path or self.sim.gps_port_path
         else:
             port = self.cfg.gps.port
-        return GpsSerialSource(port, baudrate=self.cfg.gps.baudrate, clock_ns=self.clock_ns)
+        g = self.cfg.gps
+        return GpsSerialSource(port, baudrate=g.baudrate, clock_ns=self.clock_ns, protocol=g.protocol,
+                               ubx_rate_hz=g.ubx_rate_hz or None)
 
     def _make_bridge(self):
         from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint, SigningConfig

@@ -55,6 +55,7 @@ class GpsSourceStats:
     baud_detections: int = 0  # successful auto detections
     baud_detect_failures: int = 0  # auto detection found no rate
     redetects: int = 0  # auto mode: port closed for silence/garbage, detect again
+    configs_sent: int = 0  # UBX rate/message configurations written on open (ubx_rate_hz)
 
 
 class GpsSerialSource:
@@ -70,10 +71,15 @@ class GpsSerialSource:
         baud_candidates: tuple[int, ...] = DEFAULT_CANDIDATES,
         detect_per_baud_s: float = 1.5,
         redetect_after_s: float = REDETECT_AFTER_S,
+        ubx_rate_hz: float | None = None,
     ):
         """``protocol``: "nmea" (line reader, the default) or "auto" (NMEA + UBX + RTCM3
         mixed stream via ``drivers.gps_stream.GnssFixAssembler``; UBX fixes preferred).
-        ``baudrate``: a rate, or 0 / "auto" for detection (module doc)."""
+        ``baudrate``: a rate, or 0 / "auto" for detection (module doc).
+        ``ubx_rate_hz``: on every (re)open, configure a u-blox receiver to this navigation
+        rate and to output NAV-PVT (+ NAV-TIMEGPS): UBX-CFG-RATE for M8 and older, then
+        UBX-CFG-VALSET (RAM layer) for M9/M10/F9; a receiver ignores the one it does not
+        know (NAKs are not waited for: the fixes that follow show what took)."""
         if protocol not in ("nmea", "auto"):
             raise ValueError(f"protocol must be 'nmea' or 'auto', not {protocol!r}")
         self.auto_baud = baudrate == 0 or baudrate == "auto"
@@ -85,6 +91,13 @@ class GpsSerialSource:
         self._last_valid_ns = 0
         self._stop_event: threading.Event | None = None
         self.protocol = protocol
+        self.ubx_rate_hz = ubx_rate_hz
+        if ubx_rate_hz is not None:
+            from drivers.gps_ubx import cfg_rate_m8, cfg_valset_rate
+
+            self._ubx_config = cfg_rate_m8(ubx_rate_hz) + cfg_valset_rate(ubx_rate_hz)
+        else:
+            self._ubx_config = b""
         self.gnss = GnssFixAssembler() if protocol == "auto" else None
         self.port = port
         self.baudrate = baudrate
@@ -111,6 +124,14 @@ class GpsSerialSource:
             raise DeviceNotFound(f"cannot open GPS port {self.port}: {exc}") from exc
         self.stats.opens += 1
         self.stats.baudrate = baud
+        if self._ubx_config:
+            try:
+                self._ser.write(self._ubx_config)
+                self.stats.configs_sent += 1
+            except (serial.SerialException, OSError) as exc:
+                self.close()
+                self.stats.open_failures += 1
+                raise DeviceNotFound(f"cannot configure GPS on {self.port}: {exc}") from exc
         self._last_valid_ns = time.monotonic_ns()
         self._buf.clear()
         self._line_t0_ns = None

@@ -267,3 +267,38 @@ def test_serial_source_auto_protocol_reads_a_mixed_stream():
     assert src.stats.comments == 1 and src.stats.lines == 3 and src.stats.rejected == 1
     with pytest.raises(ValueError):
         GpsSerialSource("/dev/null", protocol="sirf")
+
+
+def test_serial_source_configures_a_ublox_receiver_on_every_open():
+    """``ubx_rate_hz``: CFG-RATE (M8) and CFG-VALSET (M9/M10/F9) go out on each (re)open;
+    the receiver side of a real pty reads and parses them with pyubx2."""
+    import os
+    import pty
+    import tty
+
+    from pyubx2 import UBXReader
+
+    from drivers.gps_serial import GpsSerialSource
+
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    try:
+        src = GpsSerialSource(os.ttyname(slave), 115200, ubx_rate_hz=10.0)
+        for _ in range(2):  # open, then a reopen (replug)
+            src.open()
+            data = b""
+            while len(data) < 14 or data.count(b"\xb5\x62") < 2:
+                data += os.read(master, 4096)
+            msgs = []
+            while data.startswith(b"\xb5\x62"):
+                n = 8 + int.from_bytes(data[4:6], "little")
+                msgs.append(UBXReader.parse(data[:n], msgmode=1))  # SET
+                data = data[n:]
+            ids = [m.identity for m in msgs]
+            assert ids == ["CFG-RATE", "CFG-VALSET"], ids
+            assert msgs[0].measRate == 100 and msgs[0].navRate == 1
+        assert src.stats.configs_sent == 2
+        src.close()
+    finally:
+        os.close(master)
+        os.close(slave)
