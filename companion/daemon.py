@@ -419,6 +419,7 @@ class Daemon:
                         now,
                         mag_disturbed=bool(getattr(nav_health, "mag_disturbed", False)),
                         logging_ok=rec is None or not rec.failed,
+                        filter_resets=nav.status.resets,
                     ):
                         self._report_event(event, now, bridge, rec)
 

@@ -11,7 +11,8 @@ NS_PER_S = 1_000_000_000
 class HealthMonitor:
     """Tracks when each source last delivered and turns changes into event keys
     (``mavlink_bridge.link.HEALTH_TEXTS``): ``imu_lost``/``imu_regained``,
-    ``gps_lost``/``gps_regained``, ``magnetic_disturbance``, ``logging_stopped``."""
+    ``gps_lost``/``gps_regained``, ``magnetic_disturbance``, ``logging_stopped``,
+    ``filter_reset``."""
 
     def __init__(self, imu_stale_s: float, gps_stale_s: float, t_start_ns: int):
         self._imu_stale_ns = int(imu_stale_s * NS_PER_S)
@@ -19,6 +20,7 @@ class HealthMonitor:
         self._t_imu: int | None = None
         self._t_gps: int | None = None
         self._t_start = t_start_ns
+        self._filter_resets = 0
         self.imu_ok = False
         self.gps_ok = False
         self.mag_disturbed = False
@@ -32,7 +34,8 @@ class HealthMonitor:
         """A fresh fix with a position (the caller drops stale, repeated fixes)."""
         self._t_gps = t_recv_ns
 
-    def check(self, now_ns: int, *, mag_disturbed: bool = False, logging_ok: bool = True) -> list[str]:
+    def check(self, now_ns: int, *, mag_disturbed: bool = False, logging_ok: bool = True,
+              filter_resets: int = 0) -> list[str]:
         """Events raised since the last check, in a stable order. A source that never
         delivered is reported lost once its staleness limit has passed since start."""
         out: list[str] = []
@@ -53,6 +56,9 @@ class HealthMonitor:
         self.mag_disturbed = mag_disturbed
         if not logging_ok and self.logging_ok:
             out.append("logging_stopped")
+        if filter_resets > self._filter_resets:  # the navigator reset itself (non-finite state)
+            out.append("filter_reset")
+        self._filter_resets = filter_resets
         self.logging_ok = logging_ok
         for e in out:
             self.events[e] = self.events.get(e, 0) + 1

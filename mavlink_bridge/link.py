@@ -614,6 +614,7 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "logging_stopped": ("logging stopped", MavSeverity.ERROR),
     "imu_lost": ("IMU lost: attitude not published", MavSeverity.CRITICAL),
     "imu_regained": ("IMU regained", MavSeverity.INFO),
+    "filter_reset": ("navigation filter reset", MavSeverity.WARNING),
 }
 
 STATUSTEXT_DEDUP_S = 5.0  # the same text+severity again within this is dropped

@@ -30,3 +30,12 @@ def test_fixes_stopping_and_logging_failing_and_never_seen_are_reported():
     assert out == ["logging_stopped", "gps_lost"]  # 2.0 s: log fails; 2.1 s: 1.1 s after the last fix (1.0 s)
     h2 = HealthMonitor(imu_stale_s=0.5, gps_stale_s=1.0, t_start_ns=0)
     assert h2.check(2 * S) == ["imu_lost", "gps_lost"] and h2.check(3 * S) == []
+
+
+def test_a_filter_reset_is_an_event_once_per_reset():
+    h = HealthMonitor(imu_stale_s=0.5, gps_stale_s=1.0, t_start_ns=0)
+    h.on_imu(0)
+    h.on_position_fix(0)
+    assert h.check(S // 10, filter_resets=0) == []
+    assert h.check(2 * S // 10, filter_resets=1) == ["filter_reset"]
+    assert h.check(3 * S // 10, filter_resets=1) == []
