@@ -247,3 +247,56 @@ def test_sigkill_then_restart_keeps_the_old_log_and_navigates_again(tmp_path):
 
     assert salvage(killed, tmp_path / "rescued.mcap").total_messages > 100
     assert len(list(tmp_path.glob("companion-*.mcap"))) == 1  # the second, closed cleanly
+
+
+def test_mavlink_peer_gone_and_back_and_a_slow_peer_on_the_daemon(tmp_path):
+    """A TCP GCS that disconnects and comes back is served again within 2 s; a TCP peer
+    that stops reading (its socket buffer full) never slows the UDP endpoint."""
+    import socket as so
+
+    from conftest import free_tcp_port
+
+    udp, tcp = free_udp_port(), free_tcp_port()
+    listener = _listen(udp)
+    proc = subprocess.Popen(
+        companion_cmd("demo", "--duration", "600", "--endpoint", f"udpout:127.0.0.1:{udp}",
+                      "--endpoint", f"tcpin:127.0.0.1:{tcp}", "--log-dir", str(tmp_path)),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+    def tcp_peer():
+        for _ in range(50):
+            try:
+                return mavutil.mavlink_connection(f"tcp:127.0.0.1:{tcp}", source_system=251)
+            except OSError:
+                time.sleep(0.2)
+        raise AssertionError("daemon's TCP server never accepted")
+
+    def first_heartbeat(conn, timeout_s):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if m is not None:
+                return time.monotonic() - t0
+        return None
+
+    try:
+        _collect(listener, proc, 6.0)
+        gcs = tcp_peer()
+        assert first_heartbeat(gcs, 3.0) is not None
+        gcs.close()  # the GCS goes away...
+        _collect(listener, proc, 3.0)
+        gcs = tcp_peer()  # ...and comes back
+        waited = first_heartbeat(gcs, 5.0)
+        assert waited is not None and waited < 2.0, waited
+        gcs.close()
+        slow = so.create_connection(("127.0.0.1", tcp))  # connects, never reads
+        slow.setsockopt(so.SOL_SOCKET, so.SO_RCVBUF, 4096)
+        msgs = _collect(listener, proc, 8.0)
+        slow.close()
+    finally:
+        rc, out, err = _stop(proc)
+        listener.close()
+    assert rc == 0, err
+    att = [t for t, m in msgs if m.get_type() == "ATTITUDE"]
+    assert len(att) >= 10 * 8.0 * 0.9 and np.max(np.diff(att)) < 0.35  # full rate, no stall
