@@ -63,8 +63,6 @@ def _stop(proc):
 
 
 def _read(path, topics=None):
-    from companion.logtools import iter_messages_robust
-
     out = {}
     for topic, log_time, data in _messages(path, topics):
         out.setdefault(topic, []).append((log_time, json.loads(data)))
