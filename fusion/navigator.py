@@ -153,7 +153,34 @@ class NavStatus:
     calibration: ImuCalibration | None = None
 
 
-class PaperNavigator:
+class NavigatorCounters:
+    """What both navigators share: their counters as a ``NavStatus`` and a declination that
+    can change once the position is known. Subclasses keep the ``_n_*`` counters, ``_cal``,
+    ``settings`` (a frozen dataclass with ``declination_deg``) and a ``phase`` property."""
+
+    @property
+    def status(self) -> NavStatus:
+        return NavStatus(
+            phase=self.phase,
+            imu_samples=self._n_imu,
+            rejected_samples=self._n_rej,
+            gps_fixes_used=self._n_fix,
+            gps_rejected=self._n_fix_rej,
+            resets=self._n_resets,
+            imu_gaps=self._n_gaps,
+            calibration_restarts=self._n_cal_restarts,
+            mag_samples=self._n_mag,
+            mag_rejected=self._n_mag_rej,
+            calibration=self._cal,
+        )
+
+    def set_declination_deg(self, declination_deg: float) -> None:
+        """Replace the magnetic declination (east positive, degrees), e.g. from the World
+        Magnetic Model once the position is known; validated like the settings."""
+        self.settings = replace(self.settings, declination_deg=float(declination_deg))
+
+
+class PaperNavigator(NavigatorCounters):
     """The paper's GPS/INS pipeline. See the module docstring for phases and behaviour."""
 
     def __init__(self, settings: PaperSettings | None = None) -> None:
@@ -201,21 +228,6 @@ class PaperNavigator:
             return "calibrating"
         return "navigating" if self._kf.initialised else "waiting_gps"
 
-    @property
-    def status(self) -> NavStatus:
-        return NavStatus(
-            phase=self.phase,
-            imu_samples=self._n_imu,
-            rejected_samples=self._n_rej,
-            gps_fixes_used=self._n_fix,
-            gps_rejected=self._n_fix_rej,
-            resets=self._n_resets,
-            imu_gaps=self._n_gaps,
-            calibration_restarts=self._n_cal_restarts,
-            mag_samples=self._n_mag,
-            mag_rejected=self._n_mag_rej,
-            calibration=self._cal,
-        )
 
     # ------------------------------------------------------------ IMU
     def on_imu(
@@ -447,11 +459,6 @@ class PaperNavigator:
         self._vd_from_gps = False
 
     # ------------------------------------------------------------ output
-    def set_declination_deg(self, declination_deg: float) -> None:
-        """Replace the magnetic declination (east positive, degrees), e.g. from the World
-        Magnetic Model once the position is known; validated like the settings."""
-        self.settings = replace(self.settings, declination_deg=float(declination_deg))
-
     def estimate(self) -> NavEstimate | None:
         """The current estimate, or None until calibrated and a first position fix is in."""
         if self._cal is None or not self._kf.initialised or self._att_needs_init:

@@ -47,7 +47,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -67,7 +67,7 @@ from .gps_input import FixMeta, dead_reckoning_fix_type, gps_velocity_ned, posit
 from .frames import euler_to_quat, quat_to_euler, wrap_pi
 from .geodesy import geodetic_to_ned, ned_to_geodetic, normal_gravity_m_s2
 from .heading import QuadrantCorrection, true_heading_rad
-from .navigator import NavStatus
+from .navigator import NavigatorCounters
 
 _NS = 1e-9
 _PROVISIONAL_LAT_DEG = 45.0
@@ -275,7 +275,7 @@ class _RestDetector:
         )
 
 
-class RobustNavigator:
+class RobustNavigator(NavigatorCounters):
     """GPS/INS error-state EKF navigator (profile "robust"); API of ``PaperNavigator``."""
 
     def __init__(self, settings: RobustSettings | None = None) -> None:
@@ -343,21 +343,6 @@ class RobustNavigator:
             return "calibrating"
         return "navigating" if self._navigating else "waiting_gps"
 
-    @property
-    def status(self) -> NavStatus:
-        return NavStatus(
-            phase=self.phase,
-            imu_samples=self._n_imu,
-            rejected_samples=self._n_rej,
-            gps_fixes_used=self._n_fix,
-            gps_rejected=self._n_fix_rej,
-            resets=self._n_resets,
-            imu_gaps=self._n_gaps,
-            calibration_restarts=self._n_cal_restarts,
-            mag_samples=self._n_mag,
-            mag_rejected=self._n_mag_rej,
-            calibration=self._cal,
-        )
 
     @property
     def health(self) -> RobustHealth:
@@ -856,11 +841,6 @@ class RobustNavigator:
         if not all(math.isfinite(x) for x in q):
             return None
         return (q[0], q[1], q[2], q[3])
-
-    def set_declination_deg(self, declination_deg: float) -> None:
-        """Replace the magnetic declination (east positive, degrees), e.g. from the World
-        Magnetic Model once the position is known; validated like the settings."""
-        self.settings = replace(self.settings, declination_deg=float(declination_deg))
 
     def estimate(self) -> NavEstimate | None:
         """The current estimate, or None until calibrated and a first position fix is in."""
