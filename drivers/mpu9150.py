@@ -12,6 +12,25 @@ runs fast or slow is tracked. After a gap, an overflow or a re-initialisation th
 is re-anchored at the upper edge of the window and the first sample carries
 ``ImuFlags.TIMESTAMP_RESYNC``; its ``seq`` skips by the estimated number of lost samples.
 
+Read scheduling. With ``read_batch_samples = N > 0`` the FIFO is read once per N samples,
+just after the N-th has latched: at the predicted sample-clock time of the next sample
+whose ``seq % N == N - 1`` plus a margin (``READ_MARGIN_NS``, at most a quarter period).
+The newest sample of every batch is therefore at most about the margin old when it is
+read (latency), a consumer integrating ``seq``-aligned groups of N samples gets whole
+groups, and the thread wakes ``rate / N`` times a second (CPU). Reads that always come
+just after a latch can only ever show the clock estimate to be *early*, never late (the
+window's upper edge is then always after the prediction), so every
+``PROBE_EVERY_READS``-th read is a probe, ``PROBE_LEAD_PERIODS`` (1/2, 1/4, 1/8 of a
+period in turn, then the margin) *before* the predicted latch: a sample already there moves the estimate
+back to that read's time (the window's upper edge); otherwise it is read a moment later
+as usual. Like a bisection, this brings the estimate to within about an eighth of a
+period (or the wake-up jitter) of the chip's real sample instants whatever phase the
+first read had, and keeps it there as the chip clock drifts. An ordinary read that finds the
+group's last sample not yet latched (``stats.early_reads``) doubles the margin (up to its
+cap) and reads again soon after; without N the FIFO is polled every
+max(4 periods, 2 ms), capped at 20 ms. ``run(..., batch=True)`` hands each read's samples
+over as one list.
+
 Magnetometer: one single measurement at a time (CNTL = 0x01), checked >= 9 ms later
 (ST1.DRDY), read as HXL..ST2 in one transfer. A mag sample is stamped at the trigger
 time + half the typical conversion time (7.3 ms / 2), the middle of the measurement.
@@ -52,12 +71,18 @@ FIFO_SAMPLE_BYTES = R.DATA_BURST_LEN  # accel(6) temp(2) gyro(6)
 FIFO_READ_CHUNK_SAMPLES = 16  # 224 bytes per I2C_RDWR read
 PERIOD_TRIM_MAX = 0.02  # the sample period estimate stays within +-2 % of nominal
 PERIOD_TRIM_GAIN = 0.1
+BASELINE_AFTER_S = 2.0  # aligned reads: the period is measured from a phase this long after a re-anchor
 RESYNC_MIN_NS = 5_000_000  # a correction larger than this (or 3 periods) re-anchors
 NO_DATA_TIMEOUT_MIN_S = 0.25  # no sample for this long (or 20 periods): re-initialise
 MAG_RATE_MAX_HZ = 100.0  # an AK8975 conversion takes up to 9 ms
 MAG_DRDY_TIMEOUT_FACTOR = 3  # give up on a measurement after 3 x the max conversion time
 POLL_MIN_WAIT_S = 0.0005
 POLL_MAX_WAIT_S = 0.02
+READ_MARGIN_NS = 300_000  # an aligned FIFO read comes this long after the batch's last sample
+READ_MARGIN_MAX_FRACTION = 0.25  # ... at most a quarter of a sample period
+PROBE_EVERY_READS = 8  # every 8th aligned read is a probe *before* the predicted latch ...
+PROBE_LEAD_PERIODS = (0.5, 0.25, 0.125)  # ... by these fractions of a period, in turn, then
+# by the read margin (the finest step)
 DEFAULT_STUCK_SAMPLES = 50
 ABSENT_ERRNOS = (errno.ENXIO, errno.EREMOTEIO, errno.ENODEV)
 AK_CONVERSION_MAX_NS = R.AK_CONVERSION_MAX_S * NS_PER_S
@@ -80,6 +105,7 @@ class Mpu9150Config:
     address: int = R.MPU9150_ADDR
     use_fifo: bool = True  # False: data-ready polling with a 14-byte burst
     stuck_samples: int = DEFAULT_STUCK_SAMPLES  # 0 disables the stuck-axis check
+    read_batch_samples: int = 0  # > 0: FIFO reads aligned to every N-th sample (module doc)
 
     def __post_init__(self) -> None:
         if self.accel_range_g not in R.ACCEL_LSB_PER_G:
@@ -95,6 +121,9 @@ class Mpu9150Config:
             raise ValueError(f"mag_rate_hz must be 0 (off) or in (0, {MAG_RATE_MAX_HZ}]")
         if self.stuck_samples < 0:
             raise ValueError("stuck_samples must be >= 0")
+        max_batch = R.FIFO_SIZE_BYTES // FIFO_SAMPLE_BYTES // 2
+        if not (isinstance(self.read_batch_samples, int) and 0 <= self.read_batch_samples <= max_batch):
+            raise ValueError(f"read_batch_samples must be an integer 0..{max_batch} (half the FIFO)")
 
     @property
     def gyro_output_rate_hz(self) -> float:
@@ -142,6 +171,7 @@ class DriverStats:
     fifo_overflows: int = 0
     resyncs: int = 0
     mag_timeouts: int = 0
+    early_reads: int = 0  # aligned reads that came before the batch's last sample had latched
 
 
 # ---------------------------------------------------------------------------------------
@@ -238,6 +268,16 @@ class Mpu9150Driver:
         self._stuck_counts = [0] * 6
         self._mag_trigger_ns: int | None = None
         self._mag_next_ns = 0
+        self._batch_n = self.config.read_batch_samples
+        self._margin_min_ns = min(READ_MARGIN_NS, READ_MARGIN_MAX_FRACTION * self._period_nom_ns)
+        self._margin_ns = self._margin_min_ns
+        self._margin_max_ns = READ_MARGIN_MAX_FRACTION * self._period_nom_ns
+        self._fifo_due_ns = 0  # next aligned FIFO read (host ns); 0: read at once
+        self._expect_seq: int | None = None  # the group's last seq the next read should see
+        self._reads = 0  # aligned reads scheduled (every PROBE_EVERY_READS-th is a probe)
+        self._probe_leads_ns = tuple(f * self._period_nom_ns for f in PROBE_LEAD_PERIODS) + (
+            min(self._margin_min_ns, PROBE_LEAD_PERIODS[-1] * self._period_nom_ns),)
+        self._probing = False
 
     # -- bus helpers --------------------------------------------------------------------
     def _xfer(self, fn, *args):
@@ -334,6 +374,8 @@ class Mpu9150Driver:
         self._last_data_ns = now
         self._mag_trigger_ns = None
         self._mag_next_ns = now
+        self._fifo_due_ns = 0
+        self._expect_seq = None
         self._ready = True
         self._backoff_s = REINIT_BACKOFF_INITIAL_S
 
@@ -375,6 +417,9 @@ class Mpu9150Driver:
         self._t_next_ns: float | None = None
         self._period_est_ns = self._period_nom_ns
         self._samples_since_fix = 0
+        self._since_resync = 0
+        self._baseline: tuple[float, int] | None = None  # (phase ns, seq): aligned reads
+        self._baseline_after = max(100, round(BASELINE_AFTER_S * NS_PER_S / self._period_nom_ns))
         self._resync_pending = True
 
     def _stamp_batch(self, n: int, t1: int, t2: int) -> tuple[float, bool]:
@@ -391,11 +436,14 @@ class Mpu9150Driver:
                 shift = lo - pred_last + 1.0
             if abs(shift) > max(RESYNC_MIN_NS, 3 * p):
                 resync = True
+            elif shift and self._batch_n:
+                self._t_next_ns += shift
+                self._aligned_period_from_baseline(self._seq + 1)
+                self._samples_since_fix = -n
             elif shift:
                 k = max(1, self._samples_since_fix + n)
                 trim = self._period_est_ns + PERIOD_TRIM_GAIN * shift / k
-                nom = self._period_nom_ns
-                self._period_est_ns = min(nom * (1 + PERIOD_TRIM_MAX), max(nom * (1 - PERIOD_TRIM_MAX), trim))
+                self._period_est_ns = self._clamp_period(trim)
                 self._t_next_ns += shift
                 self._samples_since_fix = -n
         if resync:
@@ -403,9 +451,31 @@ class Mpu9150Driver:
             self._t_next_ns = float(t2) - (n - 1) * self._period_est_ns
             self._samples_since_fix = -n
             self._resync_pending = False
+            self._baseline = None
+            self._since_resync = -n
             self.stats.resyncs += 1
         self._samples_since_fix += n
+        self._since_resync += n
+        if self._batch_n and self._baseline is None and self._since_resync >= self._baseline_after:
+            # the probes have brought the phase in by now: the period is measured from here
+            self._baseline = (self._t_next_ns + n * p, self._seq + 1 + n)
         return self._t_next_ns, resync
+
+    def _clamp_period(self, period_ns: float) -> float:
+        nom = self._period_nom_ns
+        return min(nom * (1 + PERIOD_TRIM_MAX), max(nom * (1 - PERIOD_TRIM_MAX), period_ns))
+
+    def _aligned_period_from_baseline(self, next_seq: int) -> None:
+        """Aligned reads: the phase is corrected often and by little (probes, early reads),
+        so a correction says nothing about the period over the last few samples. The
+        period is instead the slope from a baseline phase taken once the phase had
+        settled (``BASELINE_AFTER_S`` after a re-anchor) to the corrected phase now."""
+        if self._baseline is None:
+            return
+        t0, seq0 = self._baseline
+        k = next_seq - seq0
+        if k >= self._baseline_after:
+            self._period_est_ns = self._clamp_period((self._t_next_ns - t0) / k)
 
     # -- polling ------------------------------------------------------------------------
     def poll(self) -> list[ImuOrMag]:
@@ -425,7 +495,10 @@ class Mpu9150Driver:
             self._ever_opened = True
         try:
             if self.config.use_fifo:
-                self._poll_fifo(out)
+                if not self._batch_n or now >= self._fifo_due_ns:
+                    self._poll_fifo(out)
+                    if self._batch_n:
+                        self._schedule_fifo_read(self.clock_ns())
             else:
                 self._poll_registers(out)
             self._poll_mag(out)
@@ -437,8 +510,8 @@ class Mpu9150Driver:
         return out
 
     def _poll_fifo(self, out: list[ImuOrMag]) -> None:
-        t1 = self.clock_ns()
         status = self._read_byte(self._addr, R.INT_STATUS)
+        t1 = self.clock_ns()  # the count is latched inside (t1, t2]: keep that window tight
         count_raw = self._read_block(self._addr, R.FIFO_COUNTH, 2)
         t2 = self.clock_ns()
         count = (count_raw[0] << 8) | count_raw[1]
@@ -449,6 +522,16 @@ class Mpu9150Driver:
             return
         n = count // FIFO_SAMPLE_BYTES
         if n == 0:
+            # The next sample had not latched by t1: a prediction before t1 is early.
+            nxt = self._t_next_ns
+            if nxt is not None and not self._resync_pending and nxt <= t1:
+                shift = t1 - nxt + 1.0
+                if shift > max(RESYNC_MIN_NS, 3 * self._period_est_ns):
+                    self._resync_pending = True
+                else:
+                    self._t_next_ns = nxt + shift
+                    if self._batch_n:
+                        self._aligned_period_from_baseline(self._seq + 1)
             return
         t_first, resync = self._stamp_batch(n, t1, t2)
         self._last_data_ns = t2
@@ -468,6 +551,33 @@ class Mpu9150Driver:
                                t_ns, resync and k == 0)
             done += m
         self._t_next_ns = t_first + n * self._period_est_ns
+
+    def _schedule_fifo_read(self, now_ns: int) -> None:
+        """Next aligned read: just after the next sample with ``seq % N == N - 1``."""
+        n = self._batch_n
+        if self._expect_seq is not None and not self._probing:
+            if self._seq < self._expect_seq and not self._resync_pending:
+                self.stats.early_reads += 1
+                self._margin_ns = min(2.0 * self._margin_ns, self._margin_max_ns)
+            else:  # on time: let the margin come back down slowly
+                self._margin_ns = max(self._margin_min_ns, 0.95 * self._margin_ns)
+        if self._t_next_ns is None or self._resync_pending:
+            self._expect_seq = None
+            self._fifo_due_ns = now_ns + round(n * self._period_nom_ns)
+            return
+        nxt = self._seq + 1
+        k = (n - 1 - nxt) % n
+        was_probe = self._probing
+        self._reads += 1
+        self._probing = not was_probe and self._reads % PROBE_EVERY_READS == 0
+        self._expect_seq = nxt + k
+        latch = self._t_next_ns + k * self._period_est_ns
+        if self._probing:
+            leads = self._probe_leads_ns
+            due = latch - leads[(self._reads // PROBE_EVERY_READS) % len(leads)]
+        else:
+            due = latch + self._margin_ns
+        self._fifo_due_ns = max(now_ns, round(due))
 
     def _poll_registers(self, out: list[ImuOrMag]) -> None:
         """Data-ready polling: one coherent 14-byte burst per new sample (may miss some)."""
@@ -549,8 +659,12 @@ class Mpu9150Driver:
         """How long the caller may sleep before the next poll is useful."""
         now = self.clock_ns()
         p = self._period_nom_ns
-        imu_wait_ns = min(max(4 * p, 2_000_000), POLL_MAX_WAIT_S * NS_PER_S) if self.config.use_fifo else p / 2
-        due = now + imu_wait_ns
+        if not self.config.use_fifo:
+            due = now + p / 2
+        elif self._batch_n:
+            due = self._fifo_due_ns
+        else:
+            due = now + min(max(4 * p, 2_000_000), POLL_MAX_WAIT_S * NS_PER_S)
         if not self._ready:
             due = max(now, self._reinit_due_ns)
         elif self.has_magnetometer:
@@ -560,12 +674,19 @@ class Mpu9150Driver:
                 due = min(due, self._mag_trigger_ns + AK_CONVERSION_MAX_NS)
         return max(POLL_MIN_WAIT_S, (due - now) / NS_PER_S)
 
-    def run(self, stop_event: threading.Event, emit: Callable[[ImuOrMag], None]) -> None:
+    def run(self, stop_event: threading.Event, emit: Callable, *, batch: bool = False) -> None:
         """Poll and emit until ``stop_event`` is set; survives every bus error.
 
-        If ``open()`` was not called (or failed), the chip is initialised here, with the
-        same backoff as a re-initialisation."""
+        ``emit`` gets each sample, or with ``batch=True`` each non-empty poll's list (one
+        FIFO read and the magnetometer, in time order per kind). If ``open()`` was not
+        called (or failed), the chip is initialised here, with the same backoff as a
+        re-initialisation."""
         while not stop_event.is_set():
-            for sample in self.poll():
-                emit(sample)
+            got = self.poll()
+            if batch:
+                if got:
+                    emit(got)
+            else:
+                for sample in got:
+                    emit(sample)
             stop_event.wait(self.next_wait_s())

@@ -5,6 +5,7 @@ map (literal addresses and values, not the shared constants); the full driver on
 simulated bus with a hand-advanced clock.
 """
 
+import dataclasses
 import errno
 import math
 import threading
@@ -16,6 +17,7 @@ from smbus2 import i2c_msg
 
 from drivers.errors import DeviceNotFound, WrongDevice
 from drivers.mpu9150 import (
+    POLL_MIN_WAIT_S,
     Mpu9150Config,
     Mpu9150Driver,
     decode_ak8975,
@@ -577,3 +579,61 @@ def test_simulation_is_reproducible_with_a_seed():
 
     assert run(4) == run(4)
     assert run(4) != run(5)
+
+
+def _run_aligned(clock, drv, seconds, jitter_max_s, seed=7):
+    """The driver's own schedule (``next_wait_s``) on the fake clock, each wake-up late by
+    a random 0..jitter_max_s (a scheduler); returns (read time, IMU samples) per read."""
+    rng = np.random.default_rng(seed)
+    reads = []
+    end = clock.t + int(seconds * 1e9)
+    while clock.t < end:
+        clock.advance(drv.next_wait_s() + rng.uniform(0.0, jitter_max_s))
+        t_read = clock.t
+        got = imu_only(drv.poll())
+        if got:
+            reads.append((t_read, got))
+    return reads
+
+
+@pytest.mark.parametrize("rate_hz,n,dlpf,ppm", [(1000.0, 10, 1, 250.0), (100.0, 1, 3, -250.0),
+                                                (200.0, 2, 3, 100.0)])
+def test_aligned_reads_take_whole_groups_fresh_and_keep_true_timestamps(rate_hz, n, dlpf, ppm):
+    """read_batch_samples = N: after the clock estimate settles, each read ends on a group's
+    last sample (seq % N == N - 1), comes less than a quarter period + the wake-up jitter
+    after that sample latched, and the stamps stay within 0.3 ms of the chip's real latch
+    instants (``latch_times_ns`` of the register model), whatever the first read's phase
+    and with a chip clock 250 ppm off."""
+    errors = dataclasses.replace(ErrorModel.ideal(), clock_ppm=ppm)
+    clock, bus, drv = make("static", errors=errors, sample_rate_hz=rate_hz, dlpf_cfg=dlpf,
+                           mag_rate_hz=50.0, read_batch_samples=n)
+    drv.open()
+    clock.advance(0.0037)  # an arbitrary phase
+    jitter_s = 0.0002
+    reads = _run_aligned(clock, drv, 9.0, jitter_s)
+    latched = list(bus.mpu.latch_times_ns)
+    # phase (probes) and period (from the 2 s baseline) learnt by 5 s
+    settled = [r for r in reads if r[0] > reads[0][0] + 5e9]
+    assert len(settled) > 0.9 * 4.0 * rate_hz / n
+    period_ns = 1e9 / rate_hz
+    # a probe read that comes before the group's last sample takes what is there; the
+    # rest of the group follows in the next read: at most 1 read in 8 more than groups
+    groups = sum(1 for _, got in settled for x in got if x.seq % n == n - 1)
+    assert len(settled) <= groups * (1 + 1 / 8) * 1.05 + 5
+    true_of = {}  # stamp -> real latch instant: samples and latches in the same order
+    stamps = [s for _, got in reads for s in got]
+    for s, t_true in zip(stamps[-len(latched):], latched[-len(stamps):]):
+        true_of[s.seq] = t_true
+    errs_ms, ages_ms = [], []
+    for t_read, got in settled:
+        errs_ms += [abs(x.t_mono_ns - true_of[x.seq]) / 1e6 for x in got]
+        if got[-1].seq % n == n - 1:  # the group's last sample: how old when read
+            ages_ms.append((t_read - true_of[got[-1].seq]) / 1e6)
+    assert max(errs_ms) < 0.3
+    assert len(ages_ms) >= 0.98 * groups
+    # scheduled a margin (<= a quarter period) after the predicted latch, but never
+    # sooner than the driver's shortest wait after the previous read, plus the jitter
+    bound_ns = max(0.25 * period_ns, POLL_MIN_WAIT_S * 1e9) + jitter_s * 1e9 + 0.3e6
+    assert max(ages_ms) < 1.2 * bound_ns / 1e6
+    assert drv.stats.resyncs == 1 and drv.stats.fifo_overflows == 0
+    assert drv.stats.early_reads <= 0.02 * len(reads)
