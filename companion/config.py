@@ -57,6 +57,9 @@ class FusionConfig:
     declination_source: str = "configured"
     calibration_s: float = 3.0  # rest period at start-up used for bias calibration
     gps_latency_s: float = 0.1  # receiver output delay; robust fuses each fix at arrival - this
+    # navigator steps per second: IMU samples are integrated (coning-corrected delta angles)
+    # in groups of round(imu.sample_rate_hz / this); the paper processes at 100 Hz
+    update_rate_hz: float = 100.0
     # installation calibration (`companion calibrate imu|mag`); "" = none
     calibration_file: str = "/var/lib/gps-ins-companion/calibration.json"
 
@@ -132,6 +135,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "fusion.calibration_s": (0.5, 60.0),
     "gps.ubx_rate_hz": (0.0, 25.0),
     "fusion.gps_latency_s": (0.0, 1.0),
+    "fusion.update_rate_hz": (10.0, 1000.0),
     "mavlink.component_id": (1, 255),
     "mavlink.vehicle_type": (0, 255),
     "health.imu_stale_s": (0.05, 10.0),

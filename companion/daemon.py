@@ -1,8 +1,13 @@
 """The one place where drivers, fusion, the MAVLink bridge and the recorder are wired.
 
 Threads: one per sensor source (the driver's own ``run`` loop) pushing typed samples into
-one queue; the fusion loop (the caller's thread) drains it in arrival order, feeds the
-navigator, ticks the bridge, and records everything. The simulated vehicle, when used, is
+one queue (the IMU driver: one list per FIFO read); the fusion loop (the caller's thread)
+drains it in arrival order, feeds the navigator (``NavigatorFeed``: IMU samples integrated
+to ``fusion.update_rate_hz``), records everything, then ticks the bridge. The IMU driver
+reads its FIFO just after each group's last sample, so the estimate sent is at most about
+a read's margin older than the newest sample; a message carrying the estimate that falls
+due between reads waits for the next one (``HOLD_FOR_IMU_MAX_NS``) rather than going out
+with an older estimate. The simulated vehicle, when used, is
 just another set of devices: an smbus2-shaped bus and a pseudo-terminal that the same
 drivers open.
 """
@@ -30,11 +35,13 @@ from drivers.gps_time import utc_to_gps_week_ms
 from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
 from fusion.frames import mounting_matrix
 from fusion.gps_input import FixMeta, estimate_from_fix
+from fusion.imu_integrator import ImuIntegrator, group_size
 
 log = logging.getLogger("companion")
 
-QUEUE_MAX_SAMPLES = 20_000  # ~20 s at 1 kHz: the fusion loop never falls that far behind
+QUEUE_MAX_SAMPLES = 20_000  # items (a sample, or an IMU FIFO read): the loop never falls that far behind
 LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge anyway
+HOLD_FOR_IMU_MAX_NS = 25_000_000  # estimate messages wait at most this for a fresh IMU step
 STATUS_PERIOD_NS = 1_000_000_000
 TRUTH_PERIOD_NS = 50_000_000
 HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
@@ -105,6 +112,46 @@ def feed_sample(nav, maps, item) -> bool:
     elif isinstance(item, GpsFix):
         nav.on_gps(item)
     return True
+
+
+class NavigatorFeed:
+    """Raw samples into the navigator, the one way the daemon and ``companion replay`` do
+    it: untrusted IMU samples (saturated, stuck) dropped; IMU samples integrated in
+    seq-aligned groups of ``group_size(imu rate, fusion.update_rate_hz)`` into one step
+    each (``fusion.imu_integrator``; a group of one passes through unchanged); the
+    installation maps (``sensor_to_body_maps``) applied once per step (they are affine,
+    so mapping the group mean is mapping each sample)."""
+
+    def __init__(self, nav, maps, group_n: int = 1, sample_period_s: float = 0.01) -> None:
+        self.nav = nav
+        self.maps = maps
+        self.integrator = ImuIntegrator(group_n, sample_period_s)
+        self.imu_steps = 0  # navigator IMU steps taken
+
+    @classmethod
+    def for_config(cls, nav, maps, cfg: Config) -> "NavigatorFeed":
+        rate = cfg.imu.sample_rate_hz
+        return cls(nav, maps, group_size(rate, cfg.fusion.update_rate_hz), 1.0 / rate)
+
+    def feed(self, item) -> bool:
+        """False for an IMU sample flagged untrusted, which is not fused."""
+        if type(item) is not ImuSample or self.integrator.n == 1:
+            ok = feed_sample(self.nav, self.maps, item)
+            if ok and type(item) is ImuSample:
+                self.imu_steps += 1
+            return ok
+        flags = item.flags
+        if flags & UNTRUSTED_IMU_FLAGS:
+            return False
+        steps = self.integrator.add(item.t_mono_ns, item.accel_m_s2, item.gyro_rad_s, item.seq,
+                                    bool(flags & ImuFlags.TIMESTAMP_RESYNC))
+        if steps:
+            (acc_A, acc_c), (gyr_A, gyr_c), _ = self.maps
+            on_imu = self.nav.on_imu
+            for t_ns, acc, gyr in steps:
+                on_imu(t_ns, acc_A @ np.array(acc) - acc_c, gyr_A @ np.array(gyr) - gyr_c)
+            self.imu_steps += len(steps)
+        return True
 
 
 def load_calibration(path: str):
@@ -208,6 +255,8 @@ class Daemon:
             dlpf_cfg=icfg.dlpf_cfg,
             sample_rate_hz=icfg.sample_rate_hz,
             mag_rate_hz=icfg.mag_rate_hz,
+            # read the FIFO just after each integration group's last sample
+            read_batch_samples=group_size(icfg.sample_rate_hz, self.cfg.fusion.update_rate_hz),
         )
         return Mpu9150Driver(bus, dcfg, clock_ns=self.clock_ns)
 
@@ -267,15 +316,16 @@ class Daemon:
 
     # -- plumbing -----------------------------------------------------------------------
     def _emit(self, sample) -> None:
+        """One sample, or a list of them (one IMU FIFO read)."""
         try:
             self.queue.put_nowait(sample)
         except queue.Full:
-            self.dropped += 1
+            self.dropped += len(sample) if type(sample) is list else 1
 
-    def _start_source(self, name: str, source) -> None:
+    def _start_source(self, name: str, source, **run_kw) -> None:
         def target():
             try:
-                source.run(self.stop_event, self._emit)
+                source.run(self.stop_event, self._emit, **run_kw)
             except Exception:  # a source must never take the daemon down silently
                 log.exception("%s source stopped with an error", name)
 
@@ -312,7 +362,7 @@ class Daemon:
 
         t_start = self.clock_ns()
         t_end = None if duration_s is None else t_start + int(duration_s * 1e9)
-        self._start_source("imu", imu)
+        self._start_source("imu", imu, batch=True)
         self._start_source("gps", gps)
 
         next_status = t_start + STATUS_PERIOD_NS
@@ -335,25 +385,38 @@ class Daemon:
         last_est: list = [None]  # the latest estimate computed (for the status line)
         last_fix: list = [None]  # the latest fix with a position (GPS-only degraded mode)
         fix_meta = FixMeta()
-        maps = self._maps
+        feed = NavigatorFeed.for_config(nav, self._maps, self.cfg)
         s = self.summary
+        steps_at_tick = 0  # feed.imu_steps at the last bridge tick
+        last_step_ns: int | None = None  # when the navigator last took an IMU step
+
+        computed: list = []  # (estimate or None, when): recorded once the tick has sent
 
         def estimate():
             """Called by the bridge only when a message carrying the estimate is due: the
-            navigator's output is computed (and recorded) at the rate it is sent."""
-            if health.imu_ok or last_fix[0] is None:
+            navigator's output is computed (and recorded, after the tick) at the rate it
+            is sent."""
+            from_nav = health.imu_ok or last_fix[0] is None
+            if from_nav:
                 est = nav.estimate()
-                if est is None and rec:  # recorded too, so a replay makes the same call
-                    rec.write_no_state(self.clock_ns(), nav.status.phase)
             else:  # IMU lost: the navigator stands still; pass the GPS through, no attitude
                 est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta)
             last_est[0] = est
-            if est is not None:
-                if rec:
-                    rec.write_state(est, self.clock_ns())
-                if score is not None:
-                    score.add(est, self.sim.truth_at(est.t_mono_ns), nav.status.phase == "navigating")
+            computed.append((est, self.clock_ns(), from_nav))
             return est
+
+        def record_computed():
+            """The estimate of the tick just sent, in the log (before /mavlink/out, after
+            the raw samples it came from: a replay makes the same call at this place)."""
+            est, t_ns, from_nav = computed.pop()
+            if est is None:
+                if rec and from_nav:
+                    rec.write_no_state(t_ns, nav.status.phase)
+                return
+            if rec:
+                rec.write_state(est, t_ns)
+            if score is not None:
+                score.add(est, self.sim.truth_at(est.t_mono_ns), nav.status.phase == "navigating")
         try:
             while not self.stop_event.is_set():
                 now = self.clock_ns()
@@ -365,34 +428,45 @@ class Daemon:
                     item = None
                 while item is not None:
                     recv_ns = self.clock_ns()
-                    if isinstance(item, ImuSample):
-                        s.imu_samples += 1
+                    n_imu = s.imu_samples
+                    for x in item if type(item) is list else (item,):
+                        # recorded right after being fed: the file order is the call order
+                        if type(x) is ImuSample:
+                            s.imu_samples += 1
+                            if not feed.feed(x):
+                                s.imu_rejected += 1  # recorded, not fused: a clipped or stuck axis lies
+                            if rec:
+                                rec.write_imu(x, recv_ns)
+                        elif type(x) is MagSample:
+                            s.mag_samples += 1
+                            feed.feed(x)
+                            if rec:
+                                rec.write_mag(x, recv_ns)
+                        elif type(x) is GpsFix:
+                            s.gps_fixes += 1
+                            feed.feed(x)
+                            if x.has_position and fix_meta.observe(x):
+                                if last_fix[0] is None:
+                                    self._first_fix(x, nav, rec, recv_ns)
+                                last_fix[0] = x
+                                health.on_position_fix(recv_ns)
+                            if rec:
+                                rec.write_gps(x, recv_ns)
+                    if s.imu_samples != n_imu:
                         health.on_imu(recv_ns)
-                        if not feed_sample(nav, maps, item):
-                            s.imu_rejected += 1  # recorded, not fused: a clipped or stuck axis lies
-                        if rec:
-                            rec.write_imu(item, recv_ns)
-                    elif isinstance(item, MagSample):
-                        s.mag_samples += 1
-                        feed_sample(nav, maps, item)
-                        if rec:
-                            rec.write_mag(item, recv_ns)
-                    elif isinstance(item, GpsFix):
-                        s.gps_fixes += 1
-                        feed_sample(nav, maps, item)
-                        if item.has_position and fix_meta.observe(item):
-                            if last_fix[0] is None:
-                                self._first_fix(item, nav, rec, recv_ns)
-                            last_fix[0] = item
-                            health.on_position_fix(recv_ns)
-                        if rec:
-                            rec.write_gps(item, recv_ns)
                     try:
                         item = self.queue.get_nowait()
                     except queue.Empty:
                         item = None
 
                 now = self.clock_ns()
+                fresh = feed.imu_steps != steps_at_tick
+                steps_at_tick = feed.imu_steps
+                if fresh:
+                    last_step_ns = now
+                # between IMU reads, estimate messages wait for the next (fresher) step
+                hold = (not fresh and last_step_ns is not None
+                        and now - last_step_ns < HOLD_FOR_IMU_MAX_NS)
                 if not ready_sent and s.imu_samples > 0 and s.gps_fixes > 0:
                     ready_sent = True
                     notifier.ready("sensors delivering; calibrating")
@@ -400,7 +474,9 @@ class Daemon:
                     next_wd = now + wd_period_ns
                     notifier.watchdog()
                 time_boot_ms = (now - t_start) // 1_000_000
-                sent = bridge.tick(now, estimate, time_boot_ms)
+                sent = bridge.tick(now, estimate, time_boot_ms, hold_estimate=hold)
+                if computed:
+                    record_computed()
                 for name, fields in sent:
                     s.sent[name] = s.sent.get(name, 0) + 1
                     if rec:

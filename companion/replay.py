@@ -7,7 +7,8 @@ by log time, therefore gives back the exact sequence of navigator calls: every r
 sample is rebuilt exactly from its JSON (Python's json round-trips floats exactly;
 ``time_utc`` is the ``datetime.isoformat()`` string the recorder wrote, parsed back by
 ``datetime.fromisoformat`` to the identical aware UTC datetime, microseconds included),
-rotated by the recorded mounting and fed to a new navigator; at each recorded
+rotated by the recorded mounting and fed to a new navigator the way the daemon feeds it
+(``companion.daemon.NavigatorFeed``: the same IMU integration groups); at each recorded
 ``/nav/state`` position (and each ``/nav/none``: an ``estimate()`` that gave None live)
 ``estimate()`` is called and the replayed state is written to the
 output with the recorded log time. The output also gets the raw channels (re-encoded
@@ -60,7 +61,7 @@ from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
 from companion.daemon import (
     CALIBRATION_METADATA,
     CONFIG_METADATA,
-    feed_sample,
+    NavigatorFeed,
     make_navigator,
     sensor_to_body_maps,
 )
@@ -270,11 +271,11 @@ def replay(
 
     recorded_cfg: Config | None = None
     recorded_json: str | None = None
-    nav = maps = rec = None
+    nav = feed = rec = None
     calibration = None  # the recorded installation calibration (metadata), if any
 
     def start() -> None:
-        nonlocal nav, maps, rec
+        nonlocal nav, feed, rec
         if config is not None:
             cfg, report.config_source = config, config_source or "argument"
         elif recorded_cfg is not None:
@@ -288,8 +289,9 @@ def replay(
         report.recorded_profile = recorded_cfg.fusion.profile if recorded_cfg else None
         used_json = _config_json(cfg)
         report.config_changed = recorded_json is None or used_json != recorded_json
-        maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), calibration)
         nav = make_navigator(cfg)
+        feed = NavigatorFeed.for_config(
+            nav, sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), calibration), cfg)
         rec = McapRecorder(out_final)
         if rec.failed:
             raise ReplayError(f"{out_final}: {rec.failure_reason}")
@@ -330,7 +332,7 @@ def replay(
                 except (ValueError, KeyError, TypeError):
                     report.undecodable += 1
                     continue
-                if feed_sample(nav, maps, item):
+                if feed.feed(item):
                     fed[topic] += 1
                 else:
                     report.not_fused += 1

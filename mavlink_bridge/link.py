@@ -615,6 +615,7 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "imu_lost": ("IMU lost: attitude not published", MavSeverity.CRITICAL),
     "imu_regained": ("IMU regained", MavSeverity.INFO),
     "filter_reset": ("navigation filter reset", MavSeverity.WARNING),
+    "clock_stepped": ("system clock stepped; timing is monotonic", MavSeverity.WARNING),
 }
 
 STATUSTEXT_DEDUP_S = 5.0  # the same text+severity again within this is dropped
@@ -912,12 +913,16 @@ class MavlinkBridge:
         t_mono_ns: int,
         est: NavEstimate | None | Callable[[], NavEstimate | None],
         time_boot_ms: int,
+        hold_estimate: bool = False,
     ) -> list[tuple[str, dict]]:
         """Send what is due at ``t_mono_ns``; returns the (name, fields) sent to >= 1 endpoint.
 
         ``est`` may be a zero-argument callable: it is then called at most once, and only
         when a message that carries the estimate is due, so the caller's navigator computes
-        an output only at the rate something is sent."""
+        an output only at the rate something is sent. ``hold_estimate``: the caller expects
+        a fresher estimate within moments (an IMU read is due); messages carrying the
+        estimate stay due until a tick without it, so what goes out is never older than
+        needed (latency), and nothing else waits."""
         self._last_tick_ns = t_mono_ns
         self.received = []
         self.incoming = []
@@ -928,8 +933,13 @@ class MavlinkBridge:
                 self._handle_incoming(ep, m, t_mono_ns)
         self._adopt_system_id()
         self._signing_tick(t_mono_ns)
-        due_by_ep = [{n for n, sched in scheds if sched.due(t_mono_ns)}
-                     for scheds in self._schedules]
+        if hold_estimate:
+            due_by_ep = [{n for n, sched in scheds
+                          if n in _MESSAGES_WITHOUT_ESTIMATE and sched.due(t_mono_ns)}
+                         for scheds in self._schedules]
+        else:
+            due_by_ep = [{n for n, sched in scheds if sched.due(t_mono_ns)}
+                         for scheds in self._schedules]
         wanted = set().union(*due_by_ep)
         if callable(est):
             est = est() if wanted - _MESSAGES_WITHOUT_ESTIMATE else None

@@ -138,6 +138,31 @@ def test_estimate_provider_called_once_and_only_when_a_message_needs_it(udp_pair
     assert abs(bridge.counts["GPS_INPUT"] - 50) <= 1 and abs(bridge.counts["HEARTBEAT"] - 10) <= 1
 
 
+def test_hold_estimate_defers_estimate_messages_to_the_next_tick_only(udp_pair):
+    """hold_estimate (the daemon: an IMU read is due within moments): ATTITUDE/GPS_INPUT
+    due now wait, unconsumed, for the next tick without the hold; HEARTBEAT never waits;
+    the rates are unchanged."""
+    rx, ep = udp_pair
+    bridge = MavlinkBridge([ep], attitude_rate_hz=10.0, gps_input_rate_hz=10.0,
+                           heartbeat_rate_hz=1.0)
+    est = make_est()
+    calls = []
+
+    def provider():
+        calls.append(1)
+        return est
+
+    first = bridge.tick(0, provider, 0, hold_estimate=True)
+    assert [n for n, _ in first] == ["HEARTBEAT"] and not calls
+    assert {n for n, _ in bridge.tick(2 * MS, provider, 2)} == {"GPS_INPUT", "ATTITUDE"}
+    sent = Counter()
+    for i in range(1, 1000):  # 10 s of ticks every 10 ms; every other one holds
+        for n, _ in bridge.tick(i * 10 * MS, provider, i * 10, hold_estimate=bool(i % 2)):
+            sent[n] += 1
+    assert abs(sent["ATTITUDE"] - 99) <= 1 and abs(sent["GPS_INPUT"] - 99) <= 1
+    assert abs(sent["HEARTBEAT"] - 9) <= 1
+
+
 def test_schedule_even_spacing_and_reanchor():
     ep = MavlinkEndpoint(f"udpout:127.0.0.1:{free_udp_port()}")
     bridge = MavlinkBridge([ep], gps_input_rate_hz=5.0)

@@ -39,6 +39,20 @@ def test_robust_log_replays_bit_identical_too(tmp_path):
     assert again == live and len(live) > 50
 
 
+def test_1khz_log_replays_bit_identical_through_the_same_integration_groups(tmp_path):
+    """At 1 kHz the daemon integrates groups of 10 samples (fusion.update_rate_hz 100,
+    grouped by the driver's seq, not by how the FIFO reads fell): replaying the recorded
+    samples makes the same navigator steps, so every state is the same bytes."""
+    out = subprocess.run(demo_cmd(tmp_path, 8) + ["--profile", "robust", "--imu-rate", "1000"],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    (log,) = sorted(tmp_path.glob("*.mcap"))
+    rep = replay(log, tmp_path / "replayed.mcap")
+    assert rep.identical, rep.lines()
+    topics = by_topic(log)
+    assert len(topics["/imu/raw"]) > 6000 and len(topics["/nav/state"]) > 30
+
+
 def by_topic(path: Path) -> dict[str, list]:
     out: dict[str, list] = {}
     for ch, m in iter_messages_robust(path):
