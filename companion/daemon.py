@@ -14,11 +14,11 @@ drivers open.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import logging
 import math
-import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -103,7 +103,7 @@ def feed_sample(nav, maps, item) -> bool:
     The daemon and ``companion replay`` both feed through here."""
     (acc_A, acc_c), (gyr_A, gyr_c), (mag_A, mag_c) = maps
     if isinstance(item, ImuSample):
-        if item.flags & UNTRUSTED_IMU_FLAGS:
+        if item.flags and item.flags & UNTRUSTED_IMU_FLAGS:
             return False
         nav.on_imu(item.t_mono_ns, acc_A @ np.asarray(item.accel_m_s2) - acc_c,
                    gyr_A @ np.asarray(item.gyro_rad_s) - gyr_c)
@@ -140,11 +140,11 @@ class NavigatorFeed:
             if ok and type(item) is ImuSample:
                 self.imu_steps += 1
             return ok
-        flags = item.flags
-        if flags & UNTRUSTED_IMU_FLAGS:
+        flags = item.flags  # (tested for zero first: an enum.Flag & costs microseconds)
+        if flags and flags & UNTRUSTED_IMU_FLAGS:
             return False
         steps = self.integrator.add(item.t_mono_ns, item.accel_m_s2, item.gyro_rad_s, item.seq,
-                                    bool(flags & ImuFlags.TIMESTAMP_RESYNC))
+                                    bool(flags and flags & ImuFlags.TIMESTAMP_RESYNC))
         if steps:
             (acc_A, acc_c), (gyr_A, gyr_c), _ = self.maps
             on_imu = self.nav.on_imu
@@ -225,7 +225,11 @@ class Daemon:
         self.status_out = status_out
         self.stop_event = threading.Event()
         self.reopen_requested = False  # SIGHUP: start a new log file from the loop
-        self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX_SAMPLES)
+        # Sources append, the fusion loop pops: deque.append/popleft are atomic, and the
+        # event wakes the loop (cleared before each drain, so no wake-up is lost). Cheaper
+        # than queue.Queue's lock + condition per item at 1 kHz.
+        self.queue: collections.deque = collections.deque()
+        self._arrived = threading.Event()
         self.dropped = 0
         self._threads: list[threading.Thread] = []
         self.calibration, self.calibration_error = load_calibration(cfg.fusion.calibration_file)
@@ -317,10 +321,11 @@ class Daemon:
     # -- plumbing -----------------------------------------------------------------------
     def _emit(self, sample) -> None:
         """One sample, or a list of them (one IMU FIFO read)."""
-        try:
-            self.queue.put_nowait(sample)
-        except queue.Full:
+        if len(self.queue) >= QUEUE_MAX_SAMPLES:
             self.dropped += len(sample) if type(sample) is list else 1
+            return
+        self.queue.append(sample)
+        self._arrived.set()
 
     def _start_source(self, name: str, source, **run_kw) -> None:
         def target():
@@ -422,11 +427,12 @@ class Daemon:
                 now = self.clock_ns()
                 if t_end is not None and now >= t_end:
                     break
-                try:
-                    item = self.queue.get(timeout=LOOP_WAIT_S)
-                except queue.Empty:
-                    item = None
-                while item is not None:
+                pending = self.queue
+                if not pending:
+                    self._arrived.wait(LOOP_WAIT_S)
+                self._arrived.clear()  # before draining: a later arrival sets it again
+                while pending:
+                    item = pending.popleft()
                     recv_ns = self.clock_ns()
                     n_imu = s.imu_samples
                     for x in item if type(item) is list else (item,):
@@ -454,10 +460,6 @@ class Daemon:
                                 rec.write_gps(x, recv_ns)
                     if s.imu_samples != n_imu:
                         health.on_imu(recv_ns)
-                    try:
-                        item = self.queue.get_nowait()
-                    except queue.Empty:
-                        item = None
 
                 now = self.clock_ns()
                 fresh = feed.imu_steps != steps_at_tick

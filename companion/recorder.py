@@ -69,6 +69,7 @@ MCAP_PROFILE = ""  # no ROS profile: plain JSON channels
 MCAP_LIBRARY = "gps-ins-companion"  # the header's library field: no version, no time
 TMP_SUFFIX = ".tmp"
 DEFAULT_CHUNK_SIZE = 256 * 1024  # uncompressed bytes: an upper bound (~4.8 s of a demo)
+ROTATION_CHECK_WRITES = 32  # RotatingRecorder checks its limits every this many writes
 DEFAULT_FLUSH_INTERVAL_S = 1.0  # the chunk is ended after this much log time: crash loss
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
@@ -854,8 +855,9 @@ class McapRecorder:
 class RotatingRecorder:
     """``McapRecorder`` API over a sequence of files ``DIR/PREFIX-0001.mcap``, ``-0002``...
 
-    After each write, if the current file reached ``max_bytes`` (bytes on disk, so a file
-    may exceed it by one chunk plus its summary) or spans ``max_duration_s`` of log time,
+    After each write, if the current file spans ``max_duration_s`` of log time, or (checked
+    every ``ROTATION_CHECK_WRITES`` writes) reached ``max_bytes`` (bytes on disk, so a file
+    may exceed it by one chunk plus its summary and those few records),
     it is closed (``.tmp`` renamed to ``.mcap``) and the next one is started; the metadata
     written so far (the run's config, the pose origin) is written again at the start of
     every new file, and ``/nav/pose`` keeps the first file's origin. ``reopen()`` (for
@@ -878,6 +880,7 @@ class RotatingRecorder:
         self.max_duration_s = max_duration_s
         self._kwargs = dict(recorder_kwargs)
         self._lock = threading.RLock()
+        self._writes = 0  # since the limits were last checked
         self.seq = 0
         self.finished: list[dict] = []  # close() summaries of the files already rotated
         self._closed = False
@@ -909,8 +912,17 @@ class RotatingRecorder:
             return self.current.final_path
 
     def _after(self, ok: bool) -> bool:
+        # The duration after every write; the size (a tell() each time) every
+        # ROTATION_CHECK_WRITES writes: a file may pass max_bytes by that many records.
         cur = self.current
-        if not cur.failed and cur.rotation_due:
+        if cur.failed:
+            return ok
+        due = cur.max_duration_ns is not None and cur.duration_ns >= cur.max_duration_ns
+        self._writes += 1
+        if self._writes >= ROTATION_CHECK_WRITES:
+            self._writes = 0
+            due = due or cur.rotation_due
+        if due:
             self._rotate()
         return ok
 
@@ -952,8 +964,9 @@ class RotatingRecorder:
         with self._lock:
             return self._after(getattr(self.current, method)(*args, **kwargs))
 
-    def write_imu(self, sample, log_time_ns: int) -> bool:
-        return self._call("write_imu", sample, log_time_ns)
+    def write_imu(self, sample, log_time_ns: int) -> bool:  # the hot one: no dispatch
+        with self._lock:
+            return self._after(self.current.write_imu(sample, log_time_ns))
 
     def write_mag(self, sample, log_time_ns: int) -> bool:
         return self._call("write_mag", sample, log_time_ns)

@@ -255,6 +255,9 @@ class Mpu9150Driver:
         self._accel_lsb_per_g = self.config.accel_lsb_per_g
         self._gyro_lsb_per_dps = self.config.gyro_lsb_per_dps
         self._stuck_samples = self.config.stuck_samples
+        # the same products as _words_to_si (w / lsb * unit), as one factor each
+        self._accel_si_per_lsb = STANDARD_GRAVITY_M_S2 / self._accel_lsb_per_g
+        self._gyro_si_per_lsb = DEG_TO_RAD / self._gyro_lsb_per_dps
         self._no_data_timeout_ns = max(NO_DATA_TIMEOUT_MIN_S * NS_PER_S, 20 * self._period_nom_ns)
         self._mag_period_ns = NS_PER_S / self.config.mag_rate_hz if self.config.mag_rate_hz else None
         self._ready = False
@@ -544,11 +547,11 @@ class Mpu9150Driver:
                 self.stats.i2c_errors += 1
                 self._reset_fifo()  # alignment unknown now; re-anchor on the next read
                 return
+            words = struct.unpack(f">{7 * m}h", chunk)  # the whole read at once
+            p = self._period_est_ns
             for i in range(m):
                 k = done + i
-                t_ns = t_first + k * self._period_est_ns
-                self._emit_imu(out, chunk[i * FIFO_SAMPLE_BYTES : (i + 1) * FIFO_SAMPLE_BYTES],
-                               t_ns, resync and k == 0)
+                self._emit_words(out, words[7 * i:7 * i + 7], t_first + k * p, resync and k == 0)
             done += m
         self._t_next_ns = t_first + n * self._period_est_ns
 
@@ -595,26 +598,35 @@ class Mpu9150Driver:
         self._emit_imu(out, data, (t1 + t2) / 2.0, resync)
 
     def _emit_imu(self, out: list[ImuOrMag], data: bytes, t_ns_f: float, resync: bool) -> None:
-        words = struct.unpack(">7h", data)
-        accel, temp_c, gyro = _words_to_si(words, self._accel_lsb_per_g, self._gyro_lsb_per_dps)
+        self._emit_words(out, struct.unpack(">7h", data), t_ns_f, resync)
+
+    def _emit_words(self, out: list[ImuOrMag], words, t_ns_f: float, resync: bool) -> None:
+        """One sample from its seven big-endian words (accel xyz, temp, gyro xyz)."""
+        a0, a1, a2, tw, g0, g1, g2 = words
+        sa, sg = self._accel_si_per_lsb, self._gyro_si_per_lsb
+        accel = (a0 * sa, a1 * sa, a2 * sa)
+        gyro = (g0 * sg, g1 * sg, g2 * sg)
+        temp_c = tw / R.TEMP_LSB_PER_C + R.TEMP_OFFSET_C
         flags = ImuFlags.NONE
-        if any(w in _INT16_LIMITS for w in words[0:3]):
+        lim = _INT16_LIMITS
+        if a0 in lim or a1 in lim or a2 in lim:
             flags |= ImuFlags.ACCEL_SATURATED
-        if any(w in _INT16_LIMITS for w in words[4:7]):
+        if g0 in lim or g1 in lim or g2 in lim:
             flags |= ImuFlags.GYRO_SATURATED
-        axes = words[0:3] + words[4:7]
-        stuck = False
         limit = self._stuck_samples
-        for i, w in enumerate(axes):
-            if w == self._stuck_words[i]:
-                self._stuck_counts[i] += 1
-            else:
-                self._stuck_words[i] = w
-                self._stuck_counts[i] = 1
-            if limit and self._stuck_counts[i] >= limit:
-                stuck = True
-        if stuck:
-            flags |= ImuFlags.STUCK_AXIS
+        if limit:
+            prev, counts = self._stuck_words, self._stuck_counts
+            stuck = False
+            for i, w in enumerate((a0, a1, a2, g0, g1, g2)):
+                if w == prev[i]:
+                    c = counts[i] = counts[i] + 1
+                    if c >= limit:
+                        stuck = True
+                else:
+                    prev[i] = w
+                    counts[i] = 1
+            if stuck:
+                flags |= ImuFlags.STUCK_AXIS
         t_ns = int(round(t_ns_f))
         if self._last_t_ns is not None and t_ns <= self._last_t_ns:
             t_ns = self._last_t_ns + 1  # never go back in time
