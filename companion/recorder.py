@@ -517,6 +517,10 @@ def _flags_int(fl) -> int | None:
     return None
 
 
+def _as_is(data: bytes) -> bytes:
+    return data
+
+
 def encode_imu(sample) -> bytes:
     """``/imu/raw`` payload of an ``ImuSample``: the same bytes as the generic encoder."""
     try:
@@ -747,9 +751,17 @@ class McapRecorder:
         payload.update(h_acc_m=est.h_acc_m, v_acc_m=est.v_acc_m, s_acc_m_s=est.s_acc_m_s)
         return payload
 
-    def write_state(self, est, log_time_ns: int) -> bool:
-        """``/nav/state``, then ``/nav/location`` and ``/nav/pose`` (Foxglove)."""
-        ok = self._write(TOPIC_NAV, self.state_payload(est), log_time_ns, est.t_mono_ns)
+    def write_encoded(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> bool:
+        """A payload already encoded (``companion replay`` copies or re-uses the bytes)."""
+        return self._write(topic, data, log_time_ns, publish_time_ns, _as_is)
+
+    def write_state(self, est, log_time_ns: int, encoded: bytes | None = None) -> bool:
+        """``/nav/state``, then ``/nav/location`` and ``/nav/pose`` (Foxglove).
+        ``encoded``: ``encode_json(state_payload(est))``, when the caller has it already."""
+        if encoded is None:
+            ok = self._write(TOPIC_NAV, self.state_payload(est), log_time_ns, est.t_mono_ns)
+        else:
+            ok = self._write(TOPIC_NAV, encoded, log_time_ns, est.t_mono_ns, _as_is)
         if ok and self.foxglove:
             loc = nav_location_fix(est)
             if loc is not None:

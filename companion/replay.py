@@ -55,7 +55,9 @@ from companion.recorder import (
     TOPIC_NAV_NONE,
     TOPIC_TRUTH,
     McapRecorder,
+    encode_imu,
     encode_json,
+    encode_mag,
 )
 from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
 from companion.daemon import (
@@ -336,12 +338,17 @@ def replay(
                     fed[topic] += 1
                 else:
                     report.not_fused += 1
-                before = rec.counts[topic]
-                getattr(rec, {TOPIC_IMU: "write_imu", TOPIC_MAG: "write_mag",
-                              TOPIC_GPS: "write_gps"}[topic])(item, msg.log_time)
-                if rec.counts[topic] == before:  # pragma: no cover - writer refused
+                # Encoded once, by the recorder's own encoder, checked against the
+                # recorded bytes and written as they are.
+                if topic == TOPIC_GPS:
+                    ok = rec.write_gps(item, msg.log_time)  # (+ the derived /gps/location)
+                    data = _reencode(topic, item)
+                else:
+                    data = (encode_imu if topic == TOPIC_IMU else encode_mag)(item)
+                    ok = rec.write_encoded(topic, data, msg.log_time, item.t_mono_ns)
+                if not ok:  # pragma: no cover - writer refused
                     report.undecodable += 1
-                if _reencode(topic, item) != msg.data:
+                if data != msg.data:
                     report.raw_reencode_mismatches += 1
             elif topic == TOPIC_NAV:
                 report.states_recorded += 1
@@ -365,9 +372,9 @@ def replay(
                         report.first_difference = (f"state #{report.states_recorded} "
                                                    f"(log_time {msg.log_time}): replayed None")
                     continue
-                rec.write_state(est, msg.log_time)
-                report.states_written += 1
                 data = encode_json(McapRecorder.state_payload(est))
+                rec.write_state(est, msg.log_time, encoded=data)
+                report.states_written += 1
                 if data == msg.data:
                     report.states_equal += 1
                 else:
@@ -386,12 +393,8 @@ def replay(
                     if report.first_difference is None:
                         report.first_difference = (f"/nav/none (log_time {msg.log_time}): "
                                                    "replayed an estimate")
-            else:  # /sim/truth, copied as recorded
-                try:
-                    truth = json.loads(msg.data)
-                except ValueError:
-                    continue
-                rec.write_truth(truth, msg.log_time)
+            else:  # /sim/truth, copied as recorded (the bytes, not decoded)
+                rec.write_encoded(TOPIC_TRUTH, msg.data, msg.log_time, msg.publish_time)
         if nav is None:
             start()  # no message at all: an empty output, still a valid MCAP
     finally:

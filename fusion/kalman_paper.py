@@ -23,7 +23,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from .geodesy import D2R, m2d_factors, meridian_radius_m, prime_vertical_radius_m, wrap_lon_deg
 
@@ -65,6 +64,10 @@ class PaperKalman:
     """Eq 22 with A = H = I, B = dt I. Uninitialised until ``initialise`` (the first fix)."""
 
     def __init__(self, settings: PaperKalmanSettings | None = None) -> None:
+        # imported here: filterpy pulls in scipy.stats (~0.6 s), which the robust profile
+        # (it imports this module for the shared counters) never needs
+        from filterpy.kalman import KalmanFilter
+
         self.settings = settings or PaperKalmanSettings()
         self.kf = KalmanFilter(dim_x=3, dim_z=3, dim_u=3)
         self.kf.F = np.eye(3)  # A
