@@ -302,10 +302,12 @@ class ErrorStateEkf:
     def is_healthy(self) -> bool:
         """False when the state is non-finite or exploded (the caller resets)."""
         s = self.settings
-        vals = (*self.p, *self.v, *self.q, *self.bg, *self.ba)
-        if not all(math.isfinite(x) for x in vals):
+        p, v = self.p, self.v
+        tot = sum(p) + sum(v) + sum(self.q) + sum(self.bg) + sum(self.ba)
+        if tot - tot != 0.0:  # a NaN or an infinity anywhere makes the sum non-finite
             return False
-        if max(abs(x) for x in self.p) > s.max_pos_m or max(abs(x) for x in self.v) > s.max_vel_m_s:
+        if (max(abs(p[0]), abs(p[1]), abs(p[2])) > s.max_pos_m
+                or max(abs(v[0]), abs(v[1]), abs(v[2])) > s.max_vel_m_s):
             return False
         tr = float(np.trace(self.P))
         if not math.isfinite(tr) or tr > s.max_variance:
