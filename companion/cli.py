@@ -39,6 +39,16 @@ def _parse_origin(text: str) -> list[float]:
     return parts
 
 
+def _parse_baud(text: str) -> int:
+    try:
+        baud = int(text)
+    except ValueError:
+        baud = -1
+    if baud < 0:
+        raise argparse.ArgumentTypeError(f"expected a baud rate or 0 (detect), got {text!r}")
+    return baud
+
+
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion", description="GPS/INS companion navigation daemon")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -60,9 +70,12 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="magnetic declination from the World Magnetic Model (simulated field and fusion)")
     d.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="IMU sample rate (default 100)")
     d.add_argument("--gps-rate", type=float, default=5.0, metavar="HZ", help="simulated GPS rate (default 5)")
+    d.add_argument("--gps-baud", type=_parse_baud, default=115200, metavar="BAUD",
+                   help="the daemon's gps.baudrate (default 115200; 0: detect on every open); the "
+                        "simulated receiver runs at that rate (9600 when detected)")
     d.add_argument("--fault", action="append", default=[], metavar="KIND@START[+DUR]",
                    help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3 "
-                        "(kinds: gps_unplug, gps_garbage, gps_freeze, gps_jump, i2c_eio, "
+                        "(kinds: gps_unplug, gps_garbage, gps_freeze, gps_jump, gps_baud, i2c_eio, "
                         "imu_unresponsive, imu_saturate)")
 
     r = sub.add_parser("run", help="run the daemon on the devices named in a TOML config")
@@ -86,7 +99,7 @@ def _demo_config(args) -> Config:
     return dataclasses.replace(
         base,
         imu=dataclasses.replace(ImuConfig(), backend="sim", sample_rate_hz=args.imu_rate),
-        gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=115200),
+        gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=args.gps_baud),
         # the simulated receiver writes each epoch at its measurement instant: no latency
         fusion=dataclasses.replace(base.fusion, profile=args.profile, gps_latency_s=0.0,
                                    declination_source="wmm" if args.wmm else "configured"),
@@ -97,6 +110,7 @@ def _demo_config(args) -> Config:
 
 
 def _make_sim(cfg: Config, gps_link_path=None):
+    from drivers.sim.gps_receiver import matching_baud
     from drivers.sim.vehicle import SimVehicle
 
     declination = cfg.fusion.declination_deg
@@ -117,6 +131,7 @@ def _make_sim(cfg: Config, gps_link_path=None):
         mounting=cfg.imu.mounting,
         declination_deg=declination,
         gps_link_path=gps_link_path,
+        gps_baud=matching_baud(cfg.gps.baudrate),  # the receiver's UART at the rate the daemon opens
     )
 
 

@@ -498,6 +498,7 @@ class Daemon:
                         mag_disturbed=bool(getattr(nav_health, "mag_disturbed", False)),
                         logging_ok=rec is None or not rec.failed,
                         filter_resets=nav.status.resets,
+                        wall_ns=time.time_ns(),  # (only to notice a wall-clock step)
                     ):
                         self._report_event(event, now, bridge, rec)
 

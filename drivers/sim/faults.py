@@ -4,6 +4,11 @@ A fault spec is ``KIND@START[+DURATION]`` (seconds from the vehicle's start), e.
 ``gps_unplug@12+3`` (the USB receiver vanishes at 12 s and comes back 3 s later) or
 ``i2c_eio@10`` (a burst of I2C errors at 10 s). Each fault acts through the hooks the
 simulated devices already have, so the daemon meets it through its real drivers.
+
+``gps_baud@START+DUR``: the receiver's UART is reconfigured from its rate to another
+(``GPS_BAUD_FAULT_TO``: 9600 -> 38400; a receiver already at 38400 goes to 9600) and back
+at the end. A reader at a fixed rate sees framing garbage meanwhile; one in auto-baud mode
+(``gps.baudrate = 0``) detects the new rate, and the old one again after the undo.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ NS_PER_S = 1_000_000_000
 I2C_ERROR_BURST = 20  # bus transactions that fail in one i2c_eio burst (a glitch, not a dead bus)
 GPS_GARBAGE_BYTES = 4096  # random bytes in one gps_garbage burst
 GPS_JUMP_NORTH_M = 100.0  # offset of a gps_jump
+GPS_BAUD_FAULT_TO = 38400  # the rate a gps_baud fault switches the receiver to
+GPS_BAUD_FAULT_ALT = 9600  # ... when the receiver already runs at GPS_BAUD_FAULT_TO
 
 
 @dataclass(frozen=True)
@@ -26,6 +33,21 @@ class Fault:
     kind: str
     start_s: float
     duration_s: float = 0.0
+
+
+def _baud_switch(gps) -> tuple[Callable[[], None], Callable[[], None]]:
+    """(apply, undo) of a gps_baud fault: to the other rate, then back to the one before."""
+    before: list = []
+
+    def apply() -> None:
+        before.append(gps.baud)
+        gps.set_baud(GPS_BAUD_FAULT_ALT if gps.baud == GPS_BAUD_FAULT_TO else GPS_BAUD_FAULT_TO)
+
+    def undo() -> None:
+        if before:
+            gps.set_baud(before.pop())
+
+    return apply, undo
 
 
 def _faults(vehicle) -> dict[str, tuple[Callable[[], None], Callable[[], None] | None]]:
@@ -36,13 +58,14 @@ def _faults(vehicle) -> dict[str, tuple[Callable[[], None], Callable[[], None] |
         "gps_garbage": (lambda: gps.inject_bytes(os.urandom(GPS_GARBAGE_BYTES)), None),
         "gps_freeze": (lambda: gps.set_frozen(True), lambda: gps.set_frozen(False)),
         "gps_jump": (lambda: gps.set_jump_m(GPS_JUMP_NORTH_M, 0.0), lambda: gps.set_jump_m(0.0, 0.0)),
+        "gps_baud": _baud_switch(gps),
         "i2c_eio": (lambda: bus.inject_errors(I2C_ERROR_BURST, errno.EIO), None),
         "imu_unresponsive": (lambda: bus.set_unresponsive(True), lambda: bus.set_unresponsive(False)),
         "imu_saturate": (lambda: bus.force_saturation(True), lambda: bus.force_saturation(False)),
     }
 
 
-FAULT_KINDS = ("gps_unplug", "gps_garbage", "gps_freeze", "gps_jump", "i2c_eio",
+FAULT_KINDS = ("gps_unplug", "gps_garbage", "gps_freeze", "gps_jump", "gps_baud", "i2c_eio",
                "imu_unresponsive", "imu_saturate")
 _SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)@(?P<start>\d+(\.\d+)?)(\+(?P<dur>\d+(\.\d+)?))?$")
 

@@ -18,6 +18,16 @@ Seoul), so ellipsoidal h = MSL + separation and GGA altitude = h - separation.
 Geodetic conversion of the NED truth is exact WGS-84 (``fusion.geodesy``, tested against pymap3d).
 Latitude/longitude are written with 7 decimal places of minutes (pynmeagps high-precision
 mode, ~0.2 mm), altitude with 3 decimals.
+
+UART model (``baud``): a pty has no UART and ignores the baud rate, so the receiver
+models one (the technique of ``tests/test_drivers_baud.py``). With ``baud`` set, before
+writing each sentence the writer reads the slave's termios speeds (``tcgetattr`` ispeed
+and ospeed: what the reader set when it opened the port) and writes the sentence only
+when both equal ``baud``; otherwise it writes as many random bytes, which is what a UART
+sampling at the wrong rate delivers (framing garbage). ``set_baud`` reconfigures the
+receiver mid-stream (the ``gps_baud`` fault). ``baud=None`` (the default) models no UART:
+every reader speed gets valid NMEA, as before. The garbage comes from its own random
+stream, so the fix error sequence of a seed does not depend on it.
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ from __future__ import annotations
 import errno
 import math
 import os
+import termios
 import threading
 import time
 import tty
@@ -61,6 +72,23 @@ HDOP_PER_SAT = 0.05  # fewer satellites, larger HDOP
 VDOP_OVER_HDOP = 1.5
 NO_FIX_DOP = 99.99
 EPOCH_UTC = datetime(1970, 1, 1, tzinfo=timezone.utc)
+DEFAULT_BAUD = 9600  # the NMEA 0183 rate: the simulated receiver's rate when the reader detects it
+
+
+def matching_baud(reader_baud: int) -> int | None:
+    """The receiver rate that a reader opening at ``reader_baud`` meets: that rate;
+    ``DEFAULT_BAUD`` for 0 (the reader detects it); None (no UART model) for a rate that
+    is not a standard termios speed."""
+    baud = int(reader_baud) or DEFAULT_BAUD
+    return baud if getattr(termios, f"B{baud}", None) is not None else None
+
+
+def termios_speed(baud: int) -> int:
+    """The termios speed constant of a standard rate (ValueError for any other)."""
+    speed = getattr(termios, f"B{int(baud)}", None) if int(baud) > 0 else None
+    if speed is None:
+        raise ValueError(f"baud {baud!r} is not a standard termios rate")
+    return speed
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,6 +131,7 @@ class SimGpsReceiver:
         link_path: str | os.PathLike | None = None,
         geoid_sep_m: float = DEFAULT_GEOID_SEP_M,
         errors: bool = True,
+        baud: int | None = None,
     ):
         if not GPS_RATE_MIN_HZ <= rate_hz <= GPS_RATE_MAX_HZ:
             raise ValueError(f"rate_hz must be in [{GPS_RATE_MIN_HZ}, {GPS_RATE_MAX_HZ}]")
@@ -127,9 +156,14 @@ class SimGpsReceiver:
         self._port_path: str | None = None
         self._frozen = False
         self._jump_ne_m = (0.0, 0.0)
-        self._last_epoch_bytes: bytes | None = None
+        self._last_epoch: list[bytes] | None = None
+        self._baud: int | None = None
+        self._speed: int | None = None
+        self.set_baud(baud)
+        self._garble_rng = np.random.default_rng(np.random.SeedSequence([seed, 184]))
         self.epochs_written = 0
         self.bytes_dropped = 0
+        self.sentences_garbled = 0  # written as garbage: the reader's speed was not ``baud``
         self.last_fix: SimFixTruth | None = None
         # Epoch schedule: UTC multiples of the period.
         self._u0_us = _utc_us(self.utc_at_t0)
@@ -230,6 +264,29 @@ class SimGpsReceiver:
         with self._lock:
             self._jump_ne_m = (float(north_m), float(east_m))
 
+    @property
+    def baud(self) -> int | None:
+        """The receiver's UART rate (None: no UART model)."""
+        return self._baud
+
+    def set_baud(self, baud: int | None) -> None:
+        """Reconfigure the receiver's UART to ``baud`` (None: no UART model)."""
+        speed = None if baud is None else termios_speed(baud)
+        with self._lock:
+            self._baud = None if baud is None else int(baud)
+            self._speed = speed
+
+    def reader_speed_matches(self) -> bool:
+        """Whether the reader's termios speeds equal the receiver's rate (module doc).
+        True without a UART model or without a port (a write then drops anyway)."""
+        if self._speed is None or self._slave is None:
+            return True
+        try:
+            attrs = termios.tcgetattr(self._slave)
+        except termios.error:
+            return True
+        return attrs[4] == attrs[5] == self._speed
+
     # -- writer -------------------------------------------------------------------------
     def _write(self, data: bytes) -> None:
         if self._master is None:
@@ -264,12 +321,17 @@ class SimGpsReceiver:
                 continue
             self._k_next += 1
             with self._lock:
-                if self._frozen and self._last_epoch_bytes is not None:
-                    data = self._last_epoch_bytes
+                if self._frozen and self._last_epoch is not None:
+                    sentences = self._last_epoch
                 else:
-                    data = self.epoch_bytes(t_ns, utc)
-                    self._last_epoch_bytes = data
-                self._write(data)
+                    sentences = self.epoch_sentences(t_ns, utc)
+                    self._last_epoch = sentences
+                for sentence in sentences:  # the UART check comes before every sentence
+                    if self.reader_speed_matches():
+                        self._write(sentence)
+                    else:
+                        self.sentences_garbled += 1
+                        self._write(self._garble_rng.integers(0, 256, len(sentence), dtype=np.uint8).tobytes())
                 self.epochs_written += 1
 
     # -- sentence generation ------------------------------------------------------------
@@ -295,6 +357,10 @@ class SimGpsReceiver:
 
     def epoch_bytes(self, t_ns: int, utc: datetime) -> bytes:
         """The sentences of the epoch measured at ``t_ns`` (advances the error model)."""
+        return b"".join(self.epoch_sentences(t_ns, utc))
+
+    def epoch_sentences(self, t_ns: int, utc: datetime) -> list[bytes]:
+        """``epoch_bytes`` as one bytes object per sentence, in the order written."""
         st = self.trajectory.state((t_ns - self.t0_ns) / NS_PER_S)
         lat0, lon0, alt0 = self.origin
         err = self._step_errors()
@@ -356,4 +422,4 @@ class SimGpsReceiver:
             t_ns=t_ns, utc=utc, lat_deg=lat_t, lon_deg=lon_t, alt_msl_m=h_t - self.geoid_sep_m,
             reported_lat_deg=lat if has_fix else None, reported_lon_deg=lon if has_fix else None,
             reported_alt_msl_m=alt_msl if has_fix else None, has_fix=has_fix)
-        return b"".join(m.serialize() for m in msgs)
+        return [m.serialize() for m in msgs]

@@ -3,7 +3,8 @@ an NMEA GPS on a pseudo-terminal, all on one injected monotonic clock.
 
 The truth time origin ``t0_ns`` is taken when the vehicle is constructed; the scenario's
 rest period starts then. The IMU rate is whatever the driver writes into the registers
-(``imu_rate_hz`` is only the suggested driver setting).
+(``imu_rate_hz`` is only the suggested driver setting). ``gps_baud`` is the receiver's UART
+rate (``drivers.sim.gps_receiver``; None: no UART model, any reader speed gets NMEA).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class SimVehicle:
         error_model: ErrorModel | None = None,
         gps_cold_start_s: float = 0.0,
         gps_errors: bool = True,
+        gps_baud: int | None = None,
     ):
         self.scenario = scenario if isinstance(scenario, str) else type(scenario).__name__
         self.trajectory: Trajectory = (
@@ -108,6 +110,7 @@ class SimVehicle:
             cold_start_s=gps_cold_start_s,
             link_path=gps_link_path,
             errors=gps_errors,
+            baud=gps_baud,
         )
 
     @property
