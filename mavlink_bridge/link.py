@@ -618,6 +618,8 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "clock_stepped": ("system clock stepped; timing is monotonic", MavSeverity.WARNING),
 }
 
+_OPPOSITE_EVENTS = {"gps_lost": "gps_regained", "gps_regained": "gps_lost",
+                    "imu_lost": "imu_regained", "imu_regained": "imu_lost"}
 STATUSTEXT_DEDUP_S = 5.0  # the same text+severity again within this is dropped
 STATUSTEXT_MIN_INTERVAL_S = 0.2  # at most 5 STATUSTEXT per second, one per tick
 STATUSTEXT_QUEUE_MAX = 16  # beyond this the oldest queued text is dropped
@@ -886,9 +888,16 @@ class MavlinkBridge:
         return True
 
     def health_event(self, event: str, t_mono_ns: int | None = None) -> bool:
-        """Queue the STATUSTEXT of a health event (a key of ``HEALTH_TEXTS``)."""
+        """Queue the STATUSTEXT of a health event (a key of ``HEALTH_TEXTS``). An event
+        re-arms its opposite (``gps_regained`` -> ``gps_lost``...): lost, regained, lost
+        again within the de-duplication window are three real events, all sent."""
         text, severity = HEALTH_TEXTS[event]
-        return self.statustext(text, severity, t_mono_ns)
+        queued = self.statustext(text, severity, t_mono_ns)
+        other = _OPPOSITE_EVENTS.get(event)
+        if queued and other is not None:
+            o = statustext_fields(*HEALTH_TEXTS[other])
+            self._text_seen.pop((o["text"], o["severity"]), None)
+        return queued
 
     def _due_statustext(self, t_mono_ns: int) -> dict | None:
         if not self._texts:

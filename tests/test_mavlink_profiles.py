@@ -267,6 +267,18 @@ def test_statustext_queue_dedup_and_rate_limit(peer):
                                  "calibration_missing", "logging_stopped"}
 
 
+def test_lost_regained_lost_within_the_dedup_window_are_all_sent(peer):
+    """De-duplication drops a repeat, not a new event: 'GPS lost' after 'GPS regained'
+    goes out even 1 s after the first 'GPS lost'."""
+    rx, bridge = peer(heartbeat_rate_hz=0.001)
+    sent = []
+    for i, event in enumerate(("gps_lost", "gps_regained", "gps_lost", "gps_lost")):
+        bridge.health_event(event, t_mono_ns=i * 500 * MS)
+        sent += [f["text"] for n, f in bridge.tick(i * 500 * MS, None, i * 500) if n == "STATUSTEXT"]
+    assert sent == ["GPS lost", "GPS regained", "GPS lost"]  # the last one is a repeat
+    assert bridge.statustext_stats["deduplicated"] == 1
+
+
 def test_statustext_respects_endpoint_allow_list():
     p1, p2 = free_udp_port(), free_udp_port()
     rx1 = mavutil.mavlink_connection(f"udpin:127.0.0.1:{p1}")
