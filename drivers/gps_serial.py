@@ -132,7 +132,7 @@ class GpsSerialSource:
                 self.close()
                 self.stats.open_failures += 1
                 raise DeviceNotFound(f"cannot configure GPS on {self.port}: {exc}") from exc
-        self._last_valid_ns = time.monotonic_ns()
+        self._last_valid_ns = self.clock_ns()
         self._buf.clear()
         self._line_t0_ns = None
         self.assembler.reset()
@@ -155,7 +155,7 @@ class GpsSerialSource:
     def needs_redetect(self) -> bool:
         """Auto baud only: no valid sentence/frame for ``redetect_after_s``."""
         return (self.auto_baud and self._ser is not None
-                and time.monotonic_ns() - self._last_valid_ns > self.redetect_after_s * 1e9)
+                and self.clock_ns() - self._last_valid_ns > self.redetect_after_s * 1e9)
 
     def close(self) -> None:
         ser, self._ser = self._ser, None
@@ -207,7 +207,7 @@ class GpsSerialSource:
         fixes = self.gnss.feed_bytes(data, t_rx_ns)
         new_items = sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3")) - before_items
         if new_items:
-            self._last_valid_ns = time.monotonic_ns()
+            self._last_valid_ns = self.clock_ns()
         self.stats.lines += new_items
         self.stats.rejected += sum(st.rejected.values()) - before_rej
         self.stats.comments += st.accepted["comment"] - before_com
@@ -242,7 +242,7 @@ class GpsSerialSource:
         fixes = self.assembler.feed(msg, t_rx_ns)
         self.stats.rejected += self.assembler.stats.rejected - before
         if self.assembler.stats.rejected == before:
-            self._last_valid_ns = time.monotonic_ns()
+            self._last_valid_ns = self.clock_ns()
         self.stats.fixes += len(fixes)
         return fixes
 

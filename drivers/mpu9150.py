@@ -36,8 +36,10 @@ Magnetometer: one single measurement at a time (CNTL = 0x01), checked >= 9 ms la
 time + half the typical conversion time (7.3 ms / 2), the middle of the measurement.
 
 Errors: every transaction is retried up to ``MAX_RETRIES`` times (``stats.retries``,
-``stats.i2c_errors``); when that fails the chip is re-initialised with exponential
-backoff (``REINIT_BACKOFF_*``). ``poll()`` and ``run()`` never raise ``OSError`` or
+``stats.i2c_errors``); a poll that still fails is tried again 2 ms later with the chip's
+state and FIFO untouched (``stats.soft_failures``: a glitch loses no sample), and only
+``SOFT_FAILURES_MAX`` failed polls in a row, or no sample for ``NO_DATA_TIMEOUT_MIN_S``,
+re-initialise the chip, with exponential backoff (``REINIT_BACKOFF_*``). ``poll()`` and ``run()`` never raise ``OSError`` or
 ``DriverError`` after the first successful ``open()``; samples of a failed read are dropped,
 never made up. A failed FIFO data read is not retried (a partial read can misalign the
 stream): the FIFO is reset and the clock re-anchored instead.
@@ -65,6 +67,8 @@ NS_PER_S = 1_000_000_000
 INT16_MIN, INT16_MAX = -32768, 32767
 
 MAX_RETRIES = 3  # per transaction, after the first attempt
+SOFT_FAILURES_MAX = 8  # failed polls in a row (~20 ms) retried as they are before a re-initialisation
+SOFT_RETRY_WAIT_NS = 2_000_000  # ... each this long after the last
 REINIT_BACKOFF_INITIAL_S = 0.05
 REINIT_BACKOFF_MAX_S = 2.0
 FIFO_SAMPLE_BYTES = R.DATA_BURST_LEN  # accel(6) temp(2) gyro(6)
@@ -171,6 +175,7 @@ class DriverStats:
     fifo_overflows: int = 0
     resyncs: int = 0
     mag_timeouts: int = 0
+    soft_failures: int = 0  # failed polls retried without re-initialising
     early_reads: int = 0  # aligned reads that came before the batch's last sample had latched
 
 
@@ -276,6 +281,7 @@ class Mpu9150Driver:
         self._margin_ns = self._margin_min_ns
         self._margin_max_ns = READ_MARGIN_MAX_FRACTION * self._period_nom_ns
         self._fifo_due_ns = 0  # next aligned FIFO read (host ns); 0: read at once
+        self._soft_failures = 0  # failed polls in a row (module doc: Errors)
         self._expect_seq: int | None = None  # the group's last seq the next read should see
         self._reads = 0  # aligned reads scheduled (every PROBE_EVERY_READS-th is a probe)
         self._probe_leads_ns = tuple(f * self._period_nom_ns for f in PROBE_LEAD_PERIODS) + (
@@ -379,6 +385,7 @@ class Mpu9150Driver:
         self._mag_next_ns = now
         self._fifo_due_ns = 0
         self._expect_seq = None
+        self._soft_failures = 0
         self._ready = True
         self._backoff_s = REINIT_BACKOFF_INITIAL_S
 
@@ -505,11 +512,20 @@ class Mpu9150Driver:
             else:
                 self._poll_registers(out)
             self._poll_mag(out)
-            now = self.clock_ns()
-            if now - self._last_data_ns > self._no_data_timeout_ns:
-                raise BusError("no samples from the chip: it may have reset")
         except BusError:
-            self._fail(self.clock_ns())
+            # A glitch (EMI, a marginal pull-up) first: poll again soon with the chip's
+            # state and FIFO kept; only SOFT_FAILURES_MAX failed polls in a row re-initialise.
+            self._soft_failures += 1
+            now = self.clock_ns()
+            if self._soft_failures > SOFT_FAILURES_MAX:
+                self._fail(now)
+            else:
+                self.stats.soft_failures += 1
+                self._fifo_due_ns = now + SOFT_RETRY_WAIT_NS
+            return out
+        self._soft_failures = 0
+        if self.clock_ns() - self._last_data_ns > self._no_data_timeout_ns:
+            self._fail(self.clock_ns())  # no samples from the chip: it may have reset
         return out
 
     def _poll_fifo(self, out: list[ImuOrMag]) -> None:

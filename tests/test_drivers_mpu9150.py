@@ -428,7 +428,8 @@ def test_io_errors_are_counted_retried_and_recovered_without_bogus_samples():
     stats = drv.stats
     assert stats.i2c_errors >= 1 + 2 + 3 + 5 + 12
     assert stats.retries > 0
-    assert stats.reinits >= 1  # the long bursts exhausted the retries
+    # a failed poll is tried again (chip state and FIFO kept) before any re-initialisation
+    assert stats.soft_failures >= 1
     out += run_for(clock, drv, 15.0)  # re-init attempts back off up to 2 s apart
     imu = imu_only(out)
     assert len(imu) > 0.6 * 200 * 4.1
@@ -444,6 +445,24 @@ def test_io_errors_are_counted_retried_and_recovered_without_bogus_samples():
     assert len(tail) == pytest.approx(200, abs=2)
 
 
+def test_an_error_glitch_loses_no_sample_and_needs_no_reinit():
+    """20 failed transactions (5 polls' worth with the retries) at 1 kHz, aligned reads:
+    the FIFO keeps filling meanwhile and is read whole after the glitch."""
+    clock, bus, drv = make(sample_rate_hz=1000, dlpf_cfg=1, mag_rate_hz=0, read_batch_samples=10)
+    drv.open()
+    out = []
+    for _ in range(300):
+        clock.advance(drv.next_wait_s())
+        out += drv.poll()
+    bus.inject_errors(20, errno.EIO)
+    for _ in range(300):
+        clock.advance(drv.next_wait_s())
+        out += drv.poll()
+    seq = [s.seq for s in imu_only(out)]
+    assert drv.stats.i2c_errors == 20 and drv.stats.reinits == 0 and drv.stats.soft_failures >= 1
+    assert seq == list(range(seq[0], seq[0] + len(seq)))  # not one sample lost
+
+
 def test_unresponsive_chip_backs_off_then_recovers_with_resync():
     clock, bus, drv = make(sample_rate_hz=100)
     drv.open()
@@ -451,8 +470,9 @@ def test_unresponsive_chip_backs_off_then_recovers_with_resync():
     bus.set_unresponsive(True)
     before = bus.transactions
     assert run_for(clock, drv, 10.0, step_s=0.01) == []
-    # exponential backoff: 0.05 s doubling to a 2 s cap -> a handful of attempts in 10 s
-    assert bus.transactions - before < 60
+    # 8 polls retried as they are (4 attempts each), then exponential backoff: 0.05 s
+    # doubling to a 2 s cap -> a handful of re-initialisation attempts in 10 s
+    assert bus.transactions - before < 32 + 60
     bus.set_unresponsive(False)
     imu = imu_only(run_for(clock, drv, 3.0, step_s=0.01))
     assert len(imu) > 50
