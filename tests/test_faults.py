@@ -154,6 +154,14 @@ def test_i2c_error_burst_does_not_stop_the_imu_stream(fault_run):
     t0 = imu[0][0]
     after = [lt for lt, _ in imu if t0 + 22e9 < lt < t0 + 34e9]  # after both IMU faults
     assert len(after) >= 0.9 * 100 * 12
+    # the burst itself (i2c_eio@16) is a glitch: polls retried, the FIFO read whole
+    # afterwards, so no sample is lost and the IMU is never reported lost for it
+    around = [d for lt, d in imu if t0 + 14.5e9 < lt < t0 + 18.5e9]
+    seq = [d["seq"] for d in around]
+    assert seq == list(range(seq[0], seq[0] + len(seq)))
+    lost = [lt for lt, d in fault_run["log"]["/log"]
+            if d["text"].startswith("IMU lost") and t0 + 15e9 < lt < t0 + 18.5e9]
+    assert not lost
 
 
 def test_gps_jump_of_100m_is_gated_not_followed(fault_run):
