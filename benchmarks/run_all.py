@@ -3,15 +3,17 @@
     python -m benchmarks.run_all [--quick] [--out PATH]
 
 Runs ``benchmarks.speed``, ``benchmarks.daemon_load`` (100 Hz and 1 kHz IMU, 10 Hz GPS),
-``benchmarks.latency`` (same rates) and, when their data are present under
+``benchmarks.latency`` (same rates), ``benchmarks.replay_speed`` (``companion replay``
+throughput over a 10-minute 100 Hz log made at accelerated time; marked "not available"
+if ``companion replay --help`` does not exit 0) and, when their data are present under
 /work/shared/datasets, the accuracy benchmarks ``benchmarks.attitude_broad`` and
-``benchmarks.comma2k19``. Replay throughput is a row only once ``companion replay
---help`` exits 0 (checked at run time); until then it is marked "not available yet".
+``benchmarks.comma2k19``.
 
 Each row: name, value, unit, target, pass/fail ("-" when the issue sets no target), and
 the command that reproduces it. Full (default): daemon runs of 30 s, latency runs of
-20 s, 5 speed repetitions; ``--quick``: 10 s, 10 s, 3 repetitions, one BROAD trial.
-Both finish well under 10 minutes on a 2-core machine (full: ~3-4 min).
+20 s, 5 speed repetitions, a 10-minute replay log timed twice; ``--quick``: 10 s, 10 s,
+3 repetitions, a 2-minute replay log timed once, one BROAD trial. Both finish well
+under 10 minutes on a 2-core machine (full: ~5 min, of which replay ~1.5).
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ import glob
 import json
 import os
 import platform
-import shutil
 import statistics
 import subprocess
 import sys
@@ -175,17 +176,56 @@ def accuracy_rows(quick: bool) -> tuple[list[dict], dict]:
     return rows, out
 
 
-def replay_row() -> dict:
-    exe = shutil.which("companion") or str(Path(sys.executable).with_name("companion"))
-    try:
-        rc = subprocess.run([exe, "replay", "--help"], capture_output=True, timeout=60, cwd=ROOT).returncode
-    except (OSError, subprocess.TimeoutExpired):
-        rc = -1
-    if rc != 0:
-        return _row("replay throughput", None, "x real time", note="not available yet (companion replay --help "
-                    f"exit {rc})", cmd="companion replay --help")
-    return _row("replay throughput", None, "x real time", note="companion replay exists: benchmark not written yet",
-                cmd="companion replay --help")
+def replay_rows(quick: bool, res: dict | None = None) -> tuple[list[dict], dict]:
+    """Replay throughput (``benchmarks.replay_speed``): ``companion replay`` over a 10-minute
+    100 Hz log (``--quick``: 2 minutes, said in the row name). ``res``: format a result
+    already computed instead of running the benchmark."""
+    minutes, reps = (2.0, 1) if quick else (10.0, 2)
+    cmd = f"{PY} -m benchmarks.replay_speed --minutes {minutes:g} --reps {reps}"
+    if res is None:
+        from benchmarks import replay_speed
+
+        exe = replay_speed.companion_exe()
+        try:
+            rc = subprocess.run([exe, "replay", "--help"], capture_output=True, timeout=60,
+                                cwd=ROOT).returncode
+        except (OSError, subprocess.TimeoutExpired):
+            rc = -1
+        if rc != 0:
+            return [_row("replay throughput", None, "x real time", f">= {replay_speed.TARGET_X:g}",
+                         cmd="companion replay --help",
+                         note=f"not available (companion replay --help exit {rc})")], {}
+        res = replay_speed.run(minutes=minutes, reps=reps)
+    lg, st, tgt, runs = res["log"], res["startup"], res["target_x_real_time"], res["runs"]
+    dur_min = round(lg["duration_s"] / 60.0, 2)
+    cmd = (f"{PY} -m benchmarks.replay_speed --minutes {dur_min:g} --reps {len(runs)}"
+           + ("" if "paper" in res else " --no-paper"))
+    what = f"{dur_min:g}-min {lg['imu_rate_hz']:g} Hz log" + (" (--quick: shorter log)" if quick else "")
+    x = res["x_real_time"]
+    if res["identical"]:
+        pp = res.get("printed_processing_s")
+        note = (f"`{runs[0]['command']}` wall {res['replay_wall_s']:g} s (median of {len(runs)}), "
+                f"CPU {res['replay_cpu_s']:g} s, for {lg['duration_s']:g} s of {lg['profile']} log "
+                f"({lg['gps_rate_hz']:g} Hz GPS); IDENTICAL; processing time printed by replay: "
+                + ("none" if pp is None else f"{pp:g} s"))
+    else:
+        bad = next(r for r in runs if r["rc"] != 0 or not r["identical"])
+        note = f"replay failed or differed: rc {bad['rc']}, {bad['verdict'] or bad['stderr_tail'][-150:]}"
+    rows = [_row(f"replay throughput, {what}", x, "x real time", f">= {tgt:g}",
+                 x is not None and x >= tgt, cmd, note)]
+    rows.append(_row(f"replay throughput excl. start-up, {what}", res["x_real_time_excl_startup"],
+                     "x real time", cmd=cmd,
+                     note=f"start-up = the same command on a {res['startup_log']['duration_s']:g} s log: "
+                          f"{st['wall_s']:g} s wall"))
+    if "paper" in res:
+        p = res["paper"]
+        rows.append(_row(f"replay throughput --profile paper, {what}", res["paper_x_real_time"],
+                         "x real time", cmd=cmd, note=f"same log, `--profile paper`: wall {p['wall_s']:g} s; "
+                                                      "informational"))
+    rows.append(_row(f"replay log generation, {what}", lg["gen_wall_s"], "s", cmd=cmd,
+                     note=f"accelerated time (soak wiring, fake clock): {lg['gen_x_real_time']}x real time, "
+                          f"{sum(lg['records'].values())} records, {lg['bytes'] / 2**20:.1f} MiB"))
+    return rows, res
 
 
 def _r(v, nd: int = 2):
@@ -212,7 +252,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="shorter runs (~1.5 min)")
+    ap.add_argument("--quick", action="store_true", help="shorter runs (~2 min)")
     ap.add_argument("--out", default=str(RESULTS / "latest.json"))
     ap.add_argument("--markdown", action="store_true", help="also print the table as Markdown")
     args = ap.parse_args(argv)
@@ -221,14 +261,14 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     raw: dict = {}
     for key, fn in (("speed", lambda: speed_rows(reps)), ("daemon_load", lambda: load_rows(load_s)),
-                    ("latency", lambda: latency_rows(lat_s)), ("accuracy", lambda: accuracy_rows(args.quick))):
+                    ("latency", lambda: latency_rows(lat_s)), ("replay", lambda: replay_rows(args.quick)),
+                    ("accuracy", lambda: accuracy_rows(args.quick))):
         print(f"[run_all] {key} ...", file=sys.stderr, flush=True)
         try:
             rr, raw[key] = fn()
         except Exception as exc:  # one broken benchmark must not hide the others
             rr = [_row(key, None, "", note=f"failed: {type(exc).__name__}: {exc}")]
         rows.extend(rr)
-    rows.append(replay_row())
     elapsed = time.monotonic() - t0
     doc = {"created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": args.quick,
            "elapsed_s": round(elapsed, 1), "machine": machine(), "rows": rows, "raw": raw}

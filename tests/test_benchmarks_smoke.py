@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import daemon_load, run_all, speed
+from benchmarks import daemon_load, replay_speed, run_all, speed
 
 CSV = Path(speed.DEFAULT_CSV)
 
@@ -72,17 +72,45 @@ def test_daemon_load_runs_for_3_s():
     json.dumps(r)
 
 
-def test_run_all_table_format():
-    rows = [run_all._row("a", 1.5, "ms", "<= 2", True, "python -m x"), run_all.replay_row()]
+@pytest.fixture(scope="module")
+def tiny_replay():
+    """``benchmarks.replay_speed`` on a 6 s log, replayed once (a few seconds)."""
+    return replay_speed.run(minutes=0.1, reps=1, paper=False)
+
+
+def test_replay_speed_on_a_6_s_log(tiny_replay):
+    res = tiny_replay
+    assert res["benchmark"] == "replay_speed" and res["identical"], res["runs"]
+    lg = res["log"]
+    assert math.isclose(lg["duration_s"], 6.0, abs_tol=0.1) and lg["complete"]
+    assert lg["records"]["/imu/raw"] >= 590 and lg["records"]["/gps/fix"] >= 59
+    assert len(lg["paths"]) == 1 and lg["profile"] == "robust"
+    (r,) = res["runs"]
+    assert r["rc"] == 0 and r["command"].startswith("companion replay ") and "--check" in r["command"]
+    for v in (r["wall_s"], r["cpu_s"], res["startup"]["wall_s"], res["x_real_time"], lg["gen_wall_s"]):
+        assert _finite(v) and v > 0
+    assert "paper" not in res
+    buf = io.StringIO()
+    replay_speed.print_table(res, buf)
+    assert "IDENTICAL" in buf.getvalue()
+    json.dumps(res)
+
+
+def test_run_all_table_format(tiny_replay):
+    rep_rows, _ = run_all.replay_rows(False, res=tiny_replay)
+    rows = [run_all._row("a", 1.5, "ms", "<= 2", True, "python -m x"), *rep_rows]
     buf = io.StringIO()
     run_all.print_table(rows, buf)
     out = buf.getvalue().splitlines()
     assert out[0].split()[:5] == ["name", "value", "unit", "target", "pass"]
     assert "PASS" in out[1]
-    assert rows[1]["name"] == "replay throughput"
+    assert rows[1]["name"].startswith("replay throughput, 0.1-min 100 Hz log")
+    assert rows[1]["unit"] == "x real time" and rows[1]["target"] == ">= 300"
+    assert rows[1]["command"] == "python -m benchmarks.replay_speed --minutes 0.1 --reps 1 --no-paper"
     assert run_all.markdown_table(rows).startswith("| name |")
 
 
-@pytest.mark.parametrize("mod", ["benchmarks.latency", "benchmarks.run_all", "benchmarks.daemon_load"])
+@pytest.mark.parametrize("mod", ["benchmarks.latency", "benchmarks.run_all", "benchmarks.daemon_load",
+                                 "benchmarks.replay_speed"])
 def test_modules_import(mod):
     assert importlib.import_module(mod).__doc__
