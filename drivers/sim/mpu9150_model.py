@@ -4,12 +4,18 @@ on an smbus2-shaped bus, for driving the real driver without hardware.
 Sampling follows the injected monotonic clock: on every bus transaction the MPU model
 latches one sample per elapsed sample period (computed from the truth trajectory at that
 exact instant) into its data registers and, when enabled, its FIFO. Truth time is
-``t = (t_ns - t0_ns) / 1e9``.
+``t = (t_ns - t0_ns) / 1e9``. The samples due at one transaction are computed together in
+one vectorised pass (the trajectory's ``states`` where it has one); the data registers
+hold the newest. When more are due than the FIFO can hold (a stalled host), only the
+newest FIFO-full plus one are computed (FIFO off: the newest one), the FIFO overflowing
+(INT_FIFO_OFLOW). The random draws (seeded) are one row per computed sample in sample
+order, so how the reads split the samples into batches does not change the output.
 
 Sensor physics (chip frame): specific force f_body = R(q)^T (a_ned - g_ned), g_ned =
 (0, 0, +g); gyro = body rate; both taken body -> sensor with the mounting matrix transpose.
 Error model (paper eq. 1): S = A M u + b + noise, with per-axis scale A, misalignment M,
-bias b (constant plus a slow random walk) and white noise.
+bias b (constant plus a slow random walk: independent Gaussian steps of variance
+RW^2 * dt, one per sample period, skipped samples included) and white noise.
 
 Noise assumption: white noise of spectral density ND (datasheet: accel 400 ug/sqrt(Hz),
 gyro 0.005 deg/s/sqrt(Hz)) over the DLPF bandwidth, i.e. per-sample sigma = ND *
@@ -30,7 +36,6 @@ import ctypes
 import errno
 import math
 import os
-import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -56,6 +61,7 @@ TEMP_NOISE_C = 0.05
 MAG_HARD_IRON_RESIDUAL_UT = 0.5  # per axis, residual after a 3-D ellipsoid installation calibration
 MAG_SOFT_IRON_RESIDUAL = 0.005  # matrix entries, ditto
 LATCH_LOG_LEN = 8192  # recent sample instants, for tests
+VECTORISED_STATES_MIN = 6  # samples per latch from which Trajectory.states (if any) is used
 
 DEFAULT_MAG_FIELD_NED_UT = (22.0, 0.0, 42.0)  # ~Seoul inclination, declination removed
 DEFAULT_ASA = (0xB0, 0xB2, 0xA8)  # plausible AK8975 fuse-ROM sensitivity values
@@ -155,8 +161,50 @@ def earth_field_ned_ut(field_ned_ut: Sequence[float], declination_deg: float) ->
     return np.array([c * f[0] - s * f[1], s * f[0] + c * f[1], f[2]])
 
 
-def _round_clip16(v: np.ndarray) -> list[int]:
-    return [int(min(INT16_MAX, max(INT16_MIN, round(float(x))))) for x in v]
+def _round_clip16(v: np.ndarray) -> np.ndarray:
+    """Round half to even (as ``round``; ``v`` in place) and clip to int16, as big-endian
+    int16 ('>i2')."""
+    r = np.rint(v, out=v)
+    np.minimum(r, INT16_MAX, out=r)
+    np.maximum(r, INT16_MIN, out=r)
+    return r.astype(">i2")
+
+
+_MOTION_WORDS = [0, 1, 2, 4, 5, 6]  # accel xyz, gyro xyz among the 7 data words
+
+
+def _fifo_words(fifo_en: int) -> list[int]:
+    """Which of the 7 data words a FIFO_EN value puts in the FIFO, in FIFO order (accel,
+    temp, gyro x, y, z: the data registers' order)."""
+    cols = [0, 1, 2] if fifo_en & R.FIFO_EN_ACCEL else []
+    if fifo_en & R.FIFO_EN_TEMP:
+        cols.append(3)
+    cols += [4 + i for i, bit in enumerate((R.FIFO_EN_XG, R.FIFO_EN_YG, R.FIFO_EN_ZG)) if fifo_en & bit]
+    return cols
+
+
+_FIFO_WORDS = [_fifo_words(en) for en in range(256)]  # per FIFO_EN value
+
+
+def _quat_d_to_f_body() -> np.ndarray:
+    """(48, 3) D with R(q)^T d = p @ D, p = the 48 products q_a q_b d_i flattened in
+    (a, b, i) order, R(q) as fusion.frames.quat_to_rotmat: the specific force in body
+    axes from d = a_ned - g_ned with one matrix product."""
+    c = np.zeros((4, 4, 3, 3))  # R[i, j] = sum_ab c[a, b, i, j] q_a q_b
+    w, x, y, z = range(4)
+    for (a, b), i, j, k in (
+        ((w, w), 0, 0, 1), ((x, x), 0, 0, 1), ((y, y), 0, 0, -1), ((z, z), 0, 0, -1),
+        ((x, y), 0, 1, 2), ((w, z), 0, 1, -2), ((x, z), 0, 2, 2), ((w, y), 0, 2, 2),
+        ((x, y), 1, 0, 2), ((w, z), 1, 0, 2), ((w, w), 1, 1, 1), ((x, x), 1, 1, -1),
+        ((y, y), 1, 1, 1), ((z, z), 1, 1, -1), ((y, z), 1, 2, 2), ((w, x), 1, 2, -2),
+        ((x, z), 2, 0, 2), ((w, y), 2, 0, -2), ((y, z), 2, 1, 2), ((w, x), 2, 1, 2),
+        ((w, w), 2, 2, 1), ((x, x), 2, 2, -1), ((y, y), 2, 2, -1), ((z, z), 2, 2, 1),
+    ):
+        c[a, b, i, j] += k
+    return c.reshape(48, 3)  # (R^T d)_j = sum_abi q_a q_b d_i c[a, b, i, j]
+
+
+_QUAT_D_TO_F_BODY = _quat_d_to_f_body()
 
 
 class I2cDevice(Protocol):
@@ -187,10 +235,23 @@ class Mpu9150Model:
         self._body_to_sensor = m.T
         self._g_ned = np.array([0.0, 0.0, gravity_m_s2])
         e = self.errors
-        self._acc_mat = np.diag(e.accel_scale) @ np.array(e.accel_misalign) @ self._body_to_sensor
-        self._gyr_mat = np.diag(e.gyro_scale) @ np.array(e.gyro_misalign) @ self._body_to_sensor
-        self._acc_bias = np.array(e.accel_bias_m_s2, dtype=float)
-        self._gyr_bias = np.array(e.gyro_bias_rad_s, dtype=float)
+        # The 7 data words (register order: accel xyz, temp, gyro xyz) of n samples are
+        # rows of one (n, 7) array: lsb_scale * ((q q d) @ W_acc + rate_body @ W_gyr +
+        # level + noise). W_acc = D (A M B)^T: R(q)^T d is linear in the products q_a q_b
+        # d_j, d = a_ned - g_ned (B: body -> sensor). level = (accel bias b, temp -
+        # TEMP_OFFSET_C, gyro bias b), the biases random-walking.
+        acc_mat = np.diag(e.accel_scale) @ np.array(e.accel_misalign) @ self._body_to_sensor
+        gyr_mat = np.diag(e.gyro_scale) @ np.array(e.gyro_misalign) @ self._body_to_sensor
+        self._w_acc = np.zeros((48, 7))
+        self._w_acc[:, 0:3] = _QUAT_D_TO_F_BODY @ acc_mat.T
+        self._w_gyr = np.zeros((3, 7))
+        self._w_gyr[:, 4:7] = gyr_mat.T
+        self._level = np.array([*e.accel_bias_m_s2, e.temp_c - R.TEMP_OFFSET_C, *e.gyro_bias_rad_s])
+        ra, rg = e.accel_bias_rw_m_s2_sqrt_s, e.gyro_bias_rw_rad_s_sqrt_s
+        self._walk_sigma = np.array([ra, ra, ra, 0.0, rg, rg, rg])  # per sqrt(s)
+        self._walks = bool(ra or rg)
+        self._noise_by_dlpf: dict[int, np.ndarray | None] = {}  # per-word sigma per DLPF_CFG
+        self._scale_by_fs: dict[tuple[int, int], np.ndarray] = {}  # per-word LSB per (AFS, FS)
         self.saturate = False
         self.samples_latched = 0
         self.latch_times_ns: collections.deque[int] = collections.deque(maxlen=LATCH_LOG_LEN)
@@ -228,18 +289,14 @@ class Mpu9150Model:
         return NS_PER_S / self.sample_rate_hz / (1.0 + self.errors.clock_ppm * 1e-6)
 
     def _fifo_sample_bytes(self) -> int:
-        en = self.regs[R.FIFO_EN]
-        n = 6 if en & R.FIFO_EN_ACCEL else 0
-        n += 2 if en & R.FIFO_EN_TEMP else 0
-        n += 2 * sum(1 for b in (R.FIFO_EN_XG, R.FIFO_EN_YG, R.FIFO_EN_ZG) if en & b)
-        return n
+        return 2 * len(_FIFO_WORDS[self.regs[R.FIFO_EN]])
 
     def _fifo_on(self) -> bool:
         return bool(self.regs[R.USER_CTRL] & R.USER_CTRL_FIFO_EN) and self._fifo_sample_bytes() > 0
 
     # -- sampling ---------------------------------------------------------------------
     def advance(self, now_ns: int) -> None:
-        """Latch every sample whose instant has passed."""
+        """Latch every sample whose instant has passed (all of them in one vectorised pass)."""
         if self.sleeping:
             self._anchor_ns = None
             return
@@ -254,15 +311,14 @@ class Mpu9150Model:
         per = self._fifo_sample_bytes() if self._fifo_on() else 0
         keep = min(n, R.FIFO_SIZE_BYTES // per + 1) if per else 1
         skipped = n - keep
-        if skipped:
-            self._random_walk(skipped * period / NS_PER_S)
-            if per:  # the skipped samples would have overflowed the FIFO
-                self.fifo.clear()
-                self.regs[R.INT_STATUS] |= R.INT_FIFO_OFLOW
-        for j in range(self._k + skipped + 1, due + 1):
-            t_ns = self._anchor_ns + round(j * period)
-            self._random_walk(period / NS_PER_S)
-            self._latch(t_ns, per)
+        if skipped and per:  # the skipped samples would have overflowed the FIFO
+            self.fifo.clear()
+            self.regs[R.INT_STATUS] |= R.INT_FIFO_OFLOW
+        j = np.arange(self._k + skipped + 1, due + 1, dtype=np.int64)
+        t_ns = self._anchor_ns + np.rint(j * period).astype(np.int64)
+        # The bias walks one period before each latched sample; the skipped samples'
+        # walk is folded into the first step (same variance as that many steps).
+        self._latch(t_ns, period / NS_PER_S, (skipped + 1) * period / NS_PER_S, per)
         self._k = due
         self.regs[R.INT_STATUS] |= R.INT_DATA_RDY
         # Keep the anchor recent so float error never grows.
@@ -277,59 +333,121 @@ class Mpu9150Model:
             self._anchor_ns += round(self._k * self.sample_period_ns)
             self._k = 0
 
-    def _random_walk(self, dt_s: float) -> None:
-        e = self.errors
-        if e.accel_bias_rw_m_s2_sqrt_s:
-            self._acc_bias += self._rng.normal(0.0, e.accel_bias_rw_m_s2_sqrt_s * math.sqrt(dt_s), 3)
-        if e.gyro_bias_rw_rad_s_sqrt_s:
-            self._gyr_bias += self._rng.normal(0.0, e.gyro_bias_rw_rad_s_sqrt_s * math.sqrt(dt_s), 3)
+    def _kinematics(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Truth (acc_ned (n,3), quat_wxyz (n,4), rate_body (n,3)) at the instants ``t_ns``:
+        the trajectory's vectorised ``states`` for a batch of at least
+        ``VECTORISED_STATES_MIN`` instants, else ``state`` per instant (the two agree to
+        rounding; below that size the vectorised pass's fixed cost is the larger)."""
+        t_s = (t_ns - self.t0_ns) / NS_PER_S
+        states = getattr(self.trajectory, "states", None)
+        if states is not None and len(t_s) >= VECTORISED_STATES_MIN:
+            st = states(t_s)
+            return st.acc_ned_m_s2, st.quat_wxyz, st.rate_body_rad_s
+        sts = [self.trajectory.state(t) for t in t_s.tolist()]
+        if len(sts) == 1:  # (cheaper than stacking)
+            s = sts[0]
+            return (
+                np.asarray(s.acc_ned_m_s2, dtype=float).reshape(1, 3),
+                np.asarray(s.quat_wxyz, dtype=float).reshape(1, 4),
+                np.asarray(s.rate_body_rad_s, dtype=float).reshape(1, 3),
+            )
+        return (
+            np.array([s.acc_ned_m_s2 for s in sts], dtype=float),
+            np.array([s.quat_wxyz for s in sts], dtype=float),
+            np.array([s.rate_body_rad_s for s in sts], dtype=float),
+        )
 
-    def measure(self, t_ns: int) -> tuple[list[int], int, list[int]]:
-        """Raw (accel xyz, temp, gyro xyz) for the sample instant ``t_ns``."""
-        st = self.trajectory.state((t_ns - self.t0_ns) / NS_PER_S)
-        rot = quat_to_rotmat(st.quat_wxyz)
-        f_body = rot.T @ (st.acc_ned_m_s2 - self._g_ned)
-        e = self.errors
+    @property
+    def accel_bias_m_s2(self) -> np.ndarray:
+        """Current accelerometer bias b (sensor axes), random walk included."""
+        return self._level[0:3].copy()
+
+    @property
+    def gyro_bias_rad_s(self) -> np.ndarray:
+        """Current gyro bias b (sensor axes), random walk included."""
+        return self._level[4:7].copy()
+
+    def _noise_sigma(self) -> np.ndarray | None:
+        """Per-word white-noise sigma for the current DLPF setting (None: no noise)."""
         dlpf = self.regs[R.CONFIG] & R.DLPF_CFG_MASK
-        bw_acc, bw_gyr = R.DLPF_BANDWIDTH_HZ[dlpf]
-        acc = self._acc_mat @ f_body + self._acc_bias
-        gyr = self._gyr_mat @ st.rate_body_rad_s + self._gyr_bias
-        if e.accel_noise_ug_sqrt_hz:
-            acc = acc + self._rng.normal(0.0, e.accel_noise_ug_sqrt_hz * UG_TO_M_S2 * math.sqrt(bw_acc), 3)
-        if e.gyro_noise_dps_sqrt_hz:
-            gyr = gyr + self._rng.normal(0.0, e.gyro_noise_dps_sqrt_hz * DEG_TO_RAD * math.sqrt(bw_gyr), 3)
-        temp = e.temp_c + (self._rng.normal(0.0, e.temp_noise_c) if e.temp_noise_c else 0.0)
+        sigma = self._noise_by_dlpf.get(dlpf, False)
+        if sigma is False:
+            e = self.errors
+            bw_acc, bw_gyr = R.DLPF_BANDWIDTH_HZ[dlpf]
+            sa = e.accel_noise_ug_sqrt_hz * UG_TO_M_S2 * math.sqrt(bw_acc)
+            sg = e.gyro_noise_dps_sqrt_hz * DEG_TO_RAD * math.sqrt(bw_gyr)
+            st = e.temp_noise_c
+            sigma = np.array([sa, sa, sa, st, sg, sg, sg]) if (sa or sg or st) else None
+            self._noise_by_dlpf[dlpf] = sigma
+        return sigma
+
+    def _lsb_scale(self) -> np.ndarray:
+        """Per-word LSB per unit (m/s^2, deg C, rad/s) for the current full-scale ranges."""
         afs = (self.regs[R.ACCEL_CONFIG] & R.FS_SEL_MASK) >> R.FS_SEL_SHIFT
         gfs = (self.regs[R.GYRO_CONFIG] & R.FS_SEL_MASK) >> R.FS_SEL_SHIFT
-        acc_lsb = acc / STANDARD_GRAVITY_M_S2 * R.ACCEL_LSB_PER_G_BY_SEL[afs]
-        gyr_lsb = gyr / DEG_TO_RAD * R.GYRO_LSB_PER_DPS_BY_SEL[gfs]
-        if self.saturate:
-            acc_lsb = np.full(3, float(INT16_MAX))
-            gyr_lsb = np.full(3, float(INT16_MAX))
-        temp_raw = _round_clip16(np.array([(temp - R.TEMP_OFFSET_C) * R.TEMP_LSB_PER_C]))[0]
-        return _round_clip16(acc_lsb), temp_raw, _round_clip16(gyr_lsb)
+        scale = self._scale_by_fs.get((afs, gfs))
+        if scale is None:
+            a = R.ACCEL_LSB_PER_G_BY_SEL[afs] / STANDARD_GRAVITY_M_S2
+            g = R.GYRO_LSB_PER_DPS_BY_SEL[gfs] / DEG_TO_RAD
+            scale = self._scale_by_fs[(afs, gfs)] = np.array([a, a, a, R.TEMP_LSB_PER_C, g, g, g])
+        return scale
 
-    def _latch(self, t_ns: int, fifo_bytes_per_sample: int) -> None:
-        acc, temp, gyr = self.measure(t_ns)
-        data = struct.pack(">7h", *acc, temp, *gyr)
-        self.regs[R.ACCEL_XOUT_H : R.ACCEL_XOUT_H + R.DATA_BURST_LEN] = data
-        self.samples_latched += 1
-        self.latch_times_ns.append(t_ns)
+    def _sample_words(
+        self, t_ns: np.ndarray, walk_dt_s: float = 0.0, first_walk_dt_s: float | None = None
+    ) -> np.ndarray:
+        """Raw words (n, 7), big-endian int16, register order (accel xyz, temp, gyro xyz),
+        for the sample instants ``t_ns`` (n,), in one vectorised pass. Before each sample
+        the biases random-walk for ``walk_dt_s`` (``first_walk_dt_s`` before the first;
+        default the same): n independent steps summed cumulatively, exactly n sequential
+        steps; the last value is kept. ``walk_dt_s = 0``: they stand still.
+        Random draws: one (n, 14) standard-normal array per call (walk steps, noise)."""
+        n = len(t_ns)
+        z = self._rng.standard_normal((n, 14))  # per word: bias-walk step, white noise
+        level = self._level
+        if walk_dt_s and self._walks:
+            steps = z[:, 0:7] * (self._walk_sigma * math.sqrt(walk_dt_s))
+            if first_walk_dt_s is not None and first_walk_dt_s != walk_dt_s:
+                steps[0] = z[0, 0:7] * (self._walk_sigma * math.sqrt(first_walk_dt_s))
+            steps[0] += level
+            level = np.add.accumulate(steps, axis=0)
+            self._level = level[-1]
+        acc_ned, quat, rate = self._kinematics(t_ns)
+        qq = quat[:, :, None] * quat[:, None, :]
+        qqd = (qq.reshape(n, 16, 1) * (acc_ned - self._g_ned)[:, None, :]).reshape(n, 48)
+        words = qqd @ self._w_acc
+        words += rate @ self._w_gyr
+        words += level
+        sigma = self._noise_sigma()
+        if sigma is not None:
+            words += z[:, 7:14] * sigma
+        words *= self._lsb_scale()
+        if self.saturate:
+            words[:, _MOTION_WORDS] = INT16_MAX
+        return _round_clip16(words)
+
+    def measure(self, t_ns: int) -> tuple[list[int], int, list[int]]:
+        """Raw (accel xyz, temp, gyro xyz) for the sample instant ``t_ns`` (fresh noise,
+        the current bias; the bias does not walk)."""
+        w = self._sample_words(np.array([t_ns], dtype=np.int64))[0].tolist()
+        return w[0:3], w[3], w[4:7]
+
+    def _latch(
+        self, t_ns: np.ndarray, walk_dt_s: float, first_walk_dt_s: float, fifo_bytes_per_sample: int
+    ) -> None:
+        """Latch the samples of the instants ``t_ns`` (ascending; bias walk as in
+        ``_sample_words``): the data registers get the newest, the FIFO (if on) all of
+        them, oldest bytes lost on overflow."""
+        words = self._sample_words(t_ns, walk_dt_s, first_walk_dt_s)
+        self.regs[R.ACCEL_XOUT_H : R.ACCEL_XOUT_H + R.DATA_BURST_LEN] = words[-1].tobytes()
+        self.samples_latched += len(t_ns)
+        self.latch_times_ns.extend(t_ns.tolist())
         if fifo_bytes_per_sample:
-            en = self.regs[R.FIFO_EN]
-            chunk = bytearray()
-            if en & R.FIFO_EN_ACCEL:
-                chunk += data[0:6]
-            if en & R.FIFO_EN_TEMP:
-                chunk += data[6:8]
-            for i, bit in enumerate((R.FIFO_EN_XG, R.FIFO_EN_YG, R.FIFO_EN_ZG)):
-                if en & bit:
-                    chunk += data[8 + 2 * i : 10 + 2 * i]
-            overflow = len(self.fifo) + len(chunk) - R.FIFO_SIZE_BYTES
+            cols = _FIFO_WORDS[self.regs[R.FIFO_EN]]
+            self.fifo += (words if len(cols) == 7 else words[:, cols]).tobytes()
+            overflow = len(self.fifo) - R.FIFO_SIZE_BYTES
             if overflow > 0:  # oldest bytes are lost; the stream may be misaligned now
                 del self.fifo[:overflow]
                 self.regs[R.INT_STATUS] |= R.INT_FIFO_OFLOW
-            self.fifo += chunk
 
     # -- bus side ---------------------------------------------------------------------
     def write(self, now_ns: int, data: bytes) -> None:

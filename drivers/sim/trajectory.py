@@ -10,6 +10,10 @@ linearly with arc length), a circular arc, and a mirrored ramp, so curvature, he
 yaw rate and lateral acceleration, is continuous. Speed changes follow a cubic smoothstep
 in time, so the along-track acceleration is continuous too.
 
+``state(t)`` evaluates one instant; ``states(t_array)`` evaluates many in one vectorised
+pass (the IMU model's batches), the same formulas as polynomials in the local arc
+length / time, equal to ``state`` to rounding.
+
 Frames: NED about the trajectory origin (the vehicle's start point), body FRD, quaternion
 scalar-first body -> NED. Yaw 0 = north, positive clockwise seen from above. The vehicle
 stays level (roll = pitch = 0), so the body rate is (0, 0, yaw rate) exactly.
@@ -20,7 +24,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -48,6 +52,13 @@ CAR_MEAN_ACCEL_M_S2 = 2.0  # mean along-track acceleration of a speed change
 # 16-point Gauss-Legendre rule on [-1, 1] for the position integral inside clothoid ramps.
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
 
+# Vectorised evaluation (``states``): polynomials as powers @ coefficients.
+_POW = np.arange(6.0)
+_GL_U = 0.5 * (_GL_X + 1.0)  # the rule's nodes on [0, 1]
+# Heading terms (c0, c1 sigma, c2 sigma^2) -> (psi, psi / 2, psi at the 16 nodes x = sigma u).
+_HEADING_COLS = np.hstack([np.array([[1.0, 0.5]] * 3), np.vstack([np.ones(16), _GL_U, _GL_U**2])])
+_LAP_ANGLES = np.array([2.0 * math.pi, math.pi])  # a lap's turn in psi, psi / 2
+
 
 @dataclass(frozen=True, slots=True)
 class TruthState:
@@ -62,7 +73,11 @@ class TruthState:
 
 
 class Trajectory(Protocol):
-    """What the simulators need from a trajectory."""
+    """What the simulators need from a trajectory.
+
+    A trajectory may also have ``states(t_s) -> TruthStates``: ``state`` at an array of
+    instants in one vectorised pass, equal to it to rounding (``LoopTrajectory`` and
+    ``StaticTrajectory`` do); users fall back to ``state`` per instant without it."""
 
     @property
     def duration_s(self) -> float:
@@ -70,6 +85,31 @@ class Trajectory(Protocol):
 
     def state(self, t_s: float) -> TruthState:
         """Truth at ``t_s`` (>= 0; negative times are clamped to 0, at rest)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TruthStates:
+    """``TruthState`` at n instants, stacked: ``t_s`` (n,), the vectors (n, 3), quat (n, 4).
+    The arrays may be views of one buffer: treat them as read-only."""
+
+    t_s: np.ndarray
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    acc_ned_m_s2: np.ndarray
+    quat_wxyz: np.ndarray
+    rate_body_rad_s: np.ndarray
+
+    @classmethod
+    def stack(cls, states: Sequence[TruthState]) -> "TruthStates":
+        """The states of a list of ``TruthState`` (what ``states`` equals to rounding)."""
+        return cls(
+            t_s=np.array([s.t_s for s in states], dtype=float),
+            pos_ned_m=np.array([s.pos_ned_m for s in states], dtype=float).reshape(-1, 3),
+            vel_ned_m_s=np.array([s.vel_ned_m_s for s in states], dtype=float).reshape(-1, 3),
+            acc_ned_m_s2=np.array([s.acc_ned_m_s2 for s in states], dtype=float).reshape(-1, 3),
+            quat_wxyz=np.array([s.quat_wxyz for s in states], dtype=float).reshape(-1, 4),
+            rate_body_rad_s=np.array([s.rate_body_rad_s for s in states], dtype=float).reshape(-1, 3),
+        )
 
 
 # ---------------------------------------------------------------------------------------
@@ -99,6 +139,18 @@ class _Segment:
             self.psi0_rad + k * (sigma - sigma * sigma / (2.0 * self.length_m)),
             k * (1.0 - sigma / self.length_m),
         )
+
+    def heading_poly(self) -> tuple[float, float, float, float, float]:
+        """(c0, c1, c2, k0, k1): heading = c0 + c1 sigma + c2 sigma^2, curvature = k0 + k1
+        sigma, for every kind (``heading_curvature`` as polynomials)."""
+        k, L, p0 = self.kappa_max_per_m, self.length_m, self.psi0_rad
+        if self.kind == "straight":
+            return p0, 0.0, 0.0, 0.0, 0.0
+        if self.kind == "arc":
+            return p0, k, 0.0, k, 0.0
+        if self.kind == "ramp_in":
+            return p0, 0.0, k / (2.0 * L), 0.0, k / L
+        return p0, k, -k / (2.0 * L), k, -k / L
 
     def position(self, sigma: float) -> tuple[float, float]:
         p0 = self.psi0_rad
@@ -184,6 +236,9 @@ class _LoopPath:
         self.setback_m = c
         self.closure_error_m = math.hypot(n, e)  # ~1e-12 for a well-built loop
         self._starts = [g.s0_m for g in segs]
+        self._starts_a = np.array(self._starts)
+        # Per segment: start, length, heading/curvature polynomial (5), start north, east.
+        self._seg_table = np.array([(g.s0_m, g.length_m, *g.heading_poly(), g.n0_m, g.e0_m) for g in segs])
 
     def at(self, s_m: float) -> tuple[float, float, float, float]:
         """(north, east, heading, curvature) at arc length s (any s >= 0)."""
@@ -194,6 +249,24 @@ class _LoopPath:
         n, e = seg.position(sigma)
         psi, kappa = seg.heading_curvature(sigma)
         return n, e, psi + lap * 2.0 * math.pi, kappa
+
+    def at_many(self, s_m: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``at`` for an array of arc lengths, same values to rounding, plus the heading's
+        trigonometry: (north, east, curvature, cos psi, sin psi, cos psi/2, sin psi/2).
+        Positions use the 16-point Gauss-Legendre rule on every segment kind (exact on
+        straights, ~1e-15 relative on arcs, as ``position`` on the ramps)."""
+        lap, s_in = np.divmod(s_m, self.lap_length_m)
+        # s_in >= 0 = the first start: the index is never -1.
+        g = self._seg_table[np.searchsorted(self._starts_a, s_in, side="right") - 1]
+        sigma = np.minimum(s_in - g[:, 0], g[:, 1])
+        ang = (g[:, 2:5] * sigma[:, None] ** _POW[:3]) @ _HEADING_COLS  # psi, psi/2, at the nodes
+        ang[:, 0:2] += lap[:, None] * _LAP_ANGLES
+        trig = np.empty((len(sigma), 2, ang.shape[1]))
+        np.cos(ang, out=trig[:, 0])
+        np.sin(ang, out=trig[:, 1])
+        ne = g[:, 7:9] + (0.5 * sigma)[:, None] * (trig[:, :, 2:] @ _GL_W)
+        kappa = g[:, 5] + g[:, 6] * sigma
+        return ne[:, 0], ne[:, 1], kappa, trig[:, 0, 0], trig[:, 1, 0], trig[:, 0, 1], trig[:, 1, 1]
 
 
 # ---------------------------------------------------------------------------------------
@@ -243,6 +316,20 @@ class _SpeedSchedule:
         self.period_dist_m = s_end - self.s_periodic_m
         self._t_init = [p.t0_s for p in self.initial]
         self._t_per = [p.t0_s for p in self.periodic]
+        # Vectorised form: all pieces; distance, speed, acceleration as quartics in tau.
+        pieces = self.initial + self.periodic
+        self._t0_a = np.array([p.t0_s for p in pieces])
+        coef = np.zeros((len(pieces), 3, 5))
+        for k, p in enumerate(pieces):
+            dv, T = p.v1_m_s - p.v0_m_s, p.dur_s
+            coef[k, 0, 1] = coef[k, 1, 0] = p.v0_m_s
+            if dv != 0.0 and T != 0.0:
+                coef[k, 0, 3], coef[k, 0, 4] = dv / T**2, -0.5 * dv / T**3
+                coef[k, 1, 2], coef[k, 1, 3] = 3.0 * dv / T**2, -2.0 * dv / T**3
+                coef[k, 2, 1], coef[k, 2, 2] = 6.0 * dv / T**2, -6.0 * dv / T**3
+        # Per piece: start time, start distance, then the (3, 5) coefficients.
+        self._piece_table = np.hstack([self._t0_a[:, None], np.array([[p.s0_m] for p in pieces]),
+                                       coef.reshape(len(pieces), 15)])
 
     def at(self, t_s: float) -> tuple[float, float, float]:
         if t_s < self.t_periodic_s:
@@ -256,6 +343,16 @@ class _SpeedSchedule:
         p = self.periodic[i]
         d, v, a = p.eval(tt - p.t0_s)
         return p.s0_m + n * self.period_dist_m + d, v, a
+
+    def at_many(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``at`` for an array of times >= 0 (same values to rounding)."""
+        tp = self.t_periodic_s
+        lap, tau = np.divmod(np.maximum(t_s - tp, 0.0), self.period_s)
+        tt = np.minimum(t_s, tp) + tau  # before tp: t itself (lap = tau = 0)
+        # tt >= 0 = the first start: the index is never -1.
+        g = self._piece_table[np.searchsorted(self._t0_a, tt, side="right") - 1]
+        dva = np.einsum("nkp,np->nk", g[:, 2:].reshape(-1, 3, 5), (tt - g[:, 0])[:, None] ** _POW[:5])
+        return g[:, 1] + lap * self.period_dist_m + dva[:, 0], dva[:, 1], dva[:, 2]
 
 
 # ---------------------------------------------------------------------------------------
@@ -274,6 +371,25 @@ def _level_state(t_s: float, n: float, e: float, d: float, psi: float, v: float,
         quat_wxyz=euler_to_quat(0.0, 0.0, psi),
         rate_body_rad_s=np.array([0.0, 0.0, v * kappa]),
     )
+
+
+def _level_states(t_s: np.ndarray, n, e, v, a_t, kappa, cos_psi, sin_psi, cos_half, sin_half,
+                  bob: np.ndarray | None = None) -> TruthStates:
+    """``_level_state`` at n instants (arrays (n,) or scalars; ``bob`` (n, 3): d, vd, ad)."""
+    a_n = v * v * kappa
+    out = np.zeros((len(t_s), 16))  # pos, vel, acc, quat, rate
+    out[:, 0] = n
+    out[:, 1] = e
+    out[:, 3] = v * cos_psi
+    out[:, 4] = v * sin_psi
+    out[:, 6] = a_t * cos_psi - a_n * sin_psi
+    out[:, 7] = a_t * sin_psi + a_n * cos_psi
+    if bob is not None:
+        out[:, (2, 5, 8)] = bob  # down position, velocity, acceleration
+    out[:, 9] = cos_half  # euler_to_quat(0, 0, psi)
+    out[:, 12] = sin_half
+    out[:, 15] = v * kappa
+    return TruthStates(t_s, out[:, 0:3], out[:, 3:6], out[:, 6:9], out[:, 9:13], out[:, 13:16])
 
 
 class LoopTrajectory:
@@ -301,6 +417,7 @@ class LoopTrajectory:
         self.rest_s = float(rest_s)
         self.bob_amplitude_m = float(bob_amplitude_m)
         self.bob_omega_rad_s = 2.0 * math.pi * bob_freq_hz
+        self._bob_coef = self._bob_coefficients()
         turn_len = self.path.turn_length_m
         dv = cruise_m_s - turn_m_s
         t_change = dv / mean_accel_m_s2 if dv > 0 else 0.0
@@ -353,6 +470,41 @@ class LoopTrajectory:
             d, vd, ad = self._bob(t - self.t_move_s)
         return _level_state(t, n, e, d, psi, v, a_t, kappa, vd, ad)
 
+    def states(self, t_s: np.ndarray) -> TruthStates:
+        """``state`` at the instants ``t_s`` (1-D), vectorised (same values to rounding)."""
+        t = np.maximum(np.asarray(t_s, dtype=float).reshape(-1), 0.0)
+        s, v, a_t = self.speed.at_many(t)
+        n, e, kappa, c, sn, ch, sh = self.path.at_many(s)
+        bob = self._bob_many(t - self.t_move_s) if self.bob_amplitude_m > 0.0 else None
+        return _level_states(t, n, e, v, a_t, kappa, c, sn, ch, sh, bob)
+
+    def _bob_coefficients(self) -> np.ndarray:
+        """(12, 3) K with (d, vd, ad) = (u^p * (sin, cos) w tau)_(p, j) @ K, u = min(tau/T, 1):
+        ``_bob``'s envelope polynomials in u combined with the sine and cosine."""
+        A, w, T = self.bob_amplitude_m, self.bob_omega_rad_s, WALK_BOB_RAMP_S
+        env = np.zeros((6, 3))  # powers of u -> env, d_env, dd_env
+        env[3:6, 0] = (10.0, -15.0, 6.0)
+        env[2:5, 1] = np.array([30.0, -60.0, 30.0]) / T
+        env[1:4, 2] = np.array([60.0, -180.0, 120.0]) / (T * T)
+        mix = np.zeros((3, 2, 3))  # (env, d_env, dd_env) x (sin, cos) -> (d, vd, ad)
+        mix[0, 0] = (-A, 0.0, A * w * w)
+        mix[0, 1] = (0.0, -A * w, 0.0)
+        mix[1, 0] = (0.0, -A, 0.0)
+        mix[1, 1] = (0.0, 0.0, -2.0 * A * w)
+        mix[2, 0] = (0.0, 0.0, -A)
+        return np.einsum("pe,ejk->pjk", env, mix).reshape(12, 3)
+
+    def _bob_many(self, tau: np.ndarray) -> np.ndarray:
+        """``_bob`` for an array, (n, 3) columns d, vd, ad (zero where tau <= 0, as ``state``)."""
+        tau = np.maximum(tau, 0.0)
+        u = np.minimum(tau * (1.0 / WALK_BOB_RAMP_S), 1.0)  # the envelope is 1, 0, 0 from u = 1
+        wt = self.bob_omega_rad_s * tau
+        sc = np.empty((len(tau), 2))
+        np.sin(wt, out=sc[:, 0])
+        np.cos(wt, out=sc[:, 1])
+        up = u[:, None] ** _POW
+        return (up[:, :, None] * sc[:, None, :]).reshape(-1, 12) @ self._bob_coef
+
     def _bob(self, tau: float) -> tuple[float, float, float]:
         """Vertical walking bob d = -A env(tau) sin(w tau), quintic fade-in envelope."""
         A, w, T = self.bob_amplitude_m, self.bob_omega_rad_s, WALK_BOB_RAMP_S
@@ -383,6 +535,13 @@ class StaticTrajectory:
 
     def state(self, t_s: float) -> TruthState:
         return _level_state(max(0.0, float(t_s)), 0.0, 0.0, 0.0, self.yaw_rad, 0.0, 0.0, 0.0)
+
+    def states(self, t_s: np.ndarray) -> TruthStates:
+        """``state`` at the instants ``t_s`` (1-D), vectorised."""
+        t = np.maximum(np.asarray(t_s, dtype=float).reshape(-1), 0.0)
+        y = self.yaw_rad
+        return _level_states(t, 0.0, 0.0, 0.0, 0.0, 0.0, math.cos(y), math.sin(y),
+                             math.cos(y / 2), math.sin(y / 2))
 
 
 def tennis_court(bob_amplitude_m: float = 0.0) -> LoopTrajectory:
