@@ -393,6 +393,7 @@ class Daemon:
         feed = NavigatorFeed.for_config(nav, self._maps, self.cfg)
         s = self.summary
         steps_at_tick = 0  # feed.imu_steps at the last bridge tick
+        to_record: list = []  # raw samples fed since the last tick: (write, sample, recv_ns)
         last_step_ns: int | None = None  # when the navigator last took an IMU step
 
         computed: list = []  # (estimate or None, when): recorded once the tick has sent
@@ -436,28 +437,30 @@ class Daemon:
                     recv_ns = self.clock_ns()
                     n_imu = s.imu_samples
                     for x in item if type(item) is list else (item,):
-                        # recorded right after being fed: the file order is the call order
+                        # Each raw sample is recorded in the order it was fed, before the
+                        # estimate computed from it (the file order is the call order, which
+                        # replay follows); the writes themselves wait until after the send.
                         if type(x) is ImuSample:
                             s.imu_samples += 1
                             if not feed.feed(x):
                                 s.imu_rejected += 1  # recorded, not fused: a clipped or stuck axis lies
                             if rec:
-                                rec.write_imu(x, recv_ns)
+                                to_record.append((rec.write_imu, x, recv_ns))
                         elif type(x) is MagSample:
                             s.mag_samples += 1
                             feed.feed(x)
                             if rec:
-                                rec.write_mag(x, recv_ns)
+                                to_record.append((rec.write_mag, x, recv_ns))
                         elif type(x) is GpsFix:
                             s.gps_fixes += 1
                             feed.feed(x)
+                            if rec:
+                                to_record.append((rec.write_gps, x, recv_ns))
                             if x.has_position and fix_meta.observe(x):
                                 if last_fix[0] is None:
                                     self._first_fix(x, nav, rec, recv_ns)
                                 last_fix[0] = x
                                 health.on_position_fix(recv_ns)
-                            if rec:
-                                rec.write_gps(x, recv_ns)
                     if s.imu_samples != n_imu:
                         health.on_imu(recv_ns)
 
@@ -477,6 +480,9 @@ class Daemon:
                     notifier.watchdog()
                 time_boot_ms = (now - t_start) // 1_000_000
                 sent = bridge.tick(now, estimate, time_boot_ms, hold_estimate=hold)
+                for write, x, t_ns in to_record:
+                    write(x, t_ns)
+                to_record.clear()
                 if computed:
                     record_computed()
                 for name, fields in sent:
@@ -520,6 +526,8 @@ class Daemon:
         finally:
             notifier.stopping()
             self.stop_event.set()
+            for write, x, t_ns in to_record:  # fed but not yet written (an exception)
+                write(x, t_ns)
             for t in self._threads:
                 t.join(timeout=2.0)
             s.duration_s = (self.clock_ns() - t_start) / 1e9

@@ -32,7 +32,9 @@ max(4 periods, 2 ms), capped at 20 ms. ``run(..., batch=True)`` hands each read'
 over as one list.
 
 Magnetometer: one single measurement at a time (CNTL = 0x01), checked >= 9 ms later
-(ST1.DRDY), read as HXL..ST2 in one transfer. A mag sample is stamped at the trigger
+(ST1.DRDY), read as HXL..ST2 in one transfer, and the next one triggered in the same poll
+when due. With aligned reads at least 9 ms apart, the magnetometer is serviced at the
+FIFO reads only (no wake-ups of its own). A mag sample is stamped at the trigger
 time + half the typical conversion time (7.3 ms / 2), the middle of the measurement.
 
 Errors: every transaction is retried up to ``MAX_RETRIES`` times (``stats.retries``,
@@ -282,6 +284,13 @@ class Mpu9150Driver:
         self._margin_max_ns = READ_MARGIN_MAX_FRACTION * self._period_nom_ns
         self._fifo_due_ns = 0  # next aligned FIFO read (host ns); 0: read at once
         self._soft_failures = 0  # failed polls in a row (module doc: Errors)
+        # Aligned reads at least a conversion apart carry the magnetometer with them (a
+        # measurement triggered at one read is read at the next): no wake-ups of its own,
+        # so nothing competes with the consumer between reads. A trigger may then come up
+        # to half a read early, which keeps the configured rate.
+        read_period_ns = self._batch_n * self._period_nom_ns
+        self._mag_piggyback = bool(self._batch_n) and read_period_ns >= AK_CONVERSION_MAX_NS
+        self._mag_slack_ns = read_period_ns / 2 if self._mag_piggyback else 0
         self._expect_seq: int | None = None  # the group's last seq the next read should see
         self._reads = 0  # aligned reads scheduled (every PROBE_EVERY_READS-th is a probe)
         self._probe_leads_ns = tuple(f * self._period_nom_ns for f in PROBE_LEAD_PERIODS) + (
@@ -660,28 +669,27 @@ class Mpu9150Driver:
         if not self.has_magnetometer or self.asa is None:
             return
         now = self.clock_ns()
-        if self._mag_trigger_ns is None:
-            if now >= self._mag_next_ns:
-                self._write_byte(R.AK8975_ADDR, R.AK_CNTL, R.AK_CNTL_SINGLE)
-                t = self.clock_ns()
-                self._mag_trigger_ns = (now + t) // 2
-            return
         trigger = self._mag_trigger_ns
-        if now < trigger + AK_CONVERSION_MAX_NS:
-            return
-        st1 = self._read_byte(R.AK8975_ADDR, R.AK_ST1)
-        if not st1 & R.AK_ST1_DRDY:
-            if now > trigger + MAG_DRDY_TIMEOUT_NS:
-                self.stats.mag_timeouts += 1
-                self._mag_trigger_ns = None  # trigger again
-            return
-        data = self._read_block(R.AK8975_ADDR, R.AK_HXL, 7)  # HXL..HZH + ST2 ends the read
-        mag, flags = decode_ak8975(data, self.asa)
-        self._mag_trigger_ns = None
-        self._mag_next_ns = max(round(trigger + self._mag_period_ns), now)
-        t_ns = trigger + MAG_STAMP_OFFSET_NS
-        self.stats.mag_samples += 1
-        out.append(MagSample(t_ns, mag, flags))
+        if trigger is not None:  # a measurement is under way: read it once it is done
+            if now < trigger + AK_CONVERSION_MAX_NS:
+                return
+            st1 = self._read_byte(R.AK8975_ADDR, R.AK_ST1)
+            if not st1 & R.AK_ST1_DRDY:
+                if now > trigger + MAG_DRDY_TIMEOUT_NS:
+                    self.stats.mag_timeouts += 1
+                    self._mag_trigger_ns = None  # trigger again
+                return
+            data = self._read_block(R.AK8975_ADDR, R.AK_HXL, 7)  # HXL..HZH + ST2 ends the read
+            mag, flags = decode_ak8975(data, self.asa)
+            self._mag_trigger_ns = None
+            self._mag_next_ns = max(round(trigger + self._mag_period_ns), now)
+            self.stats.mag_samples += 1
+            out.append(MagSample(trigger + MAG_STAMP_OFFSET_NS, mag, flags))
+            now = self.clock_ns()
+        if now >= self._mag_next_ns - self._mag_slack_ns:  # the next one, in the same poll
+            self._write_byte(R.AK8975_ADDR, R.AK_CNTL, R.AK_CNTL_SINGLE)
+            t = self.clock_ns()
+            self._mag_trigger_ns = (now + t) // 2
 
     def next_wait_s(self) -> float:
         """How long the caller may sleep before the next poll is useful."""
@@ -695,7 +703,7 @@ class Mpu9150Driver:
             due = now + min(max(4 * p, 2_000_000), POLL_MAX_WAIT_S * NS_PER_S)
         if not self._ready:
             due = max(now, self._reinit_due_ns)
-        elif self.has_magnetometer:
+        elif self.has_magnetometer and not self._mag_piggyback:
             if self._mag_trigger_ns is None:
                 due = min(due, self._mag_next_ns)
             else:

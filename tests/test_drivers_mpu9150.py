@@ -657,3 +657,24 @@ def test_aligned_reads_take_whole_groups_fresh_and_keep_true_timestamps(rate_hz,
     assert max(ages_ms) < 1.2 * bound_ns / 1e6
     assert drv.stats.resyncs == 1 and drv.stats.fifo_overflows == 0
     assert drv.stats.early_reads <= 0.02 * len(reads)
+
+
+@pytest.mark.parametrize("rate_hz,n,dlpf", [(1000.0, 10, 1), (100.0, 1, 3)])
+def test_aligned_reads_carry_the_magnetometer_at_its_rate(rate_hz, n, dlpf):
+    """Reads 10 ms apart (>= the AK8975's 9 ms conversion): the magnetometer is triggered
+    at one FIFO read and read at the next, 50 Hz as configured, and the driver wakes for
+    the FIFO reads (and probes) only."""
+    clock, bus, drv = make("static", sample_rate_hz=rate_hz, dlpf_cfg=dlpf, mag_rate_hz=50.0,
+                           read_batch_samples=n)
+    drv.open()
+    polls, mags = 0, []
+    end = clock.t + int(5e9)
+    while clock.t < end:
+        clock.advance(drv.next_wait_s())
+        polls += 1
+        mags += mag_only(drv.poll())
+    assert len(mags) == pytest.approx(5 * 50, abs=3)
+    assert polls <= 5 * 100 * (1 + 1 / 8) + 10  # one wake-up per group, plus the probes
+    dt = np.diff([m.t_mono_ns for m in mags]) / 1e6
+    # a trigger may come up to half a read (5 ms) early; the rate is kept
+    assert np.all(dt >= 15.0) and np.mean(dt) == pytest.approx(20.0, abs=0.2)
