@@ -178,7 +178,7 @@ def demo_command(duration_s: float, imu_rate_hz: float, gps_rate_hz: float, prof
 
 
 def run_one(duration_s: float = 30.0, imu_rate_hz: float = 1000.0, gps_rate_hz: float = 10.0,
-            profile: str = "paper", settle_s: float = 5.0, log_dir: str | None = None,
+            profile: str = "robust", settle_s: float = 5.0, log_dir: str | None = None,
             no_log: bool = False) -> dict:
     """One daemon run; returns a JSON-able dict (see the module docstring)."""
     sink = _UdpSink()
@@ -312,7 +312,7 @@ def _daemon_only_steady(steady, steady_threads: dict, threads: dict, child: dict
 
 
 def run(duration_s: float = 30.0, rates: tuple[float, ...] = (100.0, 1000.0), gps_rate_hz: float = 10.0,
-        profile: str = "paper", settle_s: float = 5.0) -> dict:
+        profile: str = "robust", settle_s: float = 5.0) -> dict:
     runs = [run_one(duration_s, r, gps_rate_hz, profile, settle_s) for r in rates]
     return {"benchmark": "daemon_load", "runs": runs,
             "targets": {"cpu_pct_1khz_max": TARGET_CPU_PCT_1KHZ, "dropped": 0}}
@@ -341,7 +341,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
     ap.add_argument("--imu-rate", type=float, action="append", help="Hz, repeatable (default 100 and 1000)")
     ap.add_argument("--gps-rate", type=float, default=10.0)
-    ap.add_argument("--profile", choices=("paper", "robust"), default="paper")
+    ap.add_argument("--profile", choices=("paper", "robust"), default="robust",
+                    help="fusion profile (default robust, the daemon's)")
     ap.add_argument("--settle", type=float, default=5.0, help="steady-state window starts at this status time")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)

@@ -23,9 +23,12 @@ Matching (from the recorded MCAP, see ``companion.daemon`` / ``companion.recorde
 Reported per message, p50 / p99 / max in ms:
 
 * ``e2e``: receipt - estimate ``t_mono_ns``. The sample instant is the IMU sample's
-  chip-clock time, so this INCLUDES the driver's FIFO batching (the driver polls the
-  FIFO every ~max(4 periods, 2 ms), up to 20 ms: ~20 ms at 100 Hz, ~4 ms at 1 kHz), the
-  queue wait, the fusion loop's tick granularity and the message rates' phase;
+  chip-clock time (the driver's stamp, checked against the chip's real latch instants in
+  ``tests/test_drivers_mpu9150.py``), so this INCLUDES the FIFO read schedule (aligned: a
+  margin of <= 0.3 ms after each integration group's last sample), the I2C transactions
+  (simulated: no bus time is modelled), the hand-over to the fusion loop, the navigator
+  step and the message build and send. Estimate messages due between reads wait for the
+  next read (``companion.daemon.HOLD_FOR_IMU_MAX_NS``);
 * ``sample_to_tick``: tick time - ``t_mono_ns`` (the part before the bridge runs);
 * ``compute_to_wire``: receipt - the time the estimate was computed (building, packing,
   ``sendto`` and the listener's wake-up: the daemon's own output path).
@@ -140,7 +143,7 @@ def _stats(values_ns: list[int]) -> dict:
 
 
 def run_one(duration_s: float = 20.0, imu_rate_hz: float = 1000.0, gps_rate_hz: float = 10.0,
-            profile: str = "paper", skip_s: float = 5.0) -> dict:
+            profile: str = "robust", skip_s: float = 5.0) -> dict:
     """One demo run; latencies of messages received after ``skip_s`` s of the run."""
     port = _free_udp_port()
     lst = Listener(port)
@@ -197,7 +200,7 @@ def run_one(duration_s: float = 20.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
 
 
 def run(duration_s: float = 20.0, rates: tuple[float, ...] = (100.0, 1000.0), gps_rate_hz: float = 10.0,
-        profile: str = "paper", skip_s: float = 5.0) -> dict:
+        profile: str = "robust", skip_s: float = 5.0) -> dict:
     return {"benchmark": "latency", "targets_p99_ms": TARGET_P99_MS,
             "runs": [run_one(duration_s, r, gps_rate_hz, profile, skip_s) for r in rates]}
 
@@ -222,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--imu-rate", type=float, action="append", help="Hz, repeatable (default 100 and 1000)")
     ap.add_argument("--gps-rate", type=float, default=10.0)
-    ap.add_argument("--profile", choices=("paper", "robust"), default="paper")
+    ap.add_argument("--profile", choices=("paper", "robust"), default="robust",
+                    help="fusion profile (default robust, the daemon's)")
     ap.add_argument("--skip", type=float, default=5.0, help="ignore messages of the first S s (calibration)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)

@@ -94,7 +94,7 @@ def load_rows(duration: float) -> tuple[list[dict], dict]:
         hz = int(r["imu_rate_hz"])
         cmd = f"{PY} -m benchmarks.daemon_load --duration {duration:g} --imu-rate {hz}"
         tgt = hz >= 1000
-        rows.append(_row(f"daemon CPU steady @{hz} Hz (whole process, incl. sim)", _r(r["cpu_pct_steady"]),
+        rows.append(_row(f"daemon CPU steady @{hz} Hz (whole process, incl. sim; robust)", _r(r["cpu_pct_steady"]),
                          "% of 1 core", "<= 10" if tgt else "-",
                          (r["cpu_pct_steady"] or 1e9) <= 10.0 if tgt else None, cmd,
                          "threads: " + ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["steady_threads_cpu_pct"].items()))))
@@ -130,7 +130,8 @@ def latency_rows(duration: float) -> tuple[list[dict], dict]:
             rows.append(_row(f"latency {name} e2e p50 @{hz} Hz", _r(e["p50_ms"], 3), "ms", cmd=cmd,
                              note=f"n={e['n']}"))
             rows.append(_row(f"latency {name} e2e p99 @{hz} Hz", _r(e["p99_ms"], 3), "ms", f"<= {tgt:g}",
-                             e["p99_ms"] <= tgt, cmd, "IMU sample instant -> receipt: includes FIFO batching"))
+                             e["p99_ms"] <= tgt, cmd, "IMU sample instant -> receipt, robust profile: "
+                             "includes the read margin, the (simulated) I2C, fusion and send"))
             rows.append(_row(f"latency {name} e2e max @{hz} Hz", _r(e["max_ms"], 3), "ms", cmd=cmd))
             c = parts["compute_to_wire"]
             rows.append(_row(f"latency {name} compute->wire p99 @{hz} Hz", _r(c["p99_ms"], 3), "ms", cmd=cmd,
