@@ -68,7 +68,7 @@ def test_daemon_load_runs_for_3_s():
     assert r["command"].startswith("companion demo")
     buf = io.StringIO()
     daemon_load.print_table({"runs": [r]}, buf)
-    assert "paper" in buf.getvalue()
+    assert r["profile"] == "robust" and "robust" in buf.getvalue()  # the daemon's default
     json.dumps(r)
 
 
