@@ -248,7 +248,11 @@ def run_one(duration_s: float = 30.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
         first = next((mk for mk in marks if mk[0] >= settle_s), marks[0])
         if first is marks[-1]:
             first = marks[0]
-        last = marks[-1]
+        # the latest snapshot that still saw every thread of the first one (at the very
+        # end the driver threads may already be gone, which would drop them from the rows)
+        alive = [mk for mk in marks if mk is not first and mk[1] > first[1]
+                 and all(mk[3].get(n) is not None for n, c in first[3].items() if c is not None)]
+        last = alive[-1] if alive else marks[-1]
         window = last[1] - first[1]
         if window > 0:
             steady = 100.0 * (last[2] - first[2]) / window
