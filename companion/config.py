@@ -238,6 +238,15 @@ def _check_semantics(cfg: Config) -> None:
     lat, lon, _ = cfg.sim.origin
     if not (-90 < lat < 90 and -180 <= lon <= 180):
         raise ConfigError("sim.origin", f"latitude/longitude out of range: {cfg.sim.origin!r}")
+    from drivers.mpu9150 import MAX_READ_BATCH_SAMPLES
+    from fusion.imu_integrator import group_size
+
+    group = group_size(cfg.imu.sample_rate_hz, cfg.fusion.update_rate_hz)
+    if group > MAX_READ_BATCH_SAMPLES:  # one FIFO read per group must fit half the FIFO
+        raise ConfigError("fusion.update_rate_hz", (
+            f"{cfg.fusion.update_rate_hz:g} Hz makes groups of {group} IMU samples at "
+            f"{cfg.imu.sample_rate_hz:g} Hz; at most {MAX_READ_BATCH_SAMPLES} fit one FIFO read "
+            f"(use >= {cfg.imu.sample_rate_hz / MAX_READ_BATCH_SAMPLES:.1f} Hz)"))
     if not cfg.mavlink.endpoints:
         raise ConfigError("mavlink.endpoints", "at least one endpoint is required")
     from mavlink_bridge.config import parse_endpoint_config

@@ -75,6 +75,7 @@ REINIT_BACKOFF_INITIAL_S = 0.05
 REINIT_BACKOFF_MAX_S = 2.0
 FIFO_SAMPLE_BYTES = R.DATA_BURST_LEN  # accel(6) temp(2) gyro(6)
 FIFO_READ_CHUNK_SAMPLES = 16  # 224 bytes per I2C_RDWR read
+MAX_READ_BATCH_SAMPLES = R.FIFO_SIZE_BYTES // FIFO_SAMPLE_BYTES // 2  # 36: half the 1024-byte FIFO
 PERIOD_TRIM_MAX = 0.02  # the sample period estimate stays within +-2 % of nominal
 PERIOD_TRIM_GAIN = 0.1
 BASELINE_AFTER_S = 2.0  # aligned reads: the period is measured from a phase this long after a re-anchor
@@ -127,9 +128,10 @@ class Mpu9150Config:
             raise ValueError(f"mag_rate_hz must be 0 (off) or in (0, {MAG_RATE_MAX_HZ}]")
         if self.stuck_samples < 0:
             raise ValueError("stuck_samples must be >= 0")
-        max_batch = R.FIFO_SIZE_BYTES // FIFO_SAMPLE_BYTES // 2
-        if not (isinstance(self.read_batch_samples, int) and 0 <= self.read_batch_samples <= max_batch):
-            raise ValueError(f"read_batch_samples must be an integer 0..{max_batch} (half the FIFO)")
+        if not (isinstance(self.read_batch_samples, int)
+                and 0 <= self.read_batch_samples <= MAX_READ_BATCH_SAMPLES):
+            raise ValueError(f"read_batch_samples must be an integer 0..{MAX_READ_BATCH_SAMPLES} "
+                             "(half the FIFO)")
 
     @property
     def gyro_output_rate_hz(self) -> float:

@@ -29,6 +29,9 @@ def _run_with(tmp_path, text, *extra):
         ("[imu]\n", "version"),
         ("version = 1\n[imu\n", "not valid TOML"),
         ("version = 1\nimu = 3\n", "imu"),
+        # 1 kHz in groups of 100: one FIFO read per group would not fit half the FIFO
+        ("version = 1\n[imu]\nsample_rate_hz = 1000\n[fusion]\nupdate_rate_hz = 10\n",
+         "fusion.update_rate_hz"),
     ],
 )
 def test_bad_config_exits_with_one_line_naming_the_key(tmp_path, text, key):
