@@ -1,7 +1,9 @@
+import contextlib
 import math
 import os
 import socket
 import sys
+import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -102,3 +104,22 @@ def assert_fields_equal(got: dict, expected: dict, rel=1e-6):
             assert got[k] == pytest.approx(v, rel=rel, abs=1e-6), k  # float32 on the wire
         else:
             assert got[k] == v, k
+
+
+@contextlib.contextmanager
+def running_gps_source(port, join_timeout_s: float = 10.0, **kw):
+    """A real ``GpsSerialSource`` (keyword arguments as its own) with its ``run`` thread
+    on ``port``: yields (source, fixes so far); stopped, and checked to have ended, when
+    the block is left."""
+    from drivers.gps_serial import GpsSerialSource
+
+    src = GpsSerialSource(port, **kw)
+    fixes, stop = [], threading.Event()
+    th = threading.Thread(target=src.run, args=(stop, fixes.append), daemon=True)
+    th.start()
+    try:
+        yield src, fixes
+    finally:
+        stop.set()
+        th.join(timeout=join_timeout_s)
+    assert not th.is_alive()

@@ -1,10 +1,8 @@
 """NMEA epoch assembly, the pyserial source over a real pty, and the simulated receiver."""
 
-import contextlib
 import json
 import math
 import os
-import threading
 import time
 from datetime import datetime, timedelta, timezone
 from functools import reduce
@@ -15,7 +13,7 @@ from pynmeagps import VALNONE, NMEAReader
 
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
 from drivers.gps_serial import GpsSerialSource
-from conftest import corpus, shared_dir
+from conftest import corpus, running_gps_source, shared_dir
 from drivers.samples import GpsFixType
 from drivers.sim.gps_receiver import SimGpsReceiver
 from drivers.sim.trajectory import make_trajectory
@@ -389,20 +387,9 @@ def _wait(pred, timeout_s=10.0):
     return pred()
 
 
-@contextlib.contextmanager
 def _running_source(port):
-    """A ``GpsSerialSource.run`` thread on ``port``; stopped (and checked to have ended)
-    when the block is left."""
-    src = GpsSerialSource(port, baudrate=115200)
-    fixes, stop = [], threading.Event()
-    th = threading.Thread(target=src.run, args=(stop, fixes.append), daemon=True)
-    th.start()
-    try:
-        yield src, fixes
-    finally:
-        stop.set()
-        th.join(timeout=5)
-    assert not th.is_alive()
+    """A ``GpsSerialSource.run`` thread on ``port`` at 115200 (``conftest.running_gps_source``)."""
+    return running_gps_source(port, join_timeout_s=5.0, baudrate=115200)
 
 
 def test_serial_source_over_a_real_pty():

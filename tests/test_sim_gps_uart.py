@@ -5,18 +5,17 @@ sentence and writes NMEA only when it equals its own rate, else framing garbage
 (``drivers.sim.gps_receiver`` module doc). The daemon-level case is in test_faults.py.
 """
 
-import contextlib
-import threading
 import time
 from datetime import datetime, timezone
 
 import pytest
 
-from drivers.gps_serial import GpsSerialSource
 from drivers.sim.faults import GPS_BAUD_FAULT_TO, FaultScript, parse_fault
 from drivers.sim.gps_receiver import DEFAULT_BAUD, SimGpsReceiver, matching_baud, termios_speed
 from drivers.sim.trajectory import make_trajectory
 from drivers.sim.vehicle import SimVehicle
+
+from conftest import running_gps_source
 
 
 def _sim(**kw):
@@ -33,22 +32,8 @@ def _wait(pred, timeout_s=10.0):
     return pred()
 
 
-@contextlib.contextmanager
-def _reading(port, **kw):
-    src = GpsSerialSource(port, **kw)
-    fixes, stop = [], threading.Event()
-    th = threading.Thread(target=src.run, args=(stop, fixes.append), daemon=True)
-    th.start()
-    try:
-        yield src, fixes
-    finally:
-        stop.set()
-        th.join(timeout=10)
-    assert not th.is_alive()
-
-
 def test_without_a_uart_model_every_reader_speed_gets_nmea():
-    with _sim() as sim, _reading(sim.port_path, baudrate=4800) as (src, fixes):
+    with _sim() as sim, running_gps_source(sim.port_path, baudrate=4800) as (src, fixes):
         assert sim.baud is None
         assert _wait(lambda: len(fixes) >= 5), src.stats
     assert sim.sentences_garbled == 0
@@ -56,18 +41,18 @@ def test_without_a_uart_model_every_reader_speed_gets_nmea():
 
 def test_a_reader_at_the_receivers_rate_gets_nmea_any_other_gets_garbage():
     with _sim(baud=9600) as sim:
-        with _reading(sim.port_path, baudrate=38400) as (src, fixes):
+        with running_gps_source(sim.port_path, baudrate=38400) as (src, fixes):
             assert _wait(lambda: src.stats.rejected >= 10), src.stats
             assert sim.reader_speed_matches() is False
             assert fixes == [] and sim.sentences_garbled > 0
-        with _reading(sim.port_path, baudrate=9600) as (src, fixes):
+        with running_gps_source(sim.port_path, baudrate=9600) as (src, fixes):
             assert _wait(lambda: len(fixes) >= 5), src.stats
             assert sim.reader_speed_matches() is True
             assert all(f.has_position for f in fixes)
 
 
 def test_a_receiver_switching_rate_is_followed_by_an_auto_baud_reader():
-    with _sim(baud=9600) as sim, _reading(sim.port_path, baudrate=0, baud_candidates=(9600, 38400),
+    with _sim(baud=9600) as sim, running_gps_source(sim.port_path, baudrate=0, baud_candidates=(9600, 38400),
                                           detect_per_baud_s=0.4, redetect_after_s=0.8) as (src, fixes):
         assert _wait(lambda: len(fixes) >= 5), src.stats
         assert src.stats.baudrate == 9600
