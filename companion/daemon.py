@@ -3,7 +3,8 @@
 Threads: one per sensor source (the driver's own ``run`` loop) pushing typed samples into
 one queue (the IMU driver: one list per FIFO read); the fusion loop (the caller's thread)
 drains it in arrival order, feeds the navigator (``NavigatorFeed``: IMU samples integrated
-to ``fusion.update_rate_hz``), records everything, then ticks the bridge. The IMU driver
+to ``fusion.update_rate_hz``), ticks the bridge, then records everything (in the order fed,
+so replay makes the same calls). The IMU driver
 reads its FIFO just after each group's last sample, so the estimate sent is at most about
 a read's margin older than the newest sample; a message carrying the estimate that falls
 due between reads waits for the next one (``HOLD_FOR_IMU_MAX_NS``) rather than going out
@@ -97,13 +98,20 @@ def make_navigator(cfg: Config):
     )
 
 
+def untrusted(sample: ImuSample) -> bool:
+    """Flagged saturated or stuck: recorded, never fused (tested for zero first: an
+    ``enum.Flag`` ``&`` costs microseconds on the hot path)."""
+    return bool(sample.flags) and bool(sample.flags & UNTRUSTED_IMU_FLAGS)
+
+
 def feed_sample(nav, maps, item) -> bool:
     """One sample into the navigator, in body axes through ``maps`` (``sensor_to_body_maps``);
     False for an IMU sample flagged untrusted (saturated or stuck), which is not fused.
-    The daemon and ``companion replay`` both feed through here."""
+    ``NavigatorFeed`` (the daemon's and ``companion replay``'s way in) uses this for
+    every sample it does not integrate."""
     (acc_A, acc_c), (gyr_A, gyr_c), (mag_A, mag_c) = maps
     if isinstance(item, ImuSample):
-        if item.flags and item.flags & UNTRUSTED_IMU_FLAGS:
+        if untrusted(item):
             return False
         nav.on_imu(item.t_mono_ns, acc_A @ np.asarray(item.accel_m_s2) - acc_c,
                    gyr_A @ np.asarray(item.gyro_rad_s) - gyr_c)
@@ -140,9 +148,9 @@ class NavigatorFeed:
             if ok and type(item) is ImuSample:
                 self.imu_steps += 1
             return ok
-        flags = item.flags  # (tested for zero first: an enum.Flag & costs microseconds)
-        if flags and flags & UNTRUSTED_IMU_FLAGS:
+        if untrusted(item):
             return False
+        flags = item.flags
         steps = self.integrator.add(item.t_mono_ns, item.accel_m_s2, item.gyro_rad_s, item.seq,
                                     bool(flags and flags & ImuFlags.TIMESTAMP_RESYNC))
         if steps:
@@ -394,9 +402,15 @@ class Daemon:
         s = self.summary
         steps_at_tick = 0  # feed.imu_steps at the last bridge tick
         to_record: list = []  # raw samples fed since the last tick: (write, sample, recv_ns)
+
+        def write_fed():
+            """The raw samples fed since the last tick, into the log in the order fed."""
+            for write, x, t_ns in to_record:
+                write(x, t_ns)
+            to_record.clear()
         last_step_ns: int | None = None  # when the navigator last took an IMU step
 
-        computed: list = []  # (estimate or None, when): recorded once the tick has sent
+        computed: list = []  # (estimate or None, when, from the navigator?): recorded after the tick
 
         def estimate():
             """Called by the bridge only when a message carrying the estimate is due: the
@@ -480,9 +494,7 @@ class Daemon:
                     notifier.watchdog()
                 time_boot_ms = (now - t_start) // 1_000_000
                 sent = bridge.tick(now, estimate, time_boot_ms, hold_estimate=hold)
-                for write, x, t_ns in to_record:
-                    write(x, t_ns)
-                to_record.clear()
+                write_fed()
                 if computed:
                     record_computed()
                 for name, fields in sent:
@@ -526,8 +538,7 @@ class Daemon:
         finally:
             notifier.stopping()
             self.stop_event.set()
-            for write, x, t_ns in to_record:  # fed but not yet written (an exception)
-                write(x, t_ns)
+            write_fed()  # fed but not yet written (an exception in between)
             for t in self._threads:
                 t.join(timeout=2.0)
             s.duration_s = (self.clock_ns() - t_start) / 1e9

@@ -723,11 +723,19 @@ class McapRecorder:
         return self.last_log_time_ns - self.first_log_time_ns
 
     @property
+    def duration_due(self) -> bool:
+        """``max_duration_s`` of log time reached (cheap: no I/O)."""
+        return self.max_duration_ns is not None and self.duration_ns >= self.max_duration_ns
+
+    @property
+    def size_due(self) -> bool:
+        """``max_bytes`` on disk reached (a ``tell()``)."""
+        return self.max_bytes is not None and self.bytes_on_disk >= self.max_bytes
+
+    @property
     def rotation_due(self) -> bool:
         """``max_bytes`` on disk or ``max_duration_s`` of log time reached."""
-        if self.max_bytes is not None and self.bytes_on_disk >= self.max_bytes:
-            return True
-        return self.max_duration_ns is not None and self.duration_ns >= self.max_duration_ns
+        return self.size_due or self.duration_due
 
     def write_imu(self, sample, log_time_ns: int) -> bool:
         return self._write(TOPIC_IMU, sample, log_time_ns, sample.t_mono_ns, encode_imu)
@@ -929,12 +937,11 @@ class RotatingRecorder:
         cur = self.current
         if cur.failed:
             return ok
-        due = cur.max_duration_ns is not None and cur.duration_ns >= cur.max_duration_ns
         self._writes += 1
-        if self._writes >= ROTATION_CHECK_WRITES:
+        size_check = self._writes >= ROTATION_CHECK_WRITES
+        if size_check:
             self._writes = 0
-            due = due or cur.rotation_due
-        if due:
+        if cur.duration_due or (size_check and cur.size_due):
             self._rotate()
         return ok
 

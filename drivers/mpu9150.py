@@ -187,13 +187,18 @@ class DriverStats:
 # Pure decoding
 
 
-def _words_to_si(words, accel_lsb_per_g: float, gyro_lsb_per_dps: float):
-    a = accel_lsb_per_g
-    g = gyro_lsb_per_dps
-    accel = tuple(w / a * STANDARD_GRAVITY_M_S2 for w in words[0:3])
-    temp_c = words[3] / R.TEMP_LSB_PER_C + R.TEMP_OFFSET_C
-    gyro = tuple(w / g * DEG_TO_RAD for w in words[4:7])
-    return accel, temp_c, gyro
+def si_per_lsb(accel_lsb_per_g: float, gyro_lsb_per_dps: float) -> tuple[float, float]:
+    """(m/s^2 per accel LSB, rad/s per gyro LSB) for the configured full-scale ranges."""
+    return STANDARD_GRAVITY_M_S2 / accel_lsb_per_g, DEG_TO_RAD / gyro_lsb_per_dps
+
+
+def _words_to_si(words, accel_si_per_lsb: float, gyro_si_per_lsb: float):
+    """(accel m/s^2, temperature degC, gyro rad/s) of the seven words, the one decoding
+    formula (``decode_burst`` and the driver's hot path)."""
+    a0, a1, a2, tw, g0, g1, g2 = words
+    sa, sg = accel_si_per_lsb, gyro_si_per_lsb
+    return ((a0 * sa, a1 * sa, a2 * sa), tw / R.TEMP_LSB_PER_C + R.TEMP_OFFSET_C,
+            (g0 * sg, g1 * sg, g2 * sg))
 
 
 def decode_burst(
@@ -203,7 +208,8 @@ def decode_burst(
     (accel m/s^2, temperature degC, gyro rad/s), sensor axes."""
     if len(data14) != R.DATA_BURST_LEN:
         raise ValueError(f"need {R.DATA_BURST_LEN} bytes, got {len(data14)}")
-    return _words_to_si(struct.unpack(">7h", bytes(data14)), accel_lsb_per_g, gyro_lsb_per_dps)
+    return _words_to_si(struct.unpack(">7h", bytes(data14)),
+                        *si_per_lsb(accel_lsb_per_g, gyro_lsb_per_dps))
 
 
 def ak8975_to_accel_axes(v_mag) -> tuple[float, float, float]:
@@ -264,9 +270,7 @@ class Mpu9150Driver:
         self._accel_lsb_per_g = self.config.accel_lsb_per_g
         self._gyro_lsb_per_dps = self.config.gyro_lsb_per_dps
         self._stuck_samples = self.config.stuck_samples
-        # the same products as _words_to_si (w / lsb * unit), as one factor each
-        self._accel_si_per_lsb = STANDARD_GRAVITY_M_S2 / self._accel_lsb_per_g
-        self._gyro_si_per_lsb = DEG_TO_RAD / self._gyro_lsb_per_dps
+        self._si_per_lsb = si_per_lsb(self._accel_lsb_per_g, self._gyro_lsb_per_dps)
         self._no_data_timeout_ns = max(NO_DATA_TIMEOUT_MIN_S * NS_PER_S, 20 * self._period_nom_ns)
         self._mag_period_ns = NS_PER_S / self.config.mag_rate_hz if self.config.mag_rate_hz else None
         self._ready = False
@@ -629,11 +633,8 @@ class Mpu9150Driver:
 
     def _emit_words(self, out: list[ImuOrMag], words, t_ns_f: float, resync: bool) -> None:
         """One sample from its seven big-endian words (accel xyz, temp, gyro xyz)."""
-        a0, a1, a2, tw, g0, g1, g2 = words
-        sa, sg = self._accel_si_per_lsb, self._gyro_si_per_lsb
-        accel = (a0 * sa, a1 * sa, a2 * sa)
-        gyro = (g0 * sg, g1 * sg, g2 * sg)
-        temp_c = tw / R.TEMP_LSB_PER_C + R.TEMP_OFFSET_C
+        accel, temp_c, gyro = _words_to_si(words, *self._si_per_lsb)
+        a0, a1, a2, _, g0, g1, g2 = words
         flags = ImuFlags.NONE
         lim = _INT16_LIMITS
         if a0 in lim or a1 in lim or a2 in lim:

@@ -632,6 +632,11 @@ INCOMING_TYPES = frozenset(
 _MESSAGES_WITHOUT_ESTIMATE = frozenset({"HEARTBEAT"})
 
 
+def _text_key(fields: dict) -> tuple:
+    """What de-duplication compares: the STATUSTEXT as sent (text, severity)."""
+    return fields["text"], fields["severity"]
+
+
 class _Schedule:
     """Evenly spaced due times on the caller's clock (re-anchored when far behind)."""
 
@@ -870,7 +875,7 @@ class MavlinkBridge:
         the last tick's time) is dropped; the queue keeps the newest 16.
         """
         fields = statustext_fields(text, severity)
-        key = (fields["text"], fields["severity"])
+        key = _text_key(fields)
         now = t_mono_ns if t_mono_ns is not None else self._last_tick_ns
         last = self._text_seen.get(key)
         if any(t.key == key for t in self._texts) or (
@@ -895,8 +900,7 @@ class MavlinkBridge:
         queued = self.statustext(text, severity, t_mono_ns)
         other = _OPPOSITE_EVENTS.get(event)
         if queued and other is not None:
-            o = statustext_fields(*HEALTH_TEXTS[other])
-            self._text_seen.pop((o["text"], o["severity"]), None)
+            self._text_seen.pop(_text_key(statustext_fields(*HEALTH_TEXTS[other])), None)
         return queued
 
     def _due_statustext(self, t_mono_ns: int) -> dict | None:
@@ -942,13 +946,10 @@ class MavlinkBridge:
                 self._handle_incoming(ep, m, t_mono_ns)
         self._adopt_system_id()
         self._signing_tick(t_mono_ns)
-        if hold_estimate:
-            due_by_ep = [{n for n, sched in scheds
-                          if n in _MESSAGES_WITHOUT_ESTIMATE and sched.due(t_mono_ns)}
-                         for scheds in self._schedules]
-        else:
-            due_by_ep = [{n for n, sched in scheds if sched.due(t_mono_ns)}
-                         for scheds in self._schedules]
+        due_by_ep = [{n for n, sched in scheds  # a held message is not asked (stays due)
+                      if (not hold_estimate or n in _MESSAGES_WITHOUT_ESTIMATE)
+                      and sched.due(t_mono_ns)}
+                     for scheds in self._schedules]
         wanted = set().union(*due_by_ep)
         if callable(est):
             est = est() if wanted - _MESSAGES_WITHOUT_ESTIMATE else None

@@ -80,7 +80,11 @@ def matching_baud(reader_baud: int) -> int | None:
     ``DEFAULT_BAUD`` for 0 (the reader detects it); None (no UART model) for a rate that
     is not a standard termios speed."""
     baud = int(reader_baud) or DEFAULT_BAUD
-    return baud if getattr(termios, f"B{baud}", None) is not None else None
+    try:
+        termios_speed(baud)
+    except ValueError:
+        return None
+    return baud
 
 
 def termios_speed(baud: int) -> int:
