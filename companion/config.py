@@ -60,6 +60,9 @@ class FusionConfig:
     # navigator steps per second: IMU samples are integrated (coning-corrected delta angles)
     # in groups of round(imu.sample_rate_hz / this); the paper processes at 100 Hz
     update_rate_hz: float = 100.0
+    # robust: the yaw is reported (GPS_INPUT.yaw, HIL_GPS / GPS_RAW_INT heading...) only while
+    # its 1-sigma is below this and no yaw recovery is in progress; otherwise "no yaw"
+    heading_max_std_deg: float = 5.0
     # installation calibration (`companion calibrate imu|mag`); "" = none
     calibration_file: str = "/var/lib/gps-ins-companion/calibration.json"
 
@@ -136,6 +139,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "gps.ubx_rate_hz": (0.0, 25.0),
     "fusion.gps_latency_s": (0.0, 1.0),
     "fusion.update_rate_hz": (10.0, 1000.0),
+    "fusion.heading_max_std_deg": (0.5, 45.0),
     "mavlink.component_id": (1, 255),
     "mavlink.vehicle_type": (0, 255),
     "health.imu_stale_s": (0.05, 10.0),

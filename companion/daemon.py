@@ -74,6 +74,15 @@ def quat_angle_deg(q1, q2) -> float:
     return math.degrees(2.0 * math.acos(min(1.0, d)))
 
 
+def nav_event_counters(nav_health) -> dict[str, int]:
+    """The navigator counters that are health events (``HealthMonitor.check``): yaw resets
+    by source (the robust profile's; the paper profile has none)."""
+    if nav_health is None:
+        return {}
+    return {"yaw_reset_gps": int(getattr(nav_health, "yaw_resets_gps", 0)),
+            "yaw_reset_mag": int(getattr(nav_health, "yaw_resets_mag", 0))}
+
+
 def horizontal_error_m(lat_deg, lon_deg, lat_ref_deg, lon_ref_deg) -> float:
     from fusion.geodesy import geodetic_to_ned
 
@@ -89,7 +98,8 @@ def make_navigator(cfg: Config):
 
         return RobustNavigator(
             RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
-                           gps_latency_s=f.gps_latency_s)
+                           gps_latency_s=f.gps_latency_s,
+                           heading_valid_max_std_rad=math.radians(f.heading_max_std_deg))
         )
     from fusion.navigator import PaperNavigator, PaperSettings
 
@@ -517,6 +527,8 @@ class Daemon:
                         logging_ok=rec is None or not rec.failed,
                         filter_resets=nav.status.resets,
                         wall_ns=time.time_ns(),  # (only to notice a wall-clock step)
+                        mag_inconsistent=bool(getattr(nav_health, "mag_inconsistent", False)),
+                        counters=nav_event_counters(nav_health),
                     ):
                         self._report_event(event, now, bridge, rec)
 

@@ -20,7 +20,8 @@ class HealthMonitor:
     """Tracks when each source last delivered and turns changes into event keys
     (``mavlink_bridge.link.HEALTH_TEXTS``): ``imu_lost``/``imu_regained``,
     ``gps_lost``/``gps_regained``, ``magnetic_disturbance``, ``logging_stopped``,
-    ``filter_reset``, ``clock_stepped``."""
+    ``filter_reset``, ``yaw_reset_gps``/``yaw_reset_mag``, ``mag_inconsistent``,
+    ``clock_stepped``."""
 
     def __init__(self, imu_stale_s: float, gps_stale_s: float, t_start_ns: int,
                  clock_step_s: float = CLOCK_STEP_S):
@@ -29,7 +30,7 @@ class HealthMonitor:
         self._t_imu: int | None = None
         self._t_gps: int | None = None
         self._t_start = t_start_ns
-        self._filter_resets = 0
+        self._counts: dict[str, int] = {}  # event key -> navigator counter at the last check
         self._clock_step_ns = int(clock_step_s * NS_PER_S)
         self._wall_offset_ns: int | None = None  # wall - monotonic at the previous check
         self.clock_steps = 0
@@ -37,6 +38,7 @@ class HealthMonitor:
         self.imu_ok = False
         self.gps_ok = False
         self.mag_disturbed = False
+        self.mag_inconsistent = False  # the magnetometer's heading disagrees with GPS's
         self.logging_ok = True
         self.events: dict[str, int] = {}  # event key -> times raised
 
@@ -48,11 +50,15 @@ class HealthMonitor:
         self._t_gps = t_recv_ns
 
     def check(self, now_ns: int, *, mag_disturbed: bool = False, logging_ok: bool = True,
-              filter_resets: int = 0, wall_ns: int | None = None) -> list[str]:
+              filter_resets: int = 0, wall_ns: int | None = None,
+              mag_inconsistent: bool = False,
+              counters: dict[str, int] | None = None) -> list[str]:
         """Events raised since the last check, in a stable order. A source that never
         delivered is reported lost once its staleness limit has passed since start.
         ``wall_ns``: the wall clock (``time.time_ns()``) read together with ``now_ns``
-        (monotonic); None skips the clock-step check (module doc)."""
+        (monotonic); None skips the clock-step check (module doc). ``counters``: event key
+        -> a navigator counter (``yaw_reset_gps``: yaw resets from GPS, ...); each increase
+        is the event once (``filter_resets`` is the counter of ``filter_reset``)."""
         out: list[str] = []
         for name, t_last, stale_ns, was_ok in (
             ("imu", self._t_imu, self._imu_stale_ns, self.imu_ok),
@@ -71,9 +77,13 @@ class HealthMonitor:
         self.mag_disturbed = mag_disturbed
         if not logging_ok and self.logging_ok:
             out.append("logging_stopped")
-        if filter_resets > self._filter_resets:  # the navigator reset itself (non-finite state)
-            out.append("filter_reset")
-        self._filter_resets = filter_resets
+        if mag_inconsistent and not self.mag_inconsistent:
+            out.append("mag_inconsistent")
+        self.mag_inconsistent = mag_inconsistent
+        for key, n in {"filter_reset": filter_resets, **(counters or {})}.items():
+            if n > self._counts.get(key, 0):  # the navigator reset (part of) itself
+                out.append(key)
+            self._counts[key] = n
         self.logging_ok = logging_ok
         if wall_ns is not None:
             offset = int(wall_ns) - int(now_ns)
@@ -92,6 +102,8 @@ class HealthMonitor:
         parts = [f"imu={'ok' if self.imu_ok else 'LOST'}", f"gps={'ok' if self.gps_ok else 'LOST'}"]
         if self.mag_disturbed:
             parts.append("mag=DISTURBED")
+        if self.mag_inconsistent:
+            parts.append("mag=INCONSISTENT")
         if not self.logging_ok:
             parts.append("log=STOPPED")
         return " ".join(parts)

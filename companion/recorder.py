@@ -203,6 +203,7 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
                 "dead_reckoning": {"type": "boolean",
                                    "description": "no GPS fix fused recently"},
                 "profile": {"type": "string", "description": "fusion profile"},
+                "yaw_std_rad": _num("yaw 1-sigma [rad] (null: not estimated)"),
                 "h_acc_m": _num("derived horizontal 1-sigma [m]"),
                 "v_acc_m": _num("derived vertical 1-sigma [m]"),
                 "s_acc_m_s": _num("derived 3-D speed 1-sigma [m/s]"),

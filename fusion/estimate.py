@@ -35,6 +35,9 @@ class NavEstimate:
     attitude_valid: bool
     dead_reckoning: bool  # no GPS fix fused recently
     profile: str  # "paper" or "robust"
+    # 1-sigma of the yaw (rad) from the filter covariance; None where the profile does not
+    # estimate it (paper). ``heading_valid`` already says whether the yaw may be used.
+    yaw_std_rad: float | None = None
 
     @property
     def h_acc_m(self) -> float:

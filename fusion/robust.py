@@ -224,6 +224,11 @@ class RobustHealth:
     zupt_gated: int
     filter_resets: int
     last_reset_reason: str
+    attitude_restarts: int  # attitude re-initialised (after an IMU gap)
+    yaw_resets_gps: int  # yaw set again from GPS (yaw estimator or course) ending a recovery
+    yaw_resets_mag: int  # ... from the magnetometer
+    yaw_recovering: bool  # the yaw is not trusted until a heading source sets it
+    last_yaw_reset: str  # "source (reason)" of the last yaw reset
     nis_gps_pos: float
     nis_gps_vel: float
     nis_mag: float
@@ -335,6 +340,9 @@ class RobustNavigator(NavigatorCounters):
         self._n_mag_gated = self._n_mag_dist = 0
         self._n_grav = self._n_grav_rej = self._n_zupt = self._n_zupt_gated = 0
         self._reset_reason = ""
+        self._n_att_restarts = self._n_yaw_resets_gps = self._n_yaw_resets_mag = 0
+        self._yaw_reset_reason = ""  # non-empty: the yaw is being recovered (why)
+        self._last_yaw_reset = ""
 
     # ------------------------------------------------------------ status
     @property
@@ -372,6 +380,11 @@ class RobustNavigator(NavigatorCounters):
             zupt_gated=self._n_zupt_gated,
             filter_resets=self._n_resets,
             last_reset_reason=self._reset_reason,
+            attitude_restarts=self._n_att_restarts,
+            yaw_resets_gps=self._n_yaw_resets_gps,
+            yaw_resets_mag=self._n_yaw_resets_mag,
+            yaw_recovering=bool(self._yaw_reset_reason),
+            last_yaw_reset=self._last_yaw_reset,
             nis_gps_pos=nis("gps_pos"),
             nis_gps_vel=nis("gps_vel"),
             nis_mag=nis("mag_yaw"),
@@ -465,7 +478,7 @@ class RobustNavigator(NavigatorCounters):
             ekf.P[3:6, 0:3] = ekf.P[0:3, 3:6].T
             ekf.inflate(IP, ekf.P[3, 3] * dt * dt + (0.5 * dt * dt) ** 2)
             ekf.inflate(IV, dt * dt)
-            ekf.inflate(ITH, (s.ekf.gyro_noise_rad_s_rthz**2) * dt)
+            self._restart_attitude(a, "imu gap")
             self._rest.clear()
         elif dt > 0.0:
             ekf.predict(w, a, dt)
@@ -627,6 +640,50 @@ class RobustNavigator(NavigatorCounters):
         self._heading_source = "none"
         self._rest.clear()
 
+    def _restart_attitude(self, a: tuple, reason: str) -> None:
+        """The attitude after an IMU gap is unknown (the body kept turning while nothing was
+        integrated): it is never left at its value from before the gap. Tilt from this
+        accelerometer sample when ||f| - g| says it is not accelerating (else the old tilt,
+        with its uncertainty reset); yaw re-acquired by the next heading source
+        (magnetometer, then the GPS yaw estimator or course), counted as a yaw reset. The
+        attitude block of P is decorrelated and re-initialised (PX4 EKF2 does the same on
+        a yaw reset: ``resetQuatStateYaw`` clears the yaw covariance)."""
+        s = self.settings
+        ekf = self.ekf
+        ba = ekf.ba
+        f = (a[0] - ba[0], a[1] - ba[1], a[2] - ba[2])
+        roll, pitch, yaw = quat_to_euler(np.array(ekf.q))
+        if abs(math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]) - self._g) < s.accel_reject_m_s2:
+            roll, pitch = roll_pitch_from_accel(f)
+        ekf.flush_covariance()
+        ekf.q = [float(x) for x in euler_to_quat(roll, pitch, yaw)]
+        sl = slice(ITH, ITH + 3)
+        ekf.P[sl, :] = 0.0
+        ekf.P[:, sl] = 0.0
+        tilt_var = s.ekf.init_tilt_std_rad**2
+        ekf.P[ITH, ITH] = ekf.P[ITH + 1, ITH + 1] = tilt_var
+        ekf.P[ITH + 2, ITH + 2] = s.ekf.init_yaw_std_rad**2
+        self._n_att_restarts += 1
+        self._heading_lost(reason)
+
+    def _heading_lost(self, reason: str) -> None:
+        """The yaw is no longer trusted: no heading is reported until a source sets it again
+        (that reset is counted by source, ``_heading_set``)."""
+        self._heading_source = "none"
+        self._yaw_reset_reason = reason
+
+    def _heading_set(self, source: str) -> None:
+        """A heading source set the yaw (``ekf.reset_yaw`` done by the caller). A set that
+        ends a recovery (after an IMU gap or persistent rejections) is a yaw reset."""
+        self._heading_source = source
+        if self._yaw_reset_reason:
+            if source == "mag":
+                self._n_yaw_resets_mag += 1
+            else:
+                self._n_yaw_resets_gps += 1
+            self._last_yaw_reset = f"{source} ({self._yaw_reset_reason})"
+            self._yaw_reset_reason = ""
+
     # ------------------------------------------------------------ magnetometer
     def _learn_mag_ref(self, samples: list) -> None:
         r = self.ekf
@@ -679,7 +736,7 @@ class RobustNavigator(NavigatorCounters):
             return
         if self._heading_source == "none":
             ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
-            self._heading_source = "mag"
+            self._heading_set("mag")
             return
         r = ekf.fuse_yaw(h, s.mag_yaw_std_rad**2, self._gate_mag)
         if not r.accepted:
@@ -752,7 +809,7 @@ class RobustNavigator(NavigatorCounters):
             if vel is not None and math.hypot(vel[0], vel[1]) >= s.course_init_min_speed_m_s:
                 ekf.reset_yaw(math.atan2(vel[1], vel[0]), s.course_init_yaw_std_rad**2)
                 reset_to_fix()
-                self._heading_source = "gps_course"
+                self._heading_set("gps_course")
                 self._accept_fix(fix)
                 return
         rows = None if self._heading_source != "none" else slice(0, 6)
@@ -886,10 +943,12 @@ class RobustNavigator(NavigatorCounters):
             hdop=meta.hdop,
             vdop=meta.vdop,
             time_utc=meta.utc_at(t),
-            heading_valid=self._heading_source != "none" and yaw_std < s.heading_valid_max_std_rad,
+            heading_valid=(self._heading_source != "none" and not self._yaw_reset_reason
+                           and yaw_std < s.heading_valid_max_std_rad),
             attitude_valid=tilt_std < math.radians(10.0),
             dead_reckoning=dead,
             profile="robust",
+            yaw_std_rad=yaw_std,
         )
 
     # ------------------------------------------------------------ introspection

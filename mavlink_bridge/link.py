@@ -615,6 +615,9 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "imu_lost": ("IMU lost: attitude not published", MavSeverity.CRITICAL),
     "imu_regained": ("IMU regained", MavSeverity.INFO),
     "filter_reset": ("navigation filter reset", MavSeverity.WARNING),
+    "yaw_reset_gps": ("yaw reset from GPS", MavSeverity.WARNING),
+    "yaw_reset_mag": ("yaw reset from magnetometer", MavSeverity.WARNING),
+    "mag_inconsistent": ("magnetometer heading disagrees with GPS: not used", MavSeverity.WARNING),
     "clock_stepped": ("system clock stepped; timing is monotonic", MavSeverity.WARNING),
 }
 
