@@ -164,10 +164,13 @@ def _print_summary(s) -> None:
         print(f"log: {s.log_path} ({counts})")
 
 
-def _run_daemon(cfg: Config, duration, sim=None) -> int:
+def _run_daemon(cfg: Config, duration, sim=None, script=None) -> int:
     from companion.daemon import Daemon
 
     daemon = Daemon(cfg, sim_vehicle=sim, status_out=_print_status)
+    if script is not None:
+        script.nav_fault = daemon.inject_nav_fault
+        script.start()
     _install_signals(daemon)
     summary = daemon.run(duration_s=duration)
     _print_summary(summary)
@@ -199,9 +202,8 @@ def main(argv: list[str] | None = None) -> int:
                 sim = _make_sim(cfg, gps_link_path=os.path.join(tmp, "gps0"))
                 sim.start()
                 script = FaultScript(sim, faults)
-                script.start()
                 try:
-                    return _run_daemon(cfg, args.duration, sim)
+                    return _run_daemon(cfg, args.duration, sim, script)
                 finally:
                     script.stop()
                     sim.stop()

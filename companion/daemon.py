@@ -243,6 +243,7 @@ class Daemon:
         self.status_out = status_out
         self.stop_event = threading.Event()
         self.reopen_requested = False  # SIGHUP: start a new log file from the loop
+        self._nav_faults: collections.deque = collections.deque()  # test hook (demo --fault)
         # Sources append, the fusion loop pops: deque.append/popleft are atomic, and the
         # event wakes the loop (cleared before each drain, so no wake-up is lost). Cheaper
         # than queue.Queue's lock + condition per item at 1 kHz.
@@ -532,6 +533,9 @@ class Daemon:
                     ):
                         self._report_event(event, now, bridge, rec)
 
+                while self._nav_faults:
+                    self._apply_nav_fault(self._nav_faults.popleft(), nav, rec, now)
+
                 if self.reopen_requested and rec is not None:
                     self.reopen_requested = False
                     log.info("SIGHUP: log continues in %s", rec.reopen())
@@ -609,6 +613,22 @@ class Daemon:
         log.info(text)
         if rec is not None:
             rec.write_log("info", text, now_ns)
+
+    def inject_nav_fault(self, kind: str) -> None:
+        """Test hook (``demo --fault yaw_error_90@T``, from the fault thread): the fusion
+        loop corrupts the navigator's yaw at its next tick (``drivers.sim.faults.NAV_FAULTS``)."""
+        self._nav_faults.append(kind)
+
+    @staticmethod
+    def _apply_nav_fault(kind: str, nav, rec, now_ns: int) -> None:
+        from drivers.sim.faults import NAV_FAULTS
+
+        deg = NAV_FAULTS[kind]
+        nav.perturb_yaw(math.radians(deg))
+        text = f"fault injected (test hook): navigator yaw rotated by {deg:+.0f} deg"
+        log.warning(text)
+        if rec is not None:
+            rec.write_log("warning", text, now_ns)
 
     def _report_event(self, event: str, now_ns: int, bridge, rec) -> None:
         from mavlink_bridge.link import HEALTH_TEXTS

@@ -93,6 +93,13 @@ def quat_to_euler(q: np.ndarray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
+def rotate_yaw(q: np.ndarray, delta_rad: float) -> np.ndarray:
+    """``Rz(delta) (x) q``: the attitude ``q`` (body -> NED, scalar first) turned about
+    NED down by ``delta_rad`` (heading + delta, roll and pitch kept)."""
+    c, s = math.cos(0.5 * delta_rad), math.sin(0.5 * delta_rad)
+    return quat_multiply(np.array([c, 0.0, 0.0, s]), np.asarray(q, dtype=float))
+
+
 def wrap_pi(angle_rad: float) -> float:
     """Wrap an angle to (-pi, pi]."""
     a = math.fmod(angle_rad + math.pi, 2 * math.pi)

@@ -41,7 +41,7 @@ from .calibration import (
 )
 from .estimate import NavEstimate
 from .gps_input import FixMeta, dead_reckoning_fix_type, gps_velocity_ned, position_fix_ok
-from .frames import euler_to_quat, quat_to_euler, wrap_pi
+from .frames import euler_to_quat, quat_to_euler, rotate_yaw, wrap_pi
 from .geodesy import normal_gravity_m_s2
 from .heading import QuadrantCorrection, true_heading_rad
 from .ins import VelocityIntegrator, linear_accel_ned_from_euler
@@ -230,6 +230,12 @@ class PaperNavigator(NavigatorCounters):
 
 
     # ------------------------------------------------------------ IMU
+    def perturb_yaw(self, delta_rad: float) -> None:
+        """Test hook (fault injection): turn the attitude filter's quaternion about the
+        vertical by ``delta_rad`` (the magnetometer heading pulls it back, eq 17)."""
+        if not self._att_needs_init:
+            self._att.set_quaternion(rotate_yaw(self._att.q, delta_rad))
+
     def on_imu(
         self, t_mono_ns: int, accel_body_m_s2: np.ndarray, gyro_body_rad_s: np.ndarray
     ) -> None:

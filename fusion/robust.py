@@ -64,7 +64,7 @@ from .calibration import (
 from .ekf import IP, ITH, IV, EkfSettings, ErrorStateEkf, chi2_ppf, integrate_nominal, rotmat_from_quat
 from .estimate import NavEstimate
 from .gps_input import FixMeta, dead_reckoning_fix_type, gps_velocity_ned, position_fix_ok
-from .frames import euler_to_quat, quat_to_euler, wrap_pi
+from .frames import euler_to_quat, quat_to_euler, rotate_yaw, wrap_pi
 from .geodesy import geodetic_to_ned, ned_to_geodetic, normal_gravity_m_s2
 from .heading import QuadrantCorrection, true_heading_rad
 from .navigator import NavigatorCounters
@@ -119,6 +119,15 @@ class RobustSettings:
     course_init_min_speed_m_s: float = 2.0
     course_init_yaw_std_rad: float = math.radians(10.0)
     heading_valid_max_std_rad: float = math.radians(5.0)
+    # --- recovery (no state is final): persistent rejections, GPS yaw estimator
+    mag_reject_reset_s: float = 5.0  # mag yaw gated continuously this long: yaw reset to it
+    yaw_gsf: bool = True  # run the EKF-GSF yaw estimator on IMU + GPS velocity
+    yaw_disagree_sigma: float = 3.0  # yaw sources disagree beyond this many combined sigmas
+    yaw_disagree_min_rad: float = math.radians(15.0)  # ... and beyond this
+    yaw_gsf_reset_s: float = 5.0  # state yaw disagrees with the GPS estimate this long: reset
+    mag_inconsistent_after_s: float = 5.0  # mag disagrees with the GPS estimate: flagged
+    mag_consistent_after_s: float = 10.0  # ... agrees again this long: used again
+    gsf_yaw_min_var_rad2: float = math.radians(3.0) ** 2  # floor of the reset yaw variance
     # --- rest detection, ZUPT, zero-rate update
     rest_window_s: float = 0.5
     rest_gyro_std_rad_s: float = 0.02
@@ -161,6 +170,13 @@ class RobustSettings:
             "course_init_min_speed_m_s",
             "course_init_yaw_std_rad",
             "heading_valid_max_std_rad",
+            "mag_reject_reset_s",
+            "yaw_disagree_sigma",
+            "yaw_disagree_min_rad",
+            "yaw_gsf_reset_s",
+            "mag_inconsistent_after_s",
+            "mag_consistent_after_s",
+            "gsf_yaw_min_var_rad2",
             "rest_window_s",
             "rest_gyro_std_rad_s",
             "rest_accel_std_m_s2",
@@ -228,6 +244,11 @@ class RobustHealth:
     yaw_resets_gps: int  # yaw set again from GPS (yaw estimator or course) ending a recovery
     yaw_resets_mag: int  # ... from the magnetometer
     yaw_recovering: bool  # the yaw is not trusted until a heading source sets it
+    mag_inconsistent: bool  # the magnetometer's heading disagrees with the GPS yaw estimate
+    mag_inconsistent_count: int
+    gps_yaw_valid: bool  # the GPS-velocity yaw estimator (EKF-GSF) has converged
+    gps_yaw_rad: float  # its estimate (nan while not valid)
+    gps_vel_resets: int  # velocity reset to a persistently gated GPS velocity
     last_yaw_reset: str  # "source (reason)" of the last yaw reset
     nis_gps_pos: float
     nis_gps_vel: float
@@ -343,6 +364,15 @@ class RobustNavigator(NavigatorCounters):
         self._n_att_restarts = self._n_yaw_resets_gps = self._n_yaw_resets_mag = 0
         self._yaw_reset_reason = ""  # non-empty: the yaw is being recovered (why)
         self._last_yaw_reset = ""
+        self._gsf = None  # GPS-velocity yaw estimator (EKF-GSF), when enabled
+        self._t_mag_rej_ns: int | None = None  # start of a run of gated mag yaw updates
+        self._t_mag_disagree_ns: int | None = None  # mag vs GPS yaw estimator
+        self._t_mag_agree_ns: int | None = None
+        self._t_yaw_disagree_ns: int | None = None  # state yaw vs GPS yaw estimator
+        self._t_vel_rej_ns: int | None = None  # start of a run of gated GPS velocities
+        self._mag_inconsistent = False
+        self._n_mag_inconsistent = 0
+        self._n_vel_resets = 0
 
     # ------------------------------------------------------------ status
     @property
@@ -384,6 +414,11 @@ class RobustNavigator(NavigatorCounters):
             yaw_resets_gps=self._n_yaw_resets_gps,
             yaw_resets_mag=self._n_yaw_resets_mag,
             yaw_recovering=bool(self._yaw_reset_reason),
+            mag_inconsistent=self._mag_inconsistent,
+            mag_inconsistent_count=self._n_mag_inconsistent,
+            gps_yaw_valid=self._gsf_heading() is not None,
+            gps_yaw_rad=self._gsf.yaw_rad if self._gsf_heading() is not None else math.nan,
+            gps_vel_resets=self._n_vel_resets,
             last_yaw_reset=self._last_yaw_reset,
             nis_gps_pos=nis("gps_pos"),
             nis_gps_vel=nis("gps_vel"),
@@ -734,15 +769,87 @@ class RobustNavigator(NavigatorCounters):
         h = true_heading_rad(m, roll, pitch, s.declination_deg, s.quadrant)
         if not math.isfinite(h):
             return
+        self._check_mag_against_gsf(t_ns, h)
+        if self._mag_inconsistent:
+            return  # disagrees with the GPS yaw estimator: not fused until it agrees again
         if self._heading_source == "none":
             ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
             self._heading_set("mag")
             return
         r = ekf.fuse_yaw(h, s.mag_yaw_std_rad**2, self._gate_mag)
-        if not r.accepted:
-            self._n_mag_gated += 1
-        elif self._heading_source != "mag":
-            self._heading_source = "mag"
+        if r.accepted:
+            self._t_mag_rej_ns = None
+            if self._heading_source != "mag":
+                self._heading_source = "mag"
+            return
+        self._n_mag_gated += 1
+        if self._t_mag_rej_ns is None:
+            self._t_mag_rej_ns = t_ns
+        elif (t_ns - self._t_mag_rej_ns) * _NS >= s.mag_reject_reset_s:
+            # An undisturbed magnetometer (field norm and dip as learned) that the state's
+            # yaw contradicts for this long, with no GPS yaw estimate against it: the state
+            # is wrong, not the magnetometer (a magnetometer the GPS yaw estimator contradicts
+            # is flagged above instead).
+            self._t_mag_rej_ns = None
+            self._heading_lost(f"magnetometer rejected for {s.mag_reject_reset_s:g} s")
+            ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
+            self._heading_set("mag")
+
+    def _gsf_heading(self) -> tuple[float, float] | None:
+        """(yaw, variance) of the GPS-velocity yaw estimator when it has converged."""
+        g = self._gsf
+        if g is None or not g.is_valid:
+            return None
+        return g.yaw_rad, g.yaw_var_rad2
+
+    def _yaw_disagrees(self, yaw_rad: float, other: tuple[float, float], extra_var: float) -> bool:
+        """|yaw - other| beyond ``yaw_disagree_sigma`` combined sigmas and at least
+        ``yaw_disagree_min_rad``."""
+        s = self.settings
+        d = abs(wrap_pi(yaw_rad - other[0]))
+        return d > max(s.yaw_disagree_min_rad, s.yaw_disagree_sigma * math.sqrt(other[1] + extra_var))
+
+    def _check_mag_against_gsf(self, t_ns: int, h_mag: float) -> None:
+        """Flag the magnetometer when its heading disagrees with the GPS yaw estimator for
+        ``mag_inconsistent_after_s`` (a hard-iron offset no calibration removed, a field
+        that has the learned norm and dip but points elsewhere); clear the flag after it
+        agrees for ``mag_consistent_after_s``. When it is flagged while the state's yaw
+        follows it, the yaw is reset to the GPS estimate (``yaw reset from GPS``)."""
+        s = self.settings
+        gsf = self._gsf_heading()
+        if gsf is None:
+            self._t_mag_disagree_ns = self._t_mag_agree_ns = None
+            return
+        if self._yaw_disagrees(h_mag, gsf, s.mag_yaw_std_rad**2):
+            self._t_mag_agree_ns = None
+            if self._t_mag_disagree_ns is None:
+                self._t_mag_disagree_ns = t_ns
+            if not self._mag_inconsistent and (t_ns - self._t_mag_disagree_ns) * _NS >= s.mag_inconsistent_after_s:
+                self._mag_inconsistent = True
+                self._n_mag_inconsistent += 1
+                self._t_mag_rej_ns = None
+                yaw_var = self.ekf.yaw_std_rad() ** 2
+                if self._heading_source == "none" or self._yaw_disagrees(self.ekf.yaw_rad, gsf, yaw_var):
+                    self._yaw_from_gsf("magnetometer disagrees with GPS")
+        else:
+            self._t_mag_disagree_ns = None
+            if self._t_mag_agree_ns is None:
+                self._t_mag_agree_ns = t_ns
+            if self._mag_inconsistent and (t_ns - self._t_mag_agree_ns) * _NS >= s.mag_consistent_after_s:
+                self._mag_inconsistent = False
+
+    def _yaw_from_gsf(self, reason: str) -> bool:
+        """Reset the yaw to the GPS yaw estimator (PX4 EKF2's ``resetYawToEKFGSF``): the
+        state's yaw error restarts with the estimator's variance."""
+        gsf = self._gsf_heading()
+        if gsf is None:
+            return False
+        if self._heading_source != "none":
+            self._heading_lost(reason)  # (a first alignment, from "none", is no reset)
+        self.ekf.reset_yaw(gsf[0], max(gsf[1], self.settings.gsf_yaw_min_var_rad2))
+        self._t_yaw_disagree_ns = None
+        self._heading_set("gps_yaw")
+        return True
 
     # ------------------------------------------------------------ GPS
     def _gps_vel(self, fix: GpsFix) -> tuple[float, float, float | None] | None:
@@ -804,6 +911,9 @@ class RobustNavigator(NavigatorCounters):
             self._navigating = True
             self._accept_fix(fix)
             return
+        if vel is not None and self._gsf is not None:
+            self._gsf.fuse_velocity((vel[0], vel[1]), ss)
+        self._check_yaw_against_gsf(fix.t_mono_ns)
         # GPS course heading initialisation (no usable magnetometer heading).
         if self._heading_source == "none":
             if vel is not None and math.hypot(vel[0], vel[1]) >= s.course_init_min_speed_m_s:
@@ -839,10 +949,46 @@ class RobustNavigator(NavigatorCounters):
         if vel is not None:
             wb = tuple(self._last_gyro_filt()[i] - ekf.bg[i] for i in range(3))
             rv = ekf.fuse_velocity(vel, var_v, self._gate_pos[3 if vel[2] is not None else 2], lever, wb, correct_rows=rows)
-            if not rv.accepted:
+            if rv.accepted:
+                self._t_vel_rej_ns = None
+            else:
                 self._n_vel_gated += 1
+                if self._t_vel_rej_ns is None:
+                    self._t_vel_rej_ns = fix.t_mono_ns
+                elif (fix.t_mono_ns - self._t_vel_rej_ns) * _NS >= s.gps_reset_after_s:
+                    # GPS velocity rejected this long: the state's velocity (and often
+                    # its yaw: the accelerations went the wrong way) is wrong
+                    self._t_vel_rej_ns = None
+                    self._n_vel_resets += 1
+                    vv = (vel[0], vel[1], ekf.v[2] if vel[2] is None else vel[2])
+                    ekf.reset_velocity(vv, var_v)
+                    gsf = self._gsf_heading()
+                    if gsf is not None and self._yaw_disagrees(ekf.yaw_rad, gsf, ekf.yaw_std_rad() ** 2):
+                        self._yaw_from_gsf("GPS velocity rejected")
         if not ekf.is_healthy():
             self._reset_filter("non-finite or exploded state after a GPS update")
+
+    def _check_yaw_against_gsf(self, t_ns: int) -> None:
+        """With the GPS yaw estimator converged: take its yaw when there is no heading,
+        and reset to it when the state's yaw disagrees with it for ``yaw_gsf_reset_s``
+        (PX4 EKF2 resets to EKF-GSF on persistent innovation failure)."""
+        s = self.settings
+        gsf = self._gsf_heading()
+        if gsf is None or not self._navigating:
+            self._t_yaw_disagree_ns = None
+            return
+        if self._heading_source == "none":
+            if s.use_mag and not self._mag_inconsistent and self._mag_ref is not None and not self._mag_disturbed:
+                return  # the magnetometer sets it at its next sample
+            self._yaw_from_gsf("no heading")
+            return
+        if not self._yaw_disagrees(self.ekf.yaw_rad, gsf, self.ekf.yaw_std_rad() ** 2):
+            self._t_yaw_disagree_ns = None
+            return
+        if self._t_yaw_disagree_ns is None:
+            self._t_yaw_disagree_ns = t_ns
+        elif (t_ns - self._t_yaw_disagree_ns) * _NS >= s.yaw_gsf_reset_s:
+            self._yaw_from_gsf(f"yaw disagreed with GPS for {s.yaw_gsf_reset_s:g} s")
 
     def _last_gyro_filt(self) -> tuple[float, float, float]:
         return self._w_filt
@@ -950,6 +1096,12 @@ class RobustNavigator(NavigatorCounters):
             profile="robust",
             yaw_std_rad=yaw_std,
         )
+
+    def perturb_yaw(self, delta_rad: float) -> None:
+        """Test hook (fault injection): turn the nominal attitude about the vertical by
+        ``delta_rad`` without telling the covariance: a wrong state the filter must find
+        and recover from by itself."""
+        self.ekf.q = [float(x) for x in rotate_yaw(np.array(self.ekf.q), delta_rad)]
 
     # ------------------------------------------------------------ introspection
     @property

@@ -5,6 +5,16 @@ A fault spec is ``KIND@START[+DURATION]`` (seconds from the vehicle's start), e.
 ``i2c_eio@10`` (a burst of I2C errors at 10 s). Each fault acts through the hooks the
 simulated devices already have, so the daemon meets it through its real drivers.
 
+``mag_hard_iron@START+DUR``: the magnetometer reads an extra hard-iron offset
+(``MAG_FAULT_HARD_IRON_UT``) that no calibration removed: its heading is wrong by an
+amount that depends on the heading, while |m| and the dip change less than a
+disturbance test notices at many headings.
+
+``yaw_error_90@T``, ``yaw_error_180@T``: a test hook on the navigator, not the vehicle:
+the daemon rotates the navigator's attitude about the vertical by 90 or 180 degrees
+(its covariance untouched: a corrupted state the filter does not know about), to test
+that every estimate recovers from its own wrong state (``NAV_FAULTS``).
+
 ``gps_baud@START+DUR``: the receiver's UART is reconfigured from its rate to another
 (``GPS_BAUD_FAULT_TO``: 9600 -> 38400; a receiver already at 38400 goes to 9600) and back
 at the end. A reader at a fixed rate sees framing garbage meanwhile; one in auto-baud mode
@@ -20,12 +30,19 @@ import threading
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 NS_PER_S = 1_000_000_000
 I2C_ERROR_BURST = 20  # bus transactions that fail in one i2c_eio burst (a glitch, not a dead bus)
 GPS_GARBAGE_BYTES = 4096  # random bytes in one gps_garbage burst
 GPS_JUMP_NORTH_M = 100.0  # offset of a gps_jump
 GPS_BAUD_FAULT_TO = 38400  # the rate a gps_baud fault switches the receiver to
 GPS_BAUD_FAULT_ALT = 9600  # ... when the receiver already runs at GPS_BAUD_FAULT_TO
+# 18 uT along the AK8975 x axis (40 % of the simulated 47 uT field, 80 % of its 22 uT
+# horizontal part): heading errors up to ~55 deg, |m| within +-40 %
+MAG_FAULT_HARD_IRON_UT = (18.0, 0.0, 0.0)
+# navigator faults (a test hook, applied by the daemon): kind -> yaw rotation, degrees
+NAV_FAULTS = {"yaw_error_90": 90.0, "yaw_error_180": 180.0}
 
 
 @dataclass(frozen=True)
@@ -62,11 +79,18 @@ def _faults(vehicle) -> dict[str, tuple[Callable[[], None], Callable[[], None] |
         "i2c_eio": (lambda: bus.inject_errors(I2C_ERROR_BURST, errno.EIO), None),
         "imu_unresponsive": (lambda: bus.set_unresponsive(True), lambda: bus.set_unresponsive(False)),
         "imu_saturate": (lambda: bus.force_saturation(True), lambda: bus.force_saturation(False)),
+        "mag_hard_iron": (lambda: _set_mag_offset(bus, MAG_FAULT_HARD_IRON_UT),
+                          lambda: _set_mag_offset(bus, (0.0, 0.0, 0.0))),
     }
 
 
+def _set_mag_offset(bus, offset_ut) -> None:
+    if bus.mag is not None:
+        bus.mag.fault_hard_iron_ut = np.asarray(offset_ut, dtype=float)
+
+
 FAULT_KINDS = ("gps_unplug", "gps_garbage", "gps_freeze", "gps_jump", "gps_baud", "i2c_eio",
-               "imu_unresponsive", "imu_saturate")
+               "imu_unresponsive", "imu_saturate", "mag_hard_iron", *NAV_FAULTS)
 _SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)@(?P<start>\d+(\.\d+)?)(\+(?P<dur>\d+(\.\d+)?))?$")
 
 
@@ -84,12 +108,19 @@ def parse_fault(spec: str) -> Fault:
 class FaultScript:
     """Applies faults at their times on the vehicle's clock, from one background thread."""
 
-    def __init__(self, vehicle, faults: list[Fault], sleep: Callable[[float], None] | None = None):
+    def __init__(self, vehicle, faults: list[Fault], sleep: Callable[[float], None] | None = None,
+                 nav_fault: Callable[[str], None] | None = None):
+        """``nav_fault(kind)`` applies a ``NAV_FAULTS`` kind (the daemon's hook; set it
+        before ``start``, or faults of those kinds are skipped)."""
         self.vehicle = vehicle
+        self.nav_fault = nav_fault
         self.applied: list[tuple[str, str]] = []  # (kind, "apply"|"undo") in order
         actions = _faults(vehicle)
         steps = []
         for f in faults:
+            if f.kind in NAV_FAULTS:
+                steps.append((f.start_s, f.kind, "apply", lambda k=f.kind: self._nav(k)))
+                continue
             apply, undo = actions[f.kind]
             steps.append((f.start_s, f.kind, "apply", apply))
             if undo is not None:
@@ -97,6 +128,10 @@ class FaultScript:
         self._steps = sorted(steps, key=lambda s: s[0])
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    def _nav(self, kind: str) -> None:
+        if self.nav_fault is not None:
+            self.nav_fault(kind)
 
     def start(self) -> None:
         if self._steps:

@@ -541,6 +541,9 @@ class Ak8975Model:
         self._sens = np.array([(a + R.AK_ASA_OFFSET) / R.AK_ASA_DIVISOR for a in self.asa])
         self._soft_iron = np.array(self.errors.mag_soft_iron)
         self._hard_iron_ut = np.array(self.errors.mag_hard_iron_ut)
+        # the mag_hard_iron fault: an offset the installation calibration does not know of
+        # (a steel bracket fitted after calibrating), AK8975 axes
+        self.fault_hard_iron_ut = np.zeros(3)
         self.conversion_ns = round(conversion_s * NS_PER_S)
         self.saturate = False
         self.measurements = 0
@@ -569,7 +572,7 @@ class Ak8975Model:
         self.measurements += 1
         e = self.errors
         m = self.accel_to_ak_axes(self.field_sensor_ut(start + self.conversion_ns // 2))
-        m = self._soft_iron @ m + self._hard_iron_ut
+        m = self._soft_iron @ m + self._hard_iron_ut + self.fault_hard_iron_ut
         if e.mag_noise_ut:
             m = m + self._rng.normal(0.0, e.mag_noise_ut, 3)
         st2 = 0
