@@ -149,6 +149,16 @@ def _finite(values: Sequence[float], n: int) -> np.ndarray | None:
     return a if bool(np.all(np.isfinite(a))) else None
 
 
+def _finite3(values: Sequence[float]) -> tuple[float, float, float] | None:
+    """Three finite floats, or None (the cheap check of the 100 Hz path)."""
+    try:
+        x, y, z = values
+        x, y, z = float(x), float(y), float(z)
+    except (TypeError, ValueError):
+        return None
+    return (x, y, z) if math.isfinite(x + y + z) else None
+
+
 class YawGsf:
     """Bank of AHRS + 3-state EKF models combined by a Gaussian sum (PX4 ``EKFGSF_yaw``).
 
@@ -167,15 +177,17 @@ class YawGsf:
         """Back to the state before tilt alignment (PX4: a new ``EKFGSF_yaw``). The
         ``n_rejected`` count and the gyro bias given by ``set_gyro_bias`` are kept."""
         n = self.settings.n_models
-        self._R = np.tile(np.eye(3), (n, 1, 1))  # body -> NED per model
-        self._F = np.tile(np.eye(3), (n, 1, 1))  # EKF transition matrix (work array)
+        # Per-model state as plain float lists (the 100 Hz path is pure Python; the
+        # 5..10 Hz fusion converts to numpy): R body -> NED row-major (9), gyro bias (3),
+        # X = [vel_N, vel_E, yaw], P upper triangle [p00, p01, p02, p11, p12, p22].
+        self._R = [[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] for _ in range(n)]
+        self._gyro_bias = [[0.0, 0.0, 0.0] for _ in range(n)]
+        self._X = [[0.0, 0.0, 0.0] for _ in range(n)]
+        self._P = [[0.0] * 6 for _ in range(n)]
         self._cache: tuple[float, float] | None = None
-        self._gyro_bias = np.zeros((n, 3))
-        self._X = np.zeros((n, 3))  # vel_N, vel_E, yaw
-        self._P = np.zeros((n, 3, 3))
         self._innov = np.zeros((n, 2))
         self._w = np.full(n, 1.0 / n)
-        self._ahrs_accel = np.zeros(3)
+        self._ahrs_accel = [0.0, 0.0, 0.0]
         self._tilt_aligned = False
         self._fuse_started = False
         self._n_fused = 0
@@ -215,8 +227,8 @@ class YawGsf:
         north_bf /= nn
         east_bf = np.cross(down_bf, north_bf)
         R = np.vstack((north_bf, east_bf, down_bf))  # rows: earth axes in body
-        self._R[:] = R
-        self._ahrs_accel = a.copy()
+        self._R = [R.reshape(9).tolist() for _ in range(self.settings.n_models)]
+        self._ahrs_accel = a.tolist()
         self._tilt_aligned = True
         return True
 
@@ -229,7 +241,7 @@ class YawGsf:
         if g is None or a is None or not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s)):
             self.n_rejected += 1
             return
-        self.predict(dt_s, g * dt_s, a * dt_s, true_airspeed_m_s)
+        self.predict(dt_s, tuple(g * dt_s), tuple(a * dt_s), true_airspeed_m_s)
 
     def predict(self, dt_s: float, del_ang_body_rad: Sequence[float],
                 del_vel_body_m_s: Sequence[float],
@@ -239,23 +251,26 @@ class YawGsf:
         fusion has started, ``predictEKF`` for every model. Increments are body FRD over
         ``dt_s``; ``true_airspeed_m_s`` enables the centripetal correction (PX4)."""
         s = self.settings
-        dang = _finite(del_ang_body_rad, 3)
-        dvel = _finite(del_vel_body_m_s, 3)
+        dang = _finite3(del_ang_body_rad)
+        dvel = _finite3(del_vel_body_m_s)
         if (dang is None or dvel is None or not isinstance(dt_s, (int, float))
                 or not math.isfinite(dt_s) or not 0.0 < dt_s <= s.max_dt_s):
             self.n_rejected += 1
             return
-        accel = dvel / dt_s
+        dvx, dvy, dvz = dvel
         g0 = s.gravity_m_s2
         if not self._tilt_aligned:
-            norm = math.sqrt(float(np.dot(accel, accel)))
+            norm = math.sqrt(dvx * dvx + dvy * dvy + dvz * dvz) / dt_s
             if s.align_accel_norm_low_g * g0 < norm < s.align_accel_norm_high_g * g0:
-                self.align_tilt(accel)
+                self.align_tilt((dvx / dt_s, dvy / dt_s, dvz / dt_s))
             return
         # PX4: LPF with a time constant 1/10 of the AHRS tilt correction's, against vibration.
         k = min(10.0 * dt_s * s.tilt_gain_1_s, 1.0)
-        self._ahrs_accel = self._ahrs_accel * (1.0 - k) + accel * k
-        accel_norm = math.sqrt(float(np.dot(self._ahrs_accel, self._ahrs_accel)))
+        kd = k / dt_s
+        a0, a1, a2 = self._ahrs_accel
+        a0, a1, a2 = a0 + (dvx * kd - a0 * k), a1 + (dvy * kd - a1 * k), a2 + (dvz * kd - a2 * k)
+        self._ahrs_accel = [a0, a1, a2]
+        accel_norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
 
         self._gps_dt += dt_s
         tas = math.nan
@@ -272,62 +287,107 @@ class YawGsf:
                   else s.accel_gain_zero_g)
         dg = abs(accel_norm - g0) / g0
         gain = s.tilt_gain_1_s * (1.0 - min(dg / zero_g, 1.0)) ** 2
-        self._ahrs_predict(dt_s, dang, gain, accel_norm, tas if compensate else 0.0,
-                           along if compensate else 0.0)
-        if self._fuse_started:
-            self._predict_ekf(dt_s, dvel)
-            self._cache = None
+        self._predict_models(dt_s, dang, dvel, gain, accel_norm,
+                             tas if compensate else 0.0, along if compensate else 0.0)
 
-    def _ahrs_predict(self, dt: float, dang: np.ndarray, gain: float, accel_norm: float,
-                      tas: float, along: float) -> None:
-        """PX4 ``ahrsPredict`` for all models at once."""
+    def _predict_models(self, dt: float, dang: tuple[float, float, float],
+                        dvel: tuple[float, float, float], gain: float, accel_norm: float,
+                        tas: float, along: float) -> None:
+        """PX4 ``ahrsPredict`` and, once velocity fusion runs, ``predictEKF`` (covariance:
+        ``YawEstPredictCovariance``) for every model, in plain floats."""
         s = self.settings
-        rate = dang / max(dt, 1e-3) - self._gyro_bias  # (n, 3)
-        if gain > 0.0 and accel_norm > 0.0:
-            ax, ay, az = (float(v) for v in self._ahrs_accel)
-            if tas > 0.0:  # centripetal accel, velocity along body x: omega x (tas, 0, 0)
-                ax = np.full(len(rate), ax - along)  # deviation 3: along-track (0 for TAS)
-                ay = ay - tas * rate[:, 2]
-                az = az + tas * rate[:, 1]
-            g = self._R[:, 2, :]  # NED down in body = row 2 of R
-            k = gain / accel_norm
-            tilt_corr = np.empty_like(rate)  # (down_bf x accel) * gain / |accel|
-            tilt_corr[:, 0] = (g[:, 1] * az - g[:, 2] * ay) * k
-            tilt_corr[:, 1] = (g[:, 2] * ax - g[:, 0] * az) * k
-            tilt_corr[:, 2] = (g[:, 0] * ay - g[:, 1] * ax) * k
-            spin2 = np.einsum("ni,ni->n", rate, rate)
-            learn = spin2 < s.gyro_bias_learn_max_rate_rad_s ** 2
-            if learn.any():
-                lim = s.gyro_bias_limit_rad_s
-                b = np.clip(self._gyro_bias - tilt_corr * (s.gyro_bias_gain_1_s * dt), -lim, lim)
-                self._gyro_bias = b if learn.all() else np.where(learn[:, None], b, self._gyro_bias)
-            phi = dang + (tilt_corr - self._gyro_bias) * dt  # (n, 3)
-        else:
-            phi = dang - self._gyro_bias * dt
-        self._R = self._R @ _exp_so3(phi)
-
-    def _predict_ekf(self, dt: float, dvel: np.ndarray) -> None:
-        """PX4 ``predictEKF`` (covariance: ``YawEstPredictCovariance``) for all models."""
-        s = self.settings
-        R = self._R
-        yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])  # ZYX yaw of each AHRS
-        dv_ned = R @ dvel  # (n, 3)
-        X = self._X
-        X[:, 0] += dv_ned[:, 0]
-        X[:, 1] += dv_ned[:, 1]
-        X[:, 2] = yaw
-        # Jacobian of [vN + dvx c - dvy s, vE + dvx s + dvy c, psi + daz] w.r.t. the state,
-        # (dvx, dvy) the delta velocity in the yaw frame: d vN/d psi = -dv_E, d vE/d psi = dv_N.
-        F = self._F
-        F[:, 0, 2] = -dv_ned[:, 1]
-        F[:, 1, 2] = dv_ned[:, 0]
-        P = F @ self._P @ F.transpose(0, 2, 1)
+        dax, day, daz = dang
+        dvx, dvy, dvz = dvel
+        inv_dt = 1.0 / max(dt, 1e-3)
+        ax0, ay0, az0 = self._ahrs_accel
+        kg = gain / accel_norm if gain > 0.0 and accel_norm > 0.0 else 0.0
+        lim = s.gyro_bias_limit_rad_s
+        bias_k = s.gyro_bias_gain_1_s * dt
+        spin_max2 = s.gyro_bias_learn_max_rate_rad_s ** 2
+        run_ekf = self._fuse_started
         dvel_var = (s.accel_noise_m_s2 * dt) ** 2  # dvxVar = dvyVar: rotation-invariant
         daz_var = (s.gyro_noise_rad_s * dt) ** 2
-        P[:, 0, 0] += dvel_var
-        P[:, 1, 1] += dvel_var
-        P[:, 2, 2] += daz_var
-        self._P = _sym_floor(P)
+        sin, cos, sqrt = math.sin, math.cos, math.sqrt
+        for i in range(len(self._R)):
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._R[i]
+            b0, b1, b2 = self._gyro_bias[i]
+            wx, wy, wz = dax * inv_dt - b0, day * inv_dt - b1, daz * inv_dt - b2
+            if kg > 0.0:
+                ax, ay, az = ax0, ay0, az0
+                if tas > 0.0:  # centripetal accel, velocity along body x: omega x (tas, 0, 0)
+                    ax -= along  # deviation 3: along-track acceleration (0 with PX4's TAS)
+                    ay -= tas * wz
+                    az += tas * wy
+                # tilt correction = (NED down in body, row 2 of R) x accel * gain / |accel|
+                cx = (r21 * az - r22 * ay) * kg
+                cy = (r22 * ax - r20 * az) * kg
+                cz = (r20 * ay - r21 * ax) * kg
+                if wx * wx + wy * wy + wz * wz < spin_max2:
+                    b0 = min(max(b0 - cx * bias_k, -lim), lim)
+                    b1 = min(max(b1 - cy * bias_k, -lim), lim)
+                    b2 = min(max(b2 - cz * bias_k, -lim), lim)
+                    self._gyro_bias[i] = [b0, b1, b2]
+            else:
+                cx = cy = cz = 0.0
+            x, y, z = dax + (cx - b0) * dt, day + (cy - b1) * dt, daz + (cz - b2) * dt
+            th2 = x * x + y * y + z * z  # R <- R exp([phi x]) (Rodrigues; deviation 5)
+            if th2 < 1e-6:
+                ka, kb = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+            else:
+                th = sqrt(th2)
+                ka, kb = sin(th) / th, (1.0 - cos(th)) / th2
+            bxy, bxz, byz = kb * x * y, kb * x * z, kb * y * z
+            xx, yy, zz = x * x, y * y, z * z
+            e00, e11, e22 = 1.0 - kb * (yy + zz), 1.0 - kb * (xx + zz), 1.0 - kb * (xx + yy)
+            e01, e10 = bxy - ka * z, bxy + ka * z
+            e02, e20 = bxz + ka * y, bxz - ka * y
+            e12, e21 = byz - ka * x, byz + ka * x
+            n00 = r00 * e00 + r01 * e10 + r02 * e20
+            n01 = r00 * e01 + r01 * e11 + r02 * e21
+            n02 = r00 * e02 + r01 * e12 + r02 * e22
+            n10 = r10 * e00 + r11 * e10 + r12 * e20
+            n11 = r10 * e01 + r11 * e11 + r12 * e21
+            n12 = r10 * e02 + r11 * e12 + r12 * e22
+            n20 = r20 * e00 + r21 * e10 + r22 * e20
+            n21 = r20 * e01 + r21 * e11 + r22 * e21
+            n22 = r20 * e02 + r21 * e12 + r22 * e22
+            self._R[i] = [n00, n01, n02, n10, n11, n12, n20, n21, n22]
+            if not run_ekf:
+                continue
+            # predictEKF: yaw state from the AHRS (ZYX), delta velocity rotated to NED
+            X = self._X[i]
+            dvn = n00 * dvx + n01 * dvy + n02 * dvz
+            dve = n10 * dvx + n11 * dvy + n12 * dvz
+            X[0] += dvn
+            X[1] += dve
+            X[2] = math.atan2(n10, n00)
+            # P <- F P F' + Q, F = I with F[0,2] = d vN/d psi = -dv_E, F[1,2] = d vE/d psi = dv_N
+            p00, p01, p02, p11, p12, p22 = self._P[i]
+            fa, fc = -dve, dvn
+            self._P[i] = [
+                max(p00 + 2.0 * fa * p02 + fa * fa * p22 + dvel_var, 1e-6),
+                p01 + fa * p12 + fc * p02 + fa * fc * p22,
+                p02 + fa * p22,
+                max(p11 + 2.0 * fc * p12 + fc * fc * p22 + dvel_var, 1e-6),
+                p12 + fc * p22,
+                max(p22 + daz_var, 1e-6),
+            ]
+        if run_ekf:
+            self._cache = None
+
+    def _np_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(R (n,3,3), X (n,3), P (n,3,3)) as numpy arrays for the fusion step."""
+        n = len(self._R)
+        p = np.array(self._P)
+        return (np.array(self._R).reshape(n, 3, 3), np.array(self._X),
+                p[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(n, 3, 3))
+
+    def _set_np_state(self, R: np.ndarray, X: np.ndarray, P: np.ndarray) -> None:
+        n = len(R)
+        self._R = R.reshape(n, 9).tolist()
+        self._X = X.tolist()
+        self._P = P[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].tolist()
+        self._cache = None
 
     # ----------------------------------------------------------------- velocity fusion
     def fuse_velocity(self, vel_ne_m_s: Sequence[float], vel_std_m_s: float) -> None:
@@ -367,21 +427,21 @@ class YawGsf:
         """PX4 ``initialiseEKFGSF`` then ``ahrsAlignYaw`` and the gyro bias copy."""
         n = self.settings.n_models
         inc = _TWO_PI / n
-        self._X = np.zeros((n, 3))
-        self._X[:, 0] = v[0]
-        self._X[:, 1] = v[1]
-        self._X[:, 2] = -math.pi + 0.5 * inc + inc * np.arange(n)
-        self._P = np.zeros((n, 3, 3))
-        self._P[:, 0, 0] = self._P[:, 1, 1] = std * std
-        self._P[:, 2, 2] = (0.5 * inc) ** 2
+        R = self._np_state()[0]
+        X = np.zeros((n, 3))
+        X[:, 0] = v[0]
+        X[:, 1] = v[1]
+        X[:, 2] = -math.pi + 0.5 * inc + inc * np.arange(n)
+        P = np.zeros((n, 3, 3))
+        P[:, 0, 0] = P[:, 1, 1] = std * std
+        P[:, 2, 2] = (0.5 * inc) ** 2
         self._innov = np.zeros((n, 2))
         self._w = np.full(n, 1.0 / n)
         # ahrsAlignYaw: replace each AHRS's ZYX yaw by its model's, keeping the tilt.
-        cur = np.arctan2(self._R[:, 1, 0], self._R[:, 0, 0])
-        self._R = _rot_z(self._X[:, 2] - cur) @ self._R
-        self._gyro_bias = np.tile(self._init_bias, (n, 1))
+        cur = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        self._set_np_state(_rot_z(X[:, 2] - cur) @ R, X, P)
+        self._gyro_bias = [self._init_bias.tolist() for _ in range(n)]
         self._fuse_started = True
-        self._cache = None
         self._n_fused = 0
         self._outlier_run = 0
 
@@ -390,8 +450,8 @@ class YawGsf:
         GSF weighting of ``EKFGSF_yaw::update`` / ``fuseVelocity``."""
         s = self.settings
         obs_var = std * std
-        P = self._P
-        innov = self._X[:, :2] - v  # (n, 2), PX4 sign: state - measurement
+        R, X, P = self._np_state()
+        innov = X[:, :2] - v  # (n, 2), PX4 sign: state - measurement
         S00 = P[:, 0, 0] + obs_var
         S11 = P[:, 1, 1] + obs_var
         S01 = P[:, 0, 1]
@@ -416,14 +476,14 @@ class YawGsf:
         self._cache = None
         self._track_gps_speed(speed)
         K = P[:, :, :2] @ S_inv  # (n, 3, 2)
-        self._P = _sym_floor(P - K @ P[:, :2, :])
+        P = _sym_floor(P - K @ P[:, :2, :])
         scale = np.where(test_ratio > s.innov_clip_test_ratio,
                          np.sqrt(s.innov_clip_test_ratio / np.maximum(test_ratio, 1e-300)), 1.0)
-        old_yaw = self._X[:, 2].copy()
-        self._X = self._X - (K @ innov[:, :, None])[:, :, 0] * scale[:, None]
-        yaw_delta = self._X[:, 2] - old_yaw
-        self._X[:, 2] = np.remainder(self._X[:, 2] + math.pi, _TWO_PI) - math.pi
-        self._R = _rot_z(yaw_delta) @ self._R  # apply the yaw change to the AHRS
+        old_yaw = X[:, 2].copy()
+        X = X - (K @ innov[:, :, None])[:, :, 0] * scale[:, None]
+        yaw_delta = X[:, 2] - old_yaw
+        X[:, 2] = np.remainder(X[:, 2] + math.pi, _TWO_PI) - math.pi
+        self._set_np_state(_rot_z(yaw_delta) @ R, X, P)  # the yaw change goes to the AHRS
         self._innov = innov
         # gaussianDensity (with the pre-update innovation and S) x previous weight.
         dens = (1.0 / _TWO_PI) * np.sqrt(1.0 / det) * np.exp(-0.5 * test_ratio)
@@ -443,11 +503,12 @@ class YawGsf:
         """Weighted circular mean and spread (PX4 ``update``: ``_gsf_yaw``,
         ``_gsf_yaw_variance``), cached until the next predict / fusion."""
         if self._cache is None:
-            yaw_i = self._X[:, 2]
-            yaw = math.atan2(float(np.dot(self._w, np.sin(yaw_i))),
-                             float(np.dot(self._w, np.cos(yaw_i))))
-            d = np.remainder(yaw_i - yaw + math.pi, _TWO_PI) - math.pi
-            var = float(np.dot(self._w, self._P[:, 2, 2] + d * d))
+            w = self._w.tolist()
+            yaw_i = [x[2] for x in self._X]
+            yaw = math.atan2(sum(wi * math.sin(y) for wi, y in zip(w, yaw_i)),
+                             sum(wi * math.cos(y) for wi, y in zip(w, yaw_i)))
+            var = sum(wi * (p[5] + math.remainder(y - yaw, _TWO_PI) ** 2)
+                      for wi, y, p in zip(w, yaw_i, self._P))
             self._cache = (wrap_pi(yaw), var)
         return self._cache
 
@@ -486,7 +547,7 @@ class YawGsf:
 
     @property
     def model_yaws_rad(self) -> tuple[float, ...]:
-        return tuple(float(y) for y in self._X[:, 2])
+        return tuple(float(x[2]) for x in self._X)
 
     @property
     def weights(self) -> tuple[float, ...]:
@@ -499,33 +560,12 @@ class YawGsf:
 
     @property
     def gyro_bias_rad_s(self) -> tuple[tuple[float, float, float], ...]:
-        return tuple(tuple(float(x) for x in b) for b in self._gyro_bias)  # type: ignore[misc]
+        """Each AHRS's gyro bias estimate (body FRD, rad/s)."""
+        return tuple((b[0], b[1], b[2]) for b in self._gyro_bias)
 
-
-def _exp_so3(phi: np.ndarray) -> np.ndarray:
-    """Rotation matrices exp([phi x]) for rows of ``phi`` (n, 3) (Rodrigues)."""
-    x, y, z = phi[:, 0], phi[:, 1], phi[:, 2]
-    th2 = x * x + y * y + z * z
-    if float(th2.max()) < 1e-6:  # series, error < th^4/120 ~ 1e-14
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    else:
-        th = np.sqrt(th2)
-        safe = np.where(th2 < 1e-12, 1.0, th)
-        a = np.where(th2 < 1e-12, 1.0, np.sin(safe) / safe)
-        b = np.where(th2 < 1e-12, 0.5, (1.0 - np.cos(safe)) / (safe * safe))
-    E = np.empty((len(phi), 3, 3))
-    bx, by, bz = b * x, b * y, b * z
-    E[:, 0, 0] = 1.0 - b * (y * y + z * z)
-    E[:, 1, 1] = 1.0 - b * (x * x + z * z)
-    E[:, 2, 2] = 1.0 - b * (x * x + y * y)
-    E[:, 0, 1] = bx * y - a * z
-    E[:, 1, 0] = bx * y + a * z
-    E[:, 0, 2] = bx * z + a * y
-    E[:, 2, 0] = bx * z - a * y
-    E[:, 1, 2] = by * z - a * x
-    E[:, 2, 1] = by * z + a * x
-    return E
+    def ahrs_rotations(self) -> np.ndarray:
+        """Each model's AHRS attitude, body -> NED rotation matrices (n, 3, 3)."""
+        return self._np_state()[0]
 
 
 def _rot_z(angle: np.ndarray) -> np.ndarray:

@@ -173,7 +173,7 @@ def test_tilt_alignment_of_a_tilted_body():
     gsf = YawGsf()
     assert gsf.align_tilt(f_body)
     gsf.fuse_velocity((5.0, 0.0), 0.2)
-    R = gsf._R[2]  # the model with yaw 0
+    R = gsf.ahrs_rotations()[2]  # the model with yaw 0
     np.testing.assert_allclose(Rotation.from_matrix(R).as_euler("ZYX"), [0.0, 0.2, -0.3],
                                atol=1e-9)
 
