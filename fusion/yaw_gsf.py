@@ -27,8 +27,11 @@ above), wrapped to (-pi, pi]. The AHRS attitude of each model is a body -> NED r
 matrix ``R`` (PX4 ``_ahrs_ekf_gsf[i].R``).
 
 The code is pure: no clock, no I/O, no globals; the caller gives the IMU increments and
-their dt. Floats are float64 (PX4: float32). The bank is vectorised with numpy over the
-models (the PX4 code loops over them); the maths per model is PX4's.
+their dt. Floats are float64 (PX4: float32). The 100 Hz path (``predict``) loops over the
+models in plain Python floats (about 20 us a step for 5 models); the 5..10 Hz velocity
+fusion uses numpy over the bank. The covariance prediction is the closed form of
+``F P F' + Q`` for PX4's model (what ``YawEstPredictCovariance`` generates), not a copy
+of the generated code.
 
 Deviations from PX4 (also listed in docs/robust.md, "EKF-GSF yaw estimator"):
 
@@ -51,7 +54,7 @@ Deviations from PX4 (also listed in docs/robust.md, "EKF-GSF yaw estimator"):
    the GPS ground speed and ``du/dt`` its low-passed derivative: without it a car's
    along-track and lateral accelerations pull the AHRS tilt (time constant 5 s) by
    several degrees, which leaks gravity into the horizontal delta velocity and biases
-   the yaw by up to ~10 deg in the simulated drive.
+   the yaw (up to ~45 deg in the simulated drive of the tests; off by default, PX4).
 4. **Velocity outliers.** PX4 clips each innovation at 5 sigma for the state update (kept)
    but a single large outlier collapses every weight and re-initialises the bank. Here a
    velocity sample whose test ratio exceeds ``outlier_test_ratio`` for EVERY model is

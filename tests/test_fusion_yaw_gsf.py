@@ -198,3 +198,26 @@ def test_cost_per_step():
     per = (time.perf_counter() - t0) / n
     print(f"predict: {per * 1e6:.0f} us")
     assert per < 2e-3  # well under the 10 ms of a 100 Hz step, even on a loaded machine
+
+
+def test_gyro_z_bias_from_the_main_filter():
+    """The GSF does not learn the z bias of a level vehicle; PX4 copies the main EKF's gyro
+    bias into the AHRS bank when fusion starts (``set_gyro_bias``)."""
+    bias = (0.003, -0.002, 0.006)  # 0.34 deg/s about z
+    st = make_stream("car", 30.0, duration_s=26.0, seed=4, gyro_bias=bias)
+    plain = summary(run(st, YawGsf(CAR)), 10.0)
+    gsf = YawGsf(CAR)
+    gsf.set_gyro_bias(bias)
+    given = summary(run(st, gsf), 10.0)
+    print({k: round(v, 2) for k, v in plain.items()}, {k: round(v, 2) for k, v in given.items()})
+    assert plain["max_err_deg_late"] > 5.0 and plain["frac_beyond_3sig"] > 0.2
+    assert given["max_err_deg_late"] < 3.0 and given["max_nsig"] < 3.0
+
+
+def test_car_without_accel_compensation_is_biased():
+    """PX4's AHRS (no airspeed: no compensation) lets a car's accelerations pull the tilt;
+    the leaked gravity biases the yaw: the reason for deviation 3."""
+    st = make_stream("car", 30.0, duration_s=26.0, seed=4, gyro_bias=GYRO_BIAS)
+    s = summary(run(st, YawGsf()), 10.0)
+    print({k: round(v, 2) for k, v in s.items()})
+    assert s["max_err_deg_late"] > 10.0
