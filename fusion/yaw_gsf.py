@@ -111,6 +111,10 @@ class YawGsfSettings:
     # Deviation 3: remove (du/dt, u r, -u q), u = GPS ground speed along body x (cars).
     ground_vehicle_accel_compensation: bool = False
     gps_accel_lpf_tau_s: float = 1.0  # low-pass of du/dt from successive GPS speeds
+    # Deviation 8 (any vehicle): remove the horizontal NED acceleration measured by
+    # successive GPS velocities (low-passed, gps_accel_lpf_tau_s), rotated into each
+    # model's own body frame, from the AHRS accelerometer before its tilt correction.
+    gps_accel_compensation: bool = True
     # Deviation 2: PX4 EKFGSF_yaw_err_max = 0.262 rad (15 deg) 1-sigma, plus a fusion count.
     valid_yaw_std_max_rad: float = 0.262
     valid_min_fusions: int = 10
@@ -200,6 +204,9 @@ class YawGsf:
         self._gps_speed = math.nan  # last GPS ground speed (m/s)
         self._gps_speed_dot = 0.0  # its low-passed derivative (m/s^2)
         self._gps_dt = 0.0  # IMU time since the last GPS velocity (s)
+        self._gps_v_ne: tuple[float, float] | None = None  # last GPS velocity (deviation 8)
+        self._gps_dt_v = 0.0  # IMU time since it
+        self._acc_ne = (0.0, 0.0)  # low-passed NED acceleration from GPS velocity, m/s^2
 
     def set_gyro_bias(self, gyro_bias_rad_s: Sequence[float]) -> None:
         """Gyro bias from the main filter, copied into every AHRS when velocity fusion
@@ -276,6 +283,7 @@ class YawGsf:
         accel_norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
 
         self._gps_dt += dt_s
+        self._gps_dt_v += dt_s
         tas = math.nan
         along = 0.0
         if true_airspeed_m_s is not None and math.isfinite(true_airspeed_m_s):
@@ -311,12 +319,27 @@ class YawGsf:
         dvel_var = (s.accel_noise_m_s2 * dt) ** 2  # dvxVar = dvyVar: rotation-invariant
         daz_var = (s.gyro_noise_rad_s * dt) ** 2
         sin, cos, sqrt = math.sin, math.cos, math.sqrt
+        gps_acc = s.gps_accel_compensation and self._gps_v_ne is not None and tas <= 0.0
+        an, ae = self._acc_ne
+        g0 = s.gravity_m_s2
+        kg0 = kg
         for i in range(len(self._R)):
+            kg = kg0
             r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._R[i]
             b0, b1, b2 = self._gyro_bias[i]
             wx, wy, wz = dax * inv_dt - b0, day * inv_dt - b1, daz * inv_dt - b2
+            if gps_acc:
+                # deviation 8: the GPS-measured acceleration in this model's body frame
+                ax = ax0 - (r00 * an + r10 * ae)
+                ay = ay0 - (r01 * an + r11 * ae)
+                az = az0 - (r02 * an + r12 * ae)
+                nc = sqrt(ax * ax + ay * ay + az * az)
+                dgc = abs(nc - g0) / g0
+                gc = s.tilt_gain_1_s * (1.0 - min(dgc / s.accel_gain_zero_g_compensated, 1.0)) ** 2
+                kg = gc / nc if nc > 0.0 else 0.0
             if kg > 0.0:
-                ax, ay, az = ax0, ay0, az0
+                if not gps_acc:
+                    ax, ay, az = ax0, ay0, az0
                 if tas > 0.0:  # centripetal accel, velocity along body x: omega x (tas, 0, 0)
                     ax -= along  # deviation 3: along-track acceleration (0 with PX4's TAS)
                     ay -= tas * wz
@@ -408,12 +431,25 @@ class YawGsf:
             return
         std = max(float(vel_std_m_s), s.vel_std_min_m_s)
         speed = math.hypot(v[0], v[1])
+        self._track_gps_accel(float(v[0]), float(v[1]))
         if not self._fuse_started:
             self._track_gps_speed(speed)
             if speed >= s.gps_vel_min_speed_m_s:
                 self._initialise(v, std)
             return
         self._update_ekf(v, std, speed)
+
+    def _track_gps_accel(self, vn: float, ve: float) -> None:
+        """Horizontal NED acceleration from successive GPS velocities (deviation 8)."""
+        prev, dt = self._gps_v_ne, self._gps_dt_v
+        if prev is not None and 0.0 < dt <= 2.0:
+            k = min(dt / self.settings.gps_accel_lpf_tau_s, 1.0)
+            an, ae = self._acc_ne
+            self._acc_ne = (an + k * ((vn - prev[0]) / dt - an), ae + k * ((ve - prev[1]) / dt - ae))
+        else:
+            self._acc_ne = (0.0, 0.0)
+        self._gps_v_ne = (vn, ve)
+        self._gps_dt_v = 0.0
 
     def _track_gps_speed(self, speed: float) -> None:
         """Ground speed and its low-passed derivative for deviation 3."""

@@ -13,6 +13,7 @@ from fusion.yaw_gsf import YawGsf, YawGsfSettings
 from yaw_gsf_sim import make_stream
 
 CAR = YawGsfSettings(ground_vehicle_accel_compensation=True)
+PX4 = YawGsfSettings(gps_accel_compensation=False)  # PX4's AHRS: no compensation without airspeed
 # the GSF does not learn the gyro z bias (PX4 takes it from the main EKF); a small one
 GYRO_BIAS = (0.003, -0.002, 0.001)
 
@@ -71,7 +72,7 @@ def test_car_converges_from_any_heading(yaw0_deg):
 def test_copter_converges(yaw0_deg):
     st = make_stream("copter", yaw0_deg, duration_s=26.0, seed=3, gyro_bias=GYRO_BIAS,
                      t_hover=8.0)
-    gsf = YawGsf()
+    gsf = YawGsf(PX4)
     rows = run(st, gsf)
     assert not rows[rows[:, 0] < 8.0, 1].any()  # hovering: below the speed gate, inactive
     s = summary(rows, 8.0)
@@ -218,6 +219,28 @@ def test_car_without_accel_compensation_is_biased():
     """PX4's AHRS (no airspeed: no compensation) lets a car's accelerations pull the tilt;
     the leaked gravity biases the yaw: the reason for deviation 3."""
     st = make_stream("car", 30.0, duration_s=26.0, seed=4, gyro_bias=GYRO_BIAS)
-    s = summary(run(st, YawGsf()), 10.0)
+    s = summary(run(st, YawGsf(PX4)), 10.0)
     print({k: round(v, 2) for k, v in s.items()})
     assert s["max_err_deg_late"] > 10.0
+
+
+GPS_ACC = YawGsfSettings()  # the default: deviation 8
+
+
+@pytest.mark.parametrize("kind,yaw0_deg", [("car", 0.0), ("car", 180.0), ("car", -135.0),
+                                           ("copter", 0.0), ("copter", -135.0)])
+def test_gps_acceleration_compensation_works_for_any_vehicle(kind, yaw0_deg):
+    """Deviation 8: the GPS-measured acceleration, rotated into each model's own frame,
+    removed before the AHRS tilt correction; no assumption on the vehicle (no side-slip
+    model), so one setting serves the car and the copter."""
+    kw = dict(t_straight=10.0) if kind == "car" else dict(t_hover=8.0)
+    t_man = 10.0 if kind == "car" else 8.0
+    st = make_stream(kind, yaw0_deg, duration_s=26.0, seed=int(yaw0_deg) % 5 + 2,
+                     gyro_bias=GYRO_BIAS, **kw)
+    gsf = YawGsf(GPS_ACC)
+    s = summary(run(st, gsf), t_man)
+    print(kind, yaw0_deg, {k: round(v, 3) for k, v in s.items()})
+    assert s["t_conv"] < 5.0
+    assert s["max_err_deg_late"] < 5.0
+    assert s["final_err_deg"] < 4.0
+    assert s["frac_beyond_3sig"] < 0.1 and s["max_nsig"] < 4.0
