@@ -68,9 +68,11 @@ from .frames import euler_to_quat, quat_to_euler, rotate_yaw, wrap_pi
 from .geodesy import geodetic_to_ned, ned_to_geodetic, normal_gravity_m_s2
 from .heading import QuadrantCorrection, true_heading_rad
 from .navigator import NavigatorCounters
+from .yaw_gsf import YawGsf, YawGsfSettings
 
 _NS = 1e-9
 _PROVISIONAL_LAT_DEG = 45.0
+GPS_ACCEL_BASELINE_S = 0.8  # the GPS acceleration of _track_gps_accel spans at least this
 
 
 def _pos(v: float) -> bool:
@@ -104,6 +106,7 @@ class RobustSettings:
     gps_reset_min_rejections: int = 5
     gps_reset_after_s: float = 5.0
     gps_timeout_s: float = 2.0  # no fused fix for longer: dead reckoning
+    gps_max_lag_s: float = 0.3  # a fix older than this at the filter horizon: not fused
     dead_reckoning_2d_s: float = 10.0  # <= 2D until then, NO_FIX after
     # --- heading
     mag_iron: MagIronCalibration = field(default_factory=MagIronCalibration)
@@ -121,12 +124,17 @@ class RobustSettings:
     heading_valid_max_std_rad: float = math.radians(5.0)
     # --- recovery (no state is final): persistent rejections, GPS yaw estimator
     mag_reject_reset_s: float = 5.0  # mag yaw gated continuously this long: yaw reset to it
+    restart_max_gps_accel_m_s2: float = 0.5  # tilt from the accelerometer after a gap below
     yaw_gsf: bool = True  # run the EKF-GSF yaw estimator on IMU + GPS velocity
     yaw_disagree_sigma: float = 3.0  # yaw sources disagree beyond this many combined sigmas
     yaw_disagree_min_rad: float = math.radians(15.0)  # ... and beyond this
     yaw_gsf_reset_s: float = 5.0  # state yaw disagrees with the GPS estimate this long: reset
     mag_inconsistent_after_s: float = 5.0  # mag disagrees with the GPS estimate: flagged
-    mag_consistent_after_s: float = 10.0  # ... agrees again this long: used again
+    # a single magnetometer heading (its noise is a degree or two) against the GPS estimate
+    mag_gsf_max_diff_rad: float = math.radians(10.0)
+    # agrees again this long: used again (a heading-dependent hard-iron error agrees at
+    # some headings: a lap of straights must not re-admit it)
+    mag_consistent_after_s: float = 60.0
     gsf_yaw_min_var_rad2: float = math.radians(3.0) ** 2  # floor of the reset yaw variance
     # --- rest detection, ZUPT, zero-rate update
     rest_window_s: float = 0.5
@@ -162,6 +170,7 @@ class RobustSettings:
             "gps_s_acc_default_m_s",
             "gps_min_std_m",
             "gps_reset_after_s",
+            "gps_max_lag_s",
             "gps_timeout_s",
             "dead_reckoning_2d_s",
             "mag_yaw_std_rad",
@@ -171,11 +180,13 @@ class RobustSettings:
             "course_init_yaw_std_rad",
             "heading_valid_max_std_rad",
             "mag_reject_reset_s",
+            "restart_max_gps_accel_m_s2",
             "yaw_disagree_sigma",
             "yaw_disagree_min_rad",
             "yaw_gsf_reset_s",
             "mag_inconsistent_after_s",
             "mag_consistent_after_s",
+            "mag_gsf_max_diff_rad",
             "gsf_yaw_min_var_rad2",
             "rest_window_s",
             "rest_gyro_std_rad_s",
@@ -364,7 +375,8 @@ class RobustNavigator(NavigatorCounters):
         self._n_att_restarts = self._n_yaw_resets_gps = self._n_yaw_resets_mag = 0
         self._yaw_reset_reason = ""  # non-empty: the yaw is being recovered (why)
         self._last_yaw_reset = ""
-        self._gsf = None  # GPS-velocity yaw estimator (EKF-GSF), when enabled
+        # GPS-velocity yaw estimator (EKF-GSF, ``fusion.yaw_gsf``), when enabled
+        self._gsf = YawGsf(YawGsfSettings()) if s.yaw_gsf else None
         self._t_mag_rej_ns: int | None = None  # start of a run of gated mag yaw updates
         self._t_mag_disagree_ns: int | None = None  # mag vs GPS yaw estimator
         self._t_mag_agree_ns: int | None = None
@@ -373,6 +385,8 @@ class RobustNavigator(NavigatorCounters):
         self._mag_inconsistent = False
         self._n_mag_inconsistent = 0
         self._n_vel_resets = 0
+        self._gps_vel_hist: deque = deque()  # (t_ns, vn, ve) of the newest fixes
+        self._gps_acc_m_s2: float | None = None  # see _track_gps_accel
 
     # ------------------------------------------------------------ status
     @property
@@ -473,8 +487,29 @@ class RobustNavigator(NavigatorCounters):
         if not position_fix_ok(fix, self._t_pos_in_ns):
             self._n_fix_rej += 1
             return
+        self._track_gps_accel(fix)
         self._t_pos_in_ns = fix.t_mono_ns
         self._push(fix.t_mono_ns - self._latency_ns, "gps", fix)
+
+    def _track_gps_accel(self, fix: GpsFix) -> None:
+        """|horizontal acceleration| between the two newest fixes with a velocity (at their
+        arrival: it stays current while the IMU is silent), for ``_restart_attitude``."""
+        horiz, _ = gps_velocity_ned(fix)
+        if horiz is None:
+            return
+        hist = self._gps_vel_hist
+        hist.append((fix.t_mono_ns, horiz[0], horiz[1]))
+        # a baseline of >= GPS_ACCEL_BASELINE_S: velocity noise / baseline stays small
+        while len(hist) > 2 and (fix.t_mono_ns - hist[1][0]) * _NS >= GPS_ACCEL_BASELINE_S:
+            hist.popleft()
+        t0, vn0, ve0 = hist[0]
+        dt = (fix.t_mono_ns - t0) * _NS
+        if dt > 3.0:  # a gap in the fixes: start again
+            hist.clear()
+            hist.append((fix.t_mono_ns, horiz[0], horiz[1]))
+            self._gps_acc_m_s2 = None
+        elif dt >= GPS_ACCEL_BASELINE_S:
+            self._gps_acc_m_s2 = math.hypot(horiz[0] - vn0, horiz[1] - ve0) / dt
 
     def _push(self, t_ns: int, kind: str, payload: object) -> None:
         self._seq += 1
@@ -517,6 +552,12 @@ class RobustNavigator(NavigatorCounters):
             self._rest.clear()
         elif dt > 0.0:
             ekf.predict(w, a, dt)
+            if self._gsf is not None:
+                bg, ba = ekf.bg, ekf.ba
+                self._gsf.predict(
+                    dt, ((w[0] - bg[0]) * dt, (w[1] - bg[1]) * dt, (w[2] - bg[2]) * dt),
+                    ((a[0] - ba[0]) * dt, (a[1] - ba[1]) * dt, (a[2] - ba[2]) * dt),
+                )
             self._aiding(t_ns, a, w)
         if not ekf.is_healthy():
             self._reset_filter("non-finite or exploded state")
@@ -671,6 +712,7 @@ class RobustNavigator(NavigatorCounters):
             roll = pitch = 0.0
         bg = self._cal.gyro_bias_rad_s if self._cal is not None else (0.0, 0.0, 0.0)
         self.ekf.reset(q=tuple(euler_to_quat(roll, pitch, 0.0)), bg=bg)
+        self._gsf_restart()
         self._att_needs_init = False
         self._heading_source = "none"
         self._rest.clear()
@@ -688,7 +730,10 @@ class RobustNavigator(NavigatorCounters):
         ba = ekf.ba
         f = (a[0] - ba[0], a[1] - ba[1], a[2] - ba[2])
         roll, pitch, yaw = quat_to_euler(np.array(ekf.q))
-        if abs(math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]) - self._g) < s.accel_reject_m_s2:
+        # |f| ~ g misses a horizontal acceleration (a 4 m/s^2 corner changes |f| by 0.8):
+        # the GPS velocity tells whether the vehicle accelerates; if so, keep the old tilt
+        quiet = self._gps_acc_m_s2 is None or self._gps_acc_m_s2 < s.restart_max_gps_accel_m_s2
+        if quiet and abs(math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]) - self._g) < s.accel_reject_m_s2:
             roll, pitch = roll_pitch_from_accel(f)
         ekf.flush_covariance()
         ekf.q = [float(x) for x in euler_to_quat(roll, pitch, yaw)]
@@ -700,6 +745,18 @@ class RobustNavigator(NavigatorCounters):
         ekf.P[ITH + 2, ITH + 2] = s.ekf.init_yaw_std_rad**2
         self._n_att_restarts += 1
         self._heading_lost(reason)
+        self._gsf_restart()  # its attitude bank missed the gap as well
+
+    def _gsf_restart(self) -> None:
+        """Restart the GPS yaw estimator with this filter's tilt: its own alignment takes
+        the first accelerometer sample within 0.9-1.1 g as gravity, which in a 4 m/s^2
+        corner is a 22 deg roll error its AHRS then takes many seconds to lose."""
+        if self._gsf is None:
+            return
+        self._gsf.reset()
+        r = rotmat_from_quat(*self.ekf.q)
+        g = self._g
+        self._gsf.align_tilt((-g * r[6], -g * r[7], -g * r[8]))  # R^T (0, 0, -g)
 
     def _heading_lost(self, reason: str) -> None:
         """The yaw is no longer trusted: no heading is reported until a source sets it again
@@ -820,7 +877,8 @@ class RobustNavigator(NavigatorCounters):
         if gsf is None:
             self._t_mag_disagree_ns = self._t_mag_agree_ns = None
             return
-        if self._yaw_disagrees(h_mag, gsf, s.mag_yaw_std_rad**2):
+        d = abs(wrap_pi(h_mag - gsf[0]))
+        if d > max(s.mag_gsf_max_diff_rad, s.yaw_disagree_sigma * math.sqrt(gsf[1])):
             self._t_mag_agree_ns = None
             if self._t_mag_disagree_ns is None:
                 self._t_mag_disagree_ns = t_ns
@@ -892,6 +950,12 @@ class RobustNavigator(NavigatorCounters):
         rl = rot @ np.asarray(lever, float)
         # the fix was measured at t_meas, the filter is at t_filt (<= one IMU period later)
         lag = 0.0 if self._t_filt_ns is None else max(0.0, (self._t_filt_ns - t_meas_ns) * _NS)
+        if lag > s.gps_max_lag_s and self._navigating:
+            # measured while the IMU was silent (a gap): fused at the first sample after it
+            # its position, velocity and course describe a vehicle that has moved and
+            # turned since; the fixes that follow are current
+            self._n_late += 1
+            return
         z = [z[i] + ekf.v[i] * lag for i in range(3)]
         use_down = alt is not None
 
@@ -1004,6 +1068,8 @@ class RobustNavigator(NavigatorCounters):
         accelerometer sample, position from the next fix)."""
         self._n_resets += 1
         self._reset_reason = reason
+        if self._gsf is not None:
+            self._gsf.reset()
         self._att_needs_init = True
         self._navigating = False
         self._heading_source = "none"

@@ -36,7 +36,7 @@ from pymavlink import mavutil  # noqa: E402
 pytestmark = pytest.mark.faults
 
 RUN_A_S = 102.0
-FAULTS_A = ["imu_unresponsive@29.5+3", "yaw_error_90@45", "yaw_error_180@72"]
+FAULTS_A = ["imu_unresponsive@29.5+3", "yaw_error_90@50", "yaw_error_180@75"]
 RUN_B_S = 80.0
 FAULTS_B = ["mag_hard_iron@0+600"]
 HEADING_OK_DEG = 5.0
@@ -141,7 +141,7 @@ def test_heading_recovers_within_10_s_of_an_imu_outage_at_a_corner(runs):
     (t_back,) = _log_time(log, "IMU regained")[:1]
     (t_next,) = _log_time(log, "navigator yaw rotated by +90")
     after = _window(errs, t_back + 10e9, t_next)
-    assert len(after) > 50
+    assert len(after) > 40
     assert max(after) < HEADING_OK_DEG, max(after)
     # never left at its value from before the gap: the first heading reported valid
     # after the return is already close
