@@ -107,10 +107,11 @@ class SimRun:
         return np.hypot(e[:, 0], e[:, 1])[np.asarray(self.gps_t_s, float) >= settle_t_s]
 
 
-def run_sim(nav, duration_s: float = 40.0, seed: int = 3, **vehicle_kwargs) -> SimRun:
+def run_sim(nav, duration_s: float = 40.0, seed: int = 3, hook=None, **vehicle_kwargs) -> SimRun:
     """Drive ``nav`` (any navigator with the PaperNavigator API) with the simulated vehicle
     for ``duration_s`` of simulated time (from the vehicle's time origin).
-    ``vehicle_kwargs`` go to ``SimVehicle`` (e.g. ``gps_errors=False``)."""
+    ``vehicle_kwargs`` go to ``SimVehicle`` (e.g. ``gps_errors=False``). ``hook(vehicle,
+    t_s)``, if given, runs every tick before the sensors are read (faults, probes)."""
     clk = [T_START_NS]
 
     def now() -> int:
@@ -137,6 +138,8 @@ def run_sim(nav, duration_s: float = 40.0, seed: int = 3, **vehicle_kwargs) -> S
     while clk[0] < t_end:
         clk[0] += TICK_NS
         tick += 1
+        if hook is not None:
+            hook(v, (clk[0] - v.t0_ns) / 1e9)
         for smp in drv.poll():
             if isinstance(smp, ImuSample):
                 nav.on_imu(smp.t_mono_ns, mount @ np.asarray(smp.accel_m_s2), mount @ np.asarray(smp.gyro_rad_s))

@@ -889,6 +889,8 @@ class RobustNavigator(NavigatorCounters):
                 yaw_var = self.ekf.yaw_std_rad() ** 2
                 if self._heading_source == "none" or self._yaw_disagrees(self.ekf.yaw_rad, gsf, yaw_var):
                     self._yaw_from_gsf("magnetometer disagrees with GPS")
+                else:  # the yaw is right (GPS velocity kept it): held by GPS from now on
+                    self._heading_source = "gps_yaw"
         else:
             self._t_mag_disagree_ns = None
             if self._t_mag_agree_ns is None:

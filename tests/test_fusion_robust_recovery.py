@@ -1,0 +1,121 @@
+"""No state is final (issue 11): the robust navigator recovers its own wrong yaw, in-process
+on the simulated car (``benchmarks.tennis_court.run_sim``: register-level IMU behind the
+real driver, NMEA GPS, a simulated clock), seeded. The same cases run on the real daemon
+process in ``test_faults_recovery.py``; here the magnetometer can be switched off, so the
+GPS-velocity yaw estimator (EKF-GSF) and the persistent-rejection resets are tested alone.
+
+The car (``car_drive``): rest to 9 s, accelerates to 15 m/s, corners at about 29-33 s,
+40-44 s, 62-66 s, 74-78 s, 96-100 s. Heading error = estimate yaw - simulator truth yaw.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks.tennis_court import run_sim
+from drivers.sim.faults import MAG_FAULT_HARD_IRON_UT
+from fusion.robust import RobustNavigator, RobustSettings
+
+HEADING_OK_DEG = 5.0
+
+
+class Probe:
+    """A run_sim hook: faults at their times, and (t_s, yaw error deg, heading_valid)
+    every 0.1 s of simulated time."""
+
+    def __init__(self, nav, actions):
+        self.nav = nav
+        self.actions = sorted(actions)  # [(t_s, callable(vehicle, nav))]
+        self.rows = []
+        self._next = 0.0
+
+    def __call__(self, v, t_s):
+        while self.actions and self.actions[0][0] <= t_s:
+            self.actions.pop(0)[1](v, self.nav)
+        if t_s >= self._next:
+            self._next = t_s + 0.1
+            est = self.nav.estimate()
+            if est is not None:
+                tr = v.truth_at(est.t_mono_ns)
+                err = math.degrees(abs(math.remainder(est.yaw_rad - tr.yaw_rad, 2 * math.pi)))
+                self.rows.append((t_s, err, est.heading_valid))
+
+    def errors(self, t_from, t_to):
+        return [e for t, e, _ in self.rows if t_from <= t < t_to]
+
+
+def _run(settings, actions, duration_s, seed=3):
+    nav = RobustNavigator(settings)
+    probe = Probe(nav, actions)
+    run_sim(nav, duration_s, seed=seed, hook=probe, scenario="car_drive", gps_rate_hz=10.0)
+    return nav, probe
+
+
+def _yaw_error(deg):
+    return lambda v, nav: nav.perturb_yaw(math.radians(deg))
+
+
+def _imu(flag):
+    return lambda v, nav: v.i2c_bus.set_unresponsive(flag)
+
+
+NO_MAG = RobustSettings(use_mag=False, gps_latency_s=0.0)
+
+
+@pytest.fixture(scope="module")
+def no_mag_run():
+    return _run(NO_MAG, [(29.5, _imu(True)), (32.5, _imu(False)),
+                         (50.0, _yaw_error(90.0)), (75.0, _yaw_error(180.0))], 100.0)
+
+
+def test_without_a_magnetometer_the_yaw_comes_from_gps(no_mag_run):
+    nav, probe = no_mag_run
+    # aligned while driving the first straight, right from then on
+    assert max(probe.errors(20.0, 29.0)) < HEADING_OK_DEG
+
+
+def test_imu_gap_at_a_corner_without_magnetometer(no_mag_run):
+    nav, probe = no_mag_run
+    after = probe.errors(42.5, 50.0)  # 10 s after the IMU's return
+    assert len(after) > 60 and max(after) < HEADING_OK_DEG, max(after)
+    assert nav.health.attitude_restarts == 1
+    # never a confident wrong yaw around the gap
+    valid = [e for t, e, ok in probe.rows if 32.5 <= t < 50.0 and ok]
+    assert valid and max(valid) < 10.0, max(valid)
+
+
+@pytest.mark.parametrize("t_fault,deg", [(50.0, 90.0), (75.0, 180.0)])
+def test_forced_yaw_error_without_magnetometer(no_mag_run, t_fault, deg):
+    nav, probe = no_mag_run
+    assert min(probe.errors(t_fault + 0.1, t_fault + 0.5)) > deg - 20  # corrupted
+    later = probe.errors(t_fault + 20.0, t_fault + 25.0)
+    assert len(later) > 40 and max(later) < HEADING_OK_DEG, max(later)
+
+
+def test_yaw_resets_are_counted(no_mag_run):
+    nav, _ = no_mag_run
+    h = nav.health
+    assert h.yaw_resets_gps >= 3 and h.yaw_resets_mag == 0  # gap, 90, 180
+    assert not h.yaw_recovering
+    assert h.gps_yaw_valid and abs(math.remainder(h.gps_yaw_rad - nav.ekf.yaw_rad, 2 * math.pi)) < 0.1
+
+
+def test_a_wrong_hard_iron_offset_is_flagged_and_gps_takes_the_heading():
+    def hard_iron(v, nav):
+        v.i2c_bus.mag.fault_hard_iron_ut = np.asarray(MAG_FAULT_HARD_IRON_UT, float)
+
+    nav, probe = _run(RobustSettings(gps_latency_s=0.0), [(0.0, hard_iron)], 70.0)
+    h = nav.health
+    assert h.mag_inconsistent and h.mag_inconsistent_count >= 1
+    assert h.heading_source == "gps_yaw"
+    late = probe.errors(30.0, 70.0)
+    assert len(late) > 300 and max(late) < HEADING_OK_DEG, max(late)
+
+
+def test_with_a_good_magnetometer_nothing_is_reset():
+    nav, probe = _run(RobustSettings(gps_latency_s=0.0), [], 70.0, seed=5)
+    h = nav.health
+    assert not h.mag_inconsistent and h.yaw_resets_gps == 0 and h.yaw_resets_mag == 0
+    assert h.heading_source == "mag"
+    assert max(probe.errors(12.0, 70.0)) < HEADING_OK_DEG
