@@ -107,10 +107,13 @@ class SimRun:
         return np.hypot(e[:, 0], e[:, 1])[np.asarray(self.gps_t_s, float) >= settle_t_s]
 
 
-def run_sim(nav, duration_s: float = 40.0, seed: int = 3, **vehicle_kwargs) -> SimRun:
+def run_sim(nav, duration_s: float = 40.0, seed: int = 3, on_estimate: Callable | None = None,
+            **vehicle_kwargs) -> SimRun:
     """Drive ``nav`` (any navigator with the PaperNavigator API) with the simulated vehicle
     for ``duration_s`` of simulated time (from the vehicle's time origin).
-    ``vehicle_kwargs`` go to ``SimVehicle`` (e.g. ``gps_errors=False``)."""
+    ``on_estimate(est, truth)`` (optional) sees every scored estimate with its
+    ``SimVehicle.truth_at`` sample (``benchmarks.consistency``).
+    ``vehicle_kwargs`` go to ``SimVehicle`` (e.g. ``gps_errors=False``, ``scenario``)."""
     clk = [T_START_NS]
 
     def now() -> int:
@@ -172,6 +175,8 @@ def run_sim(nav, duration_s: float = 40.0, seed: int = 3, **vehicle_kwargs) -> S
                     geodetic_to_ned(est.lat_deg, est.lon_deg, est.alt_msl_m, tr.lat_deg, tr.lon_deg, tr.alt_msl_m)
                 )
                 out.att_err_deg.append(_quat_angle_deg(est.quat_wxyz, tr.quat_wxyz))
+                if on_estimate is not None:
+                    on_estimate(est, tr)
     drv.close()
     return out
 

@@ -105,6 +105,10 @@ class RobustSettings:
     gps_reset_after_s: float = 5.0
     gps_timeout_s: float = 2.0  # no fused fix for longer: dead reckoning
     dead_reckoning_2d_s: float = 10.0  # <= 2D until then, NO_FIX after
+    # --- honest accuracy (docs/robust.md "Honest accuracy")
+    gps_accuracy_floor: float = 1.0  # reported pos std >= this x the fix's own h/v_acc (+ growth since)
+    gps_accuracy_floor_default: float = 0.5  # x gps_h/v_acc_default_m when the fix reports none
+    gps_latency_std_s: float = 0.05  # uncertainty of gps_latency_s: |v| and |a| times it add to the std
     # --- heading
     mag_iron: MagIronCalibration = field(default_factory=MagIronCalibration)
     quadrant: QuadrantCorrection = field(default_factory=QuadrantCorrection)
@@ -185,6 +189,10 @@ class RobustSettings:
         for name in ("gps_gate_prob", "mag_gate_prob", "gravity_gate_prob"):
             if not (0.5 < getattr(self, name) < 1.0):
                 raise ValueError(f"{name} must be in (0.5, 1)")
+        for name in ("gps_accuracy_floor", "gps_accuracy_floor_default", "gps_latency_std_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0")
         if self.gps_reset_min_rejections < 1 or self.mag_learn_samples < 1:
             raise ValueError("gps_reset_min_rejections and mag_learn_samples must be >= 1")
         if len(self.lever_arm_body_m) != 3 or not all(math.isfinite(v) for v in self.lever_arm_body_m):
@@ -328,6 +336,10 @@ class RobustNavigator(NavigatorCounters):
         self._pending_fix: GpsFix | None = None  # last fix seen while calibrating
         self._consec_rej = 0
         self._t_first_rej_ns: int | None = None
+        # honest accuracy: the receiver's own variance at the last fused fix (per axis NED)
+        # and diag P(position) right after it (``_honest_std``)
+        self._floor_var = [0.0, 0.0, 0.0]
+        self._p_at_fix = [0.0, 0.0, 0.0]
         # counters
         self._n_imu = self._n_rej = self._n_fix = self._n_fix_rej = self._n_resets = 0
         self._n_gaps = self._n_cal_restarts = self._n_mag = self._n_mag_rej = 0
@@ -794,6 +806,57 @@ class RobustNavigator(NavigatorCounters):
         self._n_fix += 1
         self._t_fused_ns = fix.t_mono_ns
         self._pos_fix_type = int(fix.fix_type)
+        self._mark_floor(fix)
+
+    def _mark_floor(self, fix: GpsFix) -> None:
+        """Remember the fix's own accuracy (the floor) and diag P(position) after it."""
+        s = self.settings
+        c, c0 = s.gps_accuracy_floor, s.gps_accuracy_floor_default
+        h = fix.h_acc_m
+        fh = (c * h) ** 2 if h is not None and math.isfinite(h) and h > 0 else (c0 * s.gps_h_acc_default_m) ** 2
+        self._floor_var[0] = self._floor_var[1] = fh / 2.0  # radial -> per axis
+        if fix.fix_type >= GpsFixType.FIX_3D and fix.alt_msl_m is not None:
+            va = fix.v_acc_m
+            self._floor_var[2] = (
+                (c * va) ** 2 if va is not None and math.isfinite(va) and va > 0 else (c0 * s.gps_v_acc_default_m) ** 2
+            )
+        self.ekf.flush_covariance()
+        P = self.ekf.P
+        self._p_at_fix = [float(P[0, 0]), float(P[1, 1]), float(P[2, 2])]
+
+    def _honest_std(self, v: list, q: list) -> tuple[tuple, tuple]:
+        """Reported position and velocity 1-sigma (NED): the filter's sqrt(diag P), but
+        never below the receiver's own accuracy at the last fused fix plus what P has
+        grown since (dead reckoning), plus the latency uncertainty times |v| (position)
+        and |a| (velocity). docs/robust.md "Honest accuracy"."""
+        s = self.settings
+        ekf = self.ekf
+        P = ekf.P
+        sl = s.gps_latency_std_s
+        a = self._accel_ned_now(q)
+        pos, vel = [], []
+        for i in range(3):
+            pii = float(P[i, i])
+            var = max(pii, self._floor_var[i] + max(0.0, pii - self._p_at_fix[i]))
+            pos.append(math.sqrt(max(0.0, var) + (sl * v[i]) ** 2))
+            vii = float(P[3 + i, 3 + i])
+            vel.append(math.sqrt(max(0.0, vii) + (sl * a[i]) ** 2))
+        return (pos[0], pos[1], pos[2]), (vel[0], vel[1], vel[2])
+
+    def _accel_ned_now(self, q: list) -> tuple[float, float, float]:
+        """Kinematic acceleration (NED) from the newest IMU sample and the bias estimate."""
+        if self._buf:
+            f = self._buf[-1][1]
+        else:
+            f = self._last_accel_filt
+        ba = self.ekf.ba
+        r = rotmat_from_quat(*q)
+        fx, fy, fz = f[0] - ba[0], f[1] - ba[1], f[2] - ba[2]
+        return (
+            r[0] * fx + r[1] * fy + r[2] * fz,
+            r[3] * fx + r[4] * fy + r[5] * fz,
+            r[6] * fx + r[7] * fy + r[8] * fz + self.ekf.g,
+        )
 
     # ------------------------------------------------------------ resets
     def _reset_filter(self, reason: str) -> None:
@@ -855,8 +918,7 @@ class RobustNavigator(NavigatorCounters):
         lat, lon, h = ned_to_geodetic(p[0], p[1], p[2], o[0], o[1], o[2])
         roll, pitch, yaw = quat_to_euler(np.array(q))
         yaw = wrap_pi(yaw)
-        pos_std = ekf.std(IP)
-        vel_std = ekf.std(IV)
+        pos_std, vel_std = self._honest_std(v, q)
         age_s = math.inf if self._t_fused_ns is None else (t - self._t_fused_ns) * _NS
         fix_type, dead = dead_reckoning_fix_type(
             self._pos_fix_type, age_s, s.gps_timeout_s, s.dead_reckoning_2d_s
