@@ -1,4 +1,4 @@
-"""Loosely coupled error-state EKF, 15 states (profile "robust").
+"""Loosely coupled error-state EKF, 15 states (17 with the IMU mount states; profile "robust").
 
 Nominal state (propagated with the IMU, full non-linear):
   ``p`` position NED (m) about a local origin, ``v`` velocity NED (m/s), ``q`` attitude
@@ -30,6 +30,15 @@ step, which matches the nominal trapezoid integration); the process noise is
 The covariance may be propagated every N IMU samples (``cov_predict_every_n``): the
 specific force is averaged over the batch and ``F`` built for the summed dt.
 
+Optional mount states (``EkfSettings.mount_states``, for the ground-vehicle non-holonomic
+constraint): the IMU -> vehicle misalignment, pitch and yaw (rad), nominal ``mount``, error
+states 15-16, random constants with a slow random walk. Only ``fuse_nonholonomic`` sees
+them: it constrains the velocity in *vehicle* axes ``C v_b`` with
+``C = Rz(yaw_m)^T Ry(pitch_m)^T`` (mount pitch +a: the IMU is pitched a nose-down against
+the vehicle). Its noise is ``var + |v|^2 nhc_angle_var`` (the velocity direction wanders
+from the vehicle axes by side slip and suspension pitch, an angle, so the velocity error
+scales with the speed).
+
 Updates: Joseph form ``P = (I-KH) P (I-KH)^T + K R K^T``, then symmetrised. Every update
 computes the normalised innovation squared ``NIS = y^T S^-1 y`` and refuses the update
 when NIS exceeds the gate (a chi-square quantile). After an accepted update the error is
@@ -48,8 +57,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-N_STATES = 15
+N_STATES = 15  # 17 with EkfSettings.mount_states (ErrorStateEkf.n)
 IP, IV, ITH, IBG, IBA = 0, 3, 6, 9, 12  # first index of each error-state block
+IMOUNT = 15  # mount pitch, yaw (only with mount_states)
 _NOT_YAW = np.array([0, 1, 2, 3, 4, 5, ITH, ITH + 1])  # p, v, tilt (no yaw, no biases)
 
 
@@ -114,6 +124,13 @@ class EkfSettings:
     max_gyro_bias_rad_s: float = 0.3  # bias clamp (MPU-9150 ZRO is +-20 dps = 0.35 rad/s)
     max_accel_bias_m_s2: float = 2.0
     cov_predict_every_n: int = 1  # propagate P every N IMU samples (1 kHz IMU: ~5-10)
+    # IMU -> vehicle mounting misalignment (pitch, yaw) as two more error states (17), used
+    # only by the non-holonomic constraint: a phone or box on a windshield mount is pitched
+    # by a few degrees, and "body v_y = v_z = 0" is then wrong by |v| * angle.
+    mount_states: bool = False
+    init_mount_std_rad: float = 0.1
+    mount_rw_rad_rthz: float = 1.0e-5  # slow random walk (a mount may settle)
+    max_mount_rad: float = 0.35
     max_pos_m: float = 1.0e7  # larger |p|: the state "exploded", reset
     max_vel_m_s: float = 500.0
     max_variance: float = 1.0e12  # larger diag(P): reset
@@ -135,6 +152,9 @@ class EkfSettings:
             "max_pos_m",
             "max_vel_m_s",
             "max_variance",
+            "init_mount_std_rad",
+            "mount_rw_rad_rthz",
+            "max_mount_rad",
         ):
             if not _pos(getattr(self, name)):
                 raise ValueError(f"{name} must be finite and > 0")
@@ -249,9 +269,12 @@ class ErrorStateEkf:
         self._sa2 = s.accel_noise_m_s2_rthz**2
         self._swg2 = s.gyro_bias_rw_rad_s2_rthz**2
         self._swa2 = s.accel_bias_rw_m_s3_rthz**2
-        self._F = np.eye(N_STATES)
-        self._I = np.eye(N_STATES)
-        self._qdiag_idx = np.arange(3, N_STATES)
+        self.n = N_STATES + (2 if s.mount_states else 0)
+        self._F = np.eye(self.n)
+        self._I = np.eye(self.n)
+        self._swm2 = s.mount_rw_rad_rthz**2
+        self.mount = [0.0, 0.0]  # IMU -> vehicle pitch, yaw (rad); kept over resets
+        self.nhc_angle_var = 0.0  # rad^2: velocity direction vs vehicle axes (NHC noise * |v|^2)
         self.g = 9.80665
         self.reset(q=(1.0, 0.0, 0.0, 0.0))
 
@@ -279,6 +302,8 @@ class ErrorStateEkf:
         d = [s.init_pos_std_m] * 3 + [s.init_vel_std_m_s] * 3
         d += [s.init_tilt_std_rad, s.init_tilt_std_rad, ys]
         d += [bgs] * 3 + [s.init_accel_bias_std_m_s2] * 3
+        if self.n > N_STATES:
+            d += [s.init_mount_std_rad] * 2
         self.P = np.diag(np.square(d))
         self._acc_n = 0
         self._acc_dt = 0.0
@@ -365,7 +390,9 @@ class ErrorStateEkf:
         F[0:3, 12:15] = mr * (0.5 * dt)
         P = F @ self.P @ F.T
         qd = P.flat  # add the diagonal process noise in place
-        n = N_STATES
+        n = self.n
+        for i in range(N_STATES, n):
+            qd[i * n + i] += self._swm2 * dt
         for i in range(3, 6):
             qd[i * n + i] += self._sa2 * dt
         for i in range(6, 9):
@@ -417,7 +444,7 @@ class ErrorStateEkf:
             return res
         K = PHt @ Sinv
         if correct_rows is not None:
-            keep = np.zeros(N_STATES, dtype=bool)
+            keep = np.zeros(self.n, dtype=bool)
             keep[correct_rows] = True
             K[~keep, :] = 0.0
         IKH = self._I - K @ H
@@ -436,6 +463,9 @@ class ErrorStateEkf:
             self.v[i] += d[3 + i]
             self.bg[i] = max(-s.max_gyro_bias_rad_s, min(s.max_gyro_bias_rad_s, self.bg[i] + d[9 + i]))
             self.ba[i] = max(-s.max_accel_bias_m_s2, min(s.max_accel_bias_m_s2, self.ba[i] + d[12 + i]))
+        if self.n > N_STATES:
+            mm = s.max_mount_rad
+            self.mount = [max(-mm, min(mm, self.mount[k] + d[N_STATES + k])) for k in range(2)]
         tx, ty, tz = d[6], d[7], d[8]
         ang = math.sqrt(tx * tx + ty * ty + tz * tz)
         if ang > 1e-15:
@@ -466,7 +496,7 @@ class ErrorStateEkf:
         r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
         rl = r @ np.asarray(lever_body_m, float)
         h = np.array(self.p) + rl
-        H = np.zeros((3, N_STATES))
+        H = np.zeros((3, self.n))
         H[:, 0:3] = np.eye(3)
         H[:, 6:9] = -_skew(*rl)
         y = np.asarray(z_ned_m, float) - h
@@ -492,7 +522,7 @@ class ErrorStateEkf:
         lev = np.asarray(lever_body_m, float)
         wl = np.cross(np.asarray(rate_body_rad_s, float), lev)
         rwl = r @ wl
-        H = np.zeros((3, N_STATES))
+        H = np.zeros((3, self.n))
         H[:, 3:6] = np.eye(3)
         H[:, 6:9] = -_skew(*rwl)
         H[:, 9:12] = r @ _skew(*lev)
@@ -505,19 +535,34 @@ class ErrorStateEkf:
         return self.update("gps_vel", y, H, R, gate, force=force, correct_rows=correct_rows)
 
     def fuse_nonholonomic(self, var_m2_s2: float, gate: float) -> UpdateResult:
-        """Ground vehicle constraint: zero lateral and vertical body velocity,
-        ``v_b = R^T v``, rows y, z; ``H_v = R^T``, ``H_theta = R^T [v]x``."""
+        """Ground vehicle constraint: zero lateral and vertical *vehicle* velocity,
+        ``v_veh = C v_b``, ``v_b = R^T v``, rows y, z; ``H_v = C R^T``,
+        ``H_theta = C R^T [v]x``. Without mount states ``C = I`` (vehicle = body);
+        with them ``C = Rz(yaw_m)^T Ry(pitch_m)^T`` and ``H_mount = dC/dm v_b``."""
         r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
         v = np.array(self.v)
-        H = np.zeros((2, N_STATES))
-        H[:, 3:6] = r.T[1:3]
-        H[:, 6:9] = (r.T @ _skew(*v))[1:3]
-        y = -(r.T @ v)[1:3]
-        return self.update("nhc", y, H, np.eye(2) * var_m2_s2, gate)
+        H = np.zeros((2, self.n))
+        rt = r.T
+        if self.n > N_STATES:
+            cp, sp = math.cos(self.mount[0]), math.sin(self.mount[0])
+            cy, sy = math.cos(self.mount[1]), math.sin(self.mount[1])
+            ryt = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
+            rzt = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])
+            dryt = np.array([[-sp, 0.0, -cp], [0.0, 0.0, 0.0], [cp, 0.0, -sp]])
+            drzt = np.array([[-sy, cy, 0.0], [-cy, -sy, 0.0], [0.0, 0.0, 0.0]])
+            vb = rt @ v
+            H[:, N_STATES] = (rzt @ dryt @ vb)[1:3]
+            H[:, N_STATES + 1] = (drzt @ ryt @ vb)[1:3]
+            rt = rzt @ ryt @ rt
+        H[:, 3:6] = rt[1:3]
+        H[:, 6:9] = (rt @ _skew(*v))[1:3]
+        y = -(rt @ v)[1:3]
+        var = var_m2_s2 + float(v @ v) * self.nhc_angle_var
+        return self.update("nhc", y, H, np.eye(2) * var, gate)
 
     def fuse_zero_velocity(self, var_m2_s2: float, gate: float) -> UpdateResult:
         """ZUPT: ``v = 0``."""
-        H = np.zeros((3, N_STATES))
+        H = np.zeros((3, self.n))
         H[:, 3:6] = np.eye(3)
         return self.update("zupt", -np.array(self.v), H, np.eye(3) * var_m2_s2, gate)
 
@@ -525,7 +570,7 @@ class ErrorStateEkf:
         self, gyro_body_rad_s: tuple[float, float, float], var_rad2_s2: float, gate: float
     ) -> UpdateResult:
         """Zero angular rate at rest (ZARU): the raw gyro measures the bias, ``h = bg``."""
-        H = np.zeros((3, N_STATES))
+        H = np.zeros((3, self.n))
         H[:, 9:12] = np.eye(3)
         y = np.asarray(gyro_body_rad_s, float) - np.array(self.bg)
         return self.update("zaru", y, H, np.eye(3) * var_rad2_s2, gate)
@@ -535,7 +580,7 @@ class ErrorStateEkf:
         only p and v (keeps the unobservable velocity bounded without touching attitude or
         biases); ``all_states`` lets it observe the tilt as well (a body that stays in
         place: handheld, or a vehicle waiting for GPS)."""
-        H = np.zeros((3, N_STATES))
+        H = np.zeros((3, self.n))
         H[:, 3:6] = np.eye(3)
         # all_states: everything but the yaw error (NED z), which linear accelerations
         # would otherwise "observe" through a zero velocity that is not true
@@ -551,7 +596,7 @@ class ErrorStateEkf:
         r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
         u = np.array([0.0, 0.0, -self.g])
         h = r.T @ u + np.array(self.ba)
-        H = np.zeros((3, N_STATES))
+        H = np.zeros((3, self.n))
         H[:, 6:9] = r.T @ _skew(*u)
         H[:, 12:15] = np.eye(3)
         y = np.asarray(accel_body_m_s2, float) - h
@@ -559,7 +604,7 @@ class ErrorStateEkf:
 
     def fuse_yaw(self, yaw_meas_rad: float, var_rad2: float, gate: float, kind: str = "mag_yaw") -> UpdateResult:
         """Scalar heading (ZYX yaw) measurement; innovation wrapped to (-pi, pi]."""
-        H = np.zeros((1, N_STATES))
+        H = np.zeros((1, self.n))
         H[0, 6:9] = quat_yaw_sensitivity(self.q)
         y = np.array([_wrap_pi(yaw_meas_rad - self.yaw_rad)])
         return self.update(kind, y, H, np.array([[var_rad2]]), gate)

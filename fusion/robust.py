@@ -44,6 +44,7 @@ Pure: timestamps come with the samples; no clock, no I/O, no globals.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 from collections import deque
@@ -141,6 +142,8 @@ class RobustSettings:
     gravity_in_dead_reckoning: bool = False  # vehicles accelerate: off by default
     nonholonomic_std_m_s: float | None = None  # ground vehicle: body v_y = v_z = 0; None: off
     nonholonomic_interval_s: float = 0.1
+    nonholonomic_mount_states: bool = True  # with the NHC: estimate the IMU mount pitch/yaw (17 states)
+    nonholonomic_angle_std_rad: float = 0.01  # velocity direction vs the vehicle axes (slip, squat): NHC var + (|v| x this)^2
     unaided_vel_std_m_s: float = 1.0  # waiting_gps pseudo-measurement sigma
     unaided_vel_corrects_attitude: bool = True  # the v = 0 pseudo-measurement also levels
 
@@ -189,7 +192,8 @@ class RobustSettings:
         for name in ("gps_gate_prob", "mag_gate_prob", "gravity_gate_prob"):
             if not (0.5 < getattr(self, name) < 1.0):
                 raise ValueError(f"{name} must be in (0.5, 1)")
-        for name in ("gps_accuracy_floor", "gps_accuracy_floor_default", "gps_latency_std_s"):
+        for name in ("gps_accuracy_floor", "gps_accuracy_floor_default", "gps_latency_std_s",
+                     "nonholonomic_angle_std_rad"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0")
@@ -289,7 +293,11 @@ class RobustNavigator(NavigatorCounters):
     def __init__(self, settings: RobustSettings | None = None) -> None:
         self.settings = settings or RobustSettings()
         s = self.settings
-        self.ekf = ErrorStateEkf(s.ekf)
+        ekf_settings = s.ekf
+        if s.nonholonomic_std_m_s is not None and s.nonholonomic_mount_states and not ekf_settings.mount_states:
+            ekf_settings = dataclasses.replace(ekf_settings, mount_states=True)
+        self.ekf = ErrorStateEkf(ekf_settings)
+        self.ekf.nhc_angle_var = s.nonholonomic_angle_std_rad**2
         self._g = s.gravity_m_s2 if s.gravity_m_s2 is not None else normal_gravity_m_s2(_PROVISIONAL_LAT_DEG, 0.0)
         self.ekf.g = self._g
         self._gate_pos = {k: chi2_ppf(s.gps_gate_prob, k) for k in (2, 3)}
@@ -966,7 +974,8 @@ class RobustNavigator(NavigatorCounters):
         return (b[0], b[1], b[2])
 
     def covariance(self) -> np.ndarray:
-        """A copy of the 15x15 error-state covariance (order: p, v, theta, bg, ba)."""
+        """A copy of the error-state covariance, 15x15 (order: p, v, theta, bg, ba), 17x17
+        with the mount states (then + mount pitch, yaw)."""
         self.ekf.flush_covariance()
         return self.ekf.P.copy()
 

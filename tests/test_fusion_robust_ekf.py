@@ -161,3 +161,49 @@ def test_rest_propagation_is_stationary():
     assert e.is_healthy()
     e.v[1] = math.inf
     assert not e.is_healthy()
+
+
+@pytest.mark.parametrize("mount", [False, True])
+def test_nonholonomic_H_matches_finite_differences(mount):
+    """Body (15 states) or vehicle frame with the IMU mount pitch/yaw states (17)."""
+    rng = np.random.default_rng(7)
+    e = ErrorStateEkf(EkfSettings(mount_states=mount))
+    e.reset(p=(1.0, 2.0, 3.0), v=(12.0, -3.0, 0.8), q=tuple(euler_to_quat(0.05, -0.07, 0.9)),
+            bg=(0.01, -0.02, 0.005), ba=(0.1, 0.0, -0.1))
+    e.mount = [0.06, -0.03] if mount else e.mount
+    A = rng.normal(0, 0.1, (e.n, e.n))
+    e.P = e.P + A @ A.T
+    e.nhc_angle_var = 1e-4
+    r = e.fuse_nonholonomic(0.04, -1.0)
+    assert not r.accepted
+    H, y0 = e.H_last.copy(), np.array(r.innovation)
+    assert H.shape == (2, e.n)
+    eps = 1e-6
+    for i in range(e.n):
+        c = copy.deepcopy(e)
+        dx = np.zeros(e.n)
+        dx[i] = eps
+        c._inject(dx)
+        dy = (np.array(c.fuse_nonholonomic(0.04, -1.0).innovation) - y0) / eps
+        np.testing.assert_allclose(-dy, H[:, i], atol=1e-4, err_msg=f"column {i}")
+
+
+def test_mount_states_learn_a_pitched_imu():
+    """A car driving straight at 15 m/s with the IMU pitched 4 deg nose-down against the
+    vehicle: the velocity in body axes has v_z = +|v| sin 4 deg. The NHC with the mount
+    states learns that angle (convention: mount pitch +a = IMU pitched a nose-down against
+    the vehicle) from GPS velocity and keeps the vertical velocity right."""
+    a = math.radians(4.0)
+    e = ErrorStateEkf(EkfSettings(mount_states=True))
+    q = euler_to_quat(0.0, -a, 0.0)  # body pitched -4 deg, the vehicle (velocity) level
+    e.reset(q=tuple(q), v=(15.0, 0.0, 0.0))
+    g = 9.80665
+    f_body = np.array(Rotation.from_quat([q[1], q[2], q[3], q[0]]).inv().apply([0.0, 0.0, -g]))
+    for k in range(3000):  # 30 s at 100 Hz
+        e.predict((0.0, 0.0, 0.0), tuple(f_body), 0.01)
+        if k % 10 == 0:
+            e.fuse_nonholonomic(0.04, math.inf)
+        if k % 20 == 0:
+            e.fuse_velocity((15.0, 0.0, 0.0), (0.01, 0.01, 0.01), math.inf)
+    assert e.mount[0] == pytest.approx(a, abs=math.radians(0.5)), math.degrees(e.mount[0])
+    assert abs(e.v[2]) < 0.05
