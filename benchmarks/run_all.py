@@ -5,14 +5,16 @@
 Runs ``benchmarks.speed``, ``benchmarks.daemon_load`` (100 Hz and 1 kHz IMU, 10 Hz GPS),
 ``benchmarks.latency`` (same rates), ``benchmarks.replay_speed`` (``companion replay``
 throughput over a 10-minute 100 Hz log made at accelerated time; marked "not available"
-if ``companion replay --help`` does not exit 0) and, when their data are present under
-/work/shared/datasets, the accuracy benchmarks ``benchmarks.attitude_broad`` and
-``benchmarks.comma2k19``.
+if ``companion replay --help`` does not exit 0), ``benchmarks.consistency`` (reported
+accuracy against the real error: simulated scenarios x seeds, and comma2k19 when present)
+and, when their data are present under /work/shared/datasets, the accuracy benchmarks
+``benchmarks.attitude_broad`` and ``benchmarks.comma2k19``.
 
 Each row: name, value, unit, target, pass/fail ("-" when the issue sets no target), and
 the command that reproduces it. Full (default): daemon runs of 30 s, latency runs of
-20 s, 5 speed repetitions, a 10-minute replay log timed twice; ``--quick``: 10 s, 10 s,
-3 repetitions, a 2-minute replay log timed once, one BROAD trial. Both finish well
+20 s, 5 speed repetitions, a 10-minute replay log timed twice, consistency over 5 seeds x
+180 s; ``--quick``: 10 s, 10 s, 3 repetitions, a 2-minute replay log timed once, one BROAD
+trial, consistency over 2 seeds x 90 s. Both finish well
 under 10 minutes on a 2-core machine (full: ~5 min, of which replay ~1.5).
 """
 
@@ -168,13 +170,58 @@ def accuracy_rows(quick: bool) -> tuple[list[dict], dict]:
         shown = f"{PY} -m benchmarks.comma2k19 {c2k}"
         for x in recs:
             if x.get("estimator") in ("paper", "robust", "gps_only"):
+                rms_tgt = x["estimator"] == "robust" and x["scenario"] == "outage_0s"
                 rows.append(_row(f"comma2k19 {x['scenario']} {x['estimator']} horizontal RMS", x.get("rms_m"), "m",
+                                 f"<= {COMMA_RMS_TARGET_M:g}" if rms_tgt else "-",
+                                 (x.get("rms_m") or 1e9) <= COMMA_RMS_TARGET_M if rms_tgt else None,
                                  cmd=shown, note=f"max {x.get('max_m')} m"))
+            tgt = COMMA_MAX_TARGETS_M.get(x.get("scenario"))
+            if x.get("estimator") == "robust" and tgt is not None:
+                m = x.get("max_m")
+                rows.append(_row(f"comma2k19 {x['scenario']} robust horizontal max", m, "m", f"<= {tgt:g}",
+                                 m is not None and m <= tgt, shown,
+                                 f"max inside the outage {x.get('max_in_outage_m')} m"))
         if p.returncode != 0:
             rows.append(_row("comma2k19", None, "", cmd=shown, note="failed: " + p.stderr.strip()[-200:]))
     else:
         rows.append(_row("comma2k19", None, "", note="data not present: skipped"))
     return rows, out
+
+
+COMMA_MAX_TARGETS_M = {"outage_10s": 5.0, "outage_30s": 25.0}  # comma2k19 robust max error
+COMMA_RMS_TARGET_M = 1.48  # no outage: GPS-only RMS at the fixes
+
+
+def consistency_rows(quick: bool) -> tuple[list[dict], list[dict]]:
+    """``benchmarks.consistency``: per scenario (seeds pooled) the fraction of epochs with
+    horizontal error <= 2x the reported accuracy (>= 95 %) and the median reported over
+    the RMS error (<= 3); speed and vertical as notes."""
+    from benchmarks import consistency
+
+    seeds, dur = ((0, 1), 90.0) if quick else ((0, 1, 2, 3, 4), 180.0)
+    c2k = DATA / "comma2k19_example1"
+    res = consistency.run(seeds=seeds, duration_s=dur, comma_dir=str(c2k) if c2k.is_dir() else None)
+    cmd = f"{PY} -m benchmarks.consistency --seeds {','.join(map(str, seeds))} --duration {dur:g}"
+    rows = []
+    for r in res:
+        if r["seed"] not in ("all", "-"):
+            continue
+        h, v, sp = r["horizontal"], r["vertical"], r["speed"]
+        sc = r["scenario"]
+        if h is None:
+            rows.append(_row(f"consistency {sc}", None, "", cmd=cmd, note="no epochs"))
+            continue
+        gated = "outage" not in sc  # the outage runs are shown, the targets are on the others
+        note = (f"<=1x {h['within_1x']}; vertical <=2x {v['within_2x'] if v else '-'}, "
+                f"speed <=2x {sp['within_2x'] if sp else '-'} (median/RMS {sp['median_over_rms'] if sp else '-'})")
+        rows.append(_row(f"consistency {sc}: horizontal error <= 2x reported", h["within_2x"], "fraction",
+                         ">= 0.95" if gated else "-", h["within_2x"] >= consistency.H_2X_TARGET if gated else None,
+                         cmd, note))
+        mr = h["median_over_rms"]
+        rows.append(_row(f"consistency {sc}: median reported h_acc / RMS error", mr, "x",
+                         "<= 3" if gated else "-", (mr is not None and mr <= 3.0) if gated else None, cmd,
+                         f"median {h['median_reported']} m, RMS {h['rms_error']} m"))
+    return rows, res
 
 
 def replay_rows(quick: bool, res: dict | None = None) -> tuple[list[dict], dict]:
@@ -263,7 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     raw: dict = {}
     for key, fn in (("speed", lambda: speed_rows(reps)), ("daemon_load", lambda: load_rows(load_s)),
                     ("latency", lambda: latency_rows(lat_s)), ("replay", lambda: replay_rows(args.quick)),
-                    ("accuracy", lambda: accuracy_rows(args.quick))):
+                    ("accuracy", lambda: accuracy_rows(args.quick)),
+                    ("consistency", lambda: consistency_rows(args.quick))):
         print(f"[run_all] {key} ...", file=sys.stderr, flush=True)
         try:
             rr, raw[key] = fn()
