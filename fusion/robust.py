@@ -35,6 +35,17 @@ GPS course once the ground speed exceeds ``course_init_min_speed_m_s`` (assumes 
 motion, no side slip): yaw error state reset, velocity and position reset to the fix.
 Until the heading is aligned, GPS updates correct only position and velocity.
 
+Reported accuracy (``estimate()``: ``pos_std_ned_m``, ``vel_std_ned_m_s``, hence every
+accuracy the daemon sends): not sqrt(diag P) alone, which falls far below the real error
+because the receiver's error is correlated over tens of seconds and every fix is fused as
+white noise; ``_honest_std`` floors it at the receiver's own accuracy of the last fused fix
+plus the growth of P since (dead reckoning) and adds the latency uncertainty
+(``gps_latency_std_s``) times |v| and |a| (docs/robust.md "Honest accuracy").
+
+Ground vehicles (``nonholonomic_std_m_s``): the constraint is in vehicle axes with the IMU
+mount pitch/yaw estimated (17 states, ``nonholonomic_mount_states``), its noise growing
+with |v| (``nonholonomic_angle_std_rad``).
+
 Phases (``NavStatus.phase``): ``"calibrating"`` (rest window), ``"waiting_gps"`` (attitude
 runs, no position; a weak zero-velocity pseudo-measurement bounds the unobservable
 velocity), ``"navigating"`` (origin and position from a fix; ``estimate()`` returns).
@@ -140,7 +151,7 @@ class RobustSettings:
     gravity_gate_prob: float = 0.9999
     gravity_when_aided: bool = False  # GPS velocity observes tilt better
     gravity_in_dead_reckoning: bool = False  # vehicles accelerate: off by default
-    nonholonomic_std_m_s: float | None = None  # ground vehicle: body v_y = v_z = 0; None: off
+    nonholonomic_std_m_s: float | None = None  # ground vehicle: vehicle-axis v_y = v_z = 0; None: off
     nonholonomic_interval_s: float = 0.1
     nonholonomic_mount_states: bool = True  # with the NHC: estimate the IMU mount pitch/yaw (17 states)
     nonholonomic_angle_std_rad: float = 0.01  # velocity direction vs the vehicle axes (slip, squat): NHC var + (|v| x this)^2
