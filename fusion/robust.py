@@ -35,6 +35,17 @@ GPS course once the ground speed exceeds ``course_init_min_speed_m_s`` (assumes 
 motion, no side slip): yaw error state reset, velocity and position reset to the fix.
 Until the heading is aligned, GPS updates correct only position and velocity.
 
+Reported accuracy (``estimate()``: ``pos_std_ned_m``, ``vel_std_ned_m_s``, hence every
+accuracy the daemon sends): not sqrt(diag P) alone, which falls far below the real error
+because the receiver's error is correlated over tens of seconds and every fix is fused as
+white noise; ``_honest_std`` floors it at the receiver's own accuracy of the last fused fix
+plus the growth of P since (dead reckoning) and adds the latency uncertainty
+(``gps_latency_std_s``) times |v| and |a| (docs/robust.md "Honest accuracy").
+
+Ground vehicles (``nonholonomic_std_m_s``): the constraint is in vehicle axes with the IMU
+mount pitch/yaw estimated (17 states, ``nonholonomic_mount_states``), its noise growing
+with |v| (``nonholonomic_angle_std_rad``).
+
 Phases (``NavStatus.phase``): ``"calibrating"`` (rest window), ``"waiting_gps"`` (attitude
 runs, no position; a weak zero-velocity pseudo-measurement bounds the unobservable
 velocity), ``"navigating"`` (origin and position from a fix; ``estimate()`` returns).
@@ -44,6 +55,7 @@ Pure: timestamps come with the samples; no clock, no I/O, no globals.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 from collections import deque
@@ -108,6 +120,10 @@ class RobustSettings:
     gps_timeout_s: float = 2.0  # no fused fix for longer: dead reckoning
     gps_max_lag_s: float = 0.3  # a fix older than this at the filter horizon: not fused
     dead_reckoning_2d_s: float = 10.0  # <= 2D until then, NO_FIX after
+    # --- honest accuracy (docs/robust.md "Honest accuracy")
+    gps_accuracy_floor: float = 1.0  # reported pos std >= this x the fix's own h/v_acc (+ growth since)
+    gps_accuracy_floor_default: float = 0.5  # x gps_h/v_acc_default_m when the fix reports none
+    gps_latency_std_s: float = 0.05  # uncertainty of gps_latency_s: |v| and |a| times it add to the std
     # --- heading
     mag_iron: MagIronCalibration = field(default_factory=MagIronCalibration)
     quadrant: QuadrantCorrection = field(default_factory=QuadrantCorrection)
@@ -152,8 +168,10 @@ class RobustSettings:
     gravity_gate_prob: float = 0.9999
     gravity_when_aided: bool = False  # GPS velocity observes tilt better
     gravity_in_dead_reckoning: bool = False  # vehicles accelerate: off by default
-    nonholonomic_std_m_s: float | None = None  # ground vehicle: body v_y = v_z = 0; None: off
+    nonholonomic_std_m_s: float | None = None  # ground vehicle: vehicle-axis v_y = v_z = 0; None: off
     nonholonomic_interval_s: float = 0.1
+    nonholonomic_mount_states: bool = True  # with the NHC: estimate the IMU mount pitch/yaw (17 states)
+    nonholonomic_angle_std_rad: float = 0.01  # velocity direction vs the vehicle axes (slip, squat): NHC var + (|v| x this)^2
     unaided_vel_std_m_s: float = 1.0  # waiting_gps pseudo-measurement sigma
     unaided_vel_corrects_attitude: bool = True  # the v = 0 pseudo-measurement also levels
 
@@ -212,6 +230,11 @@ class RobustSettings:
         for name in ("gps_gate_prob", "mag_gate_prob", "gravity_gate_prob"):
             if not (0.5 < getattr(self, name) < 1.0):
                 raise ValueError(f"{name} must be in (0.5, 1)")
+        for name in ("gps_accuracy_floor", "gps_accuracy_floor_default", "gps_latency_std_s",
+                     "nonholonomic_angle_std_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0")
         if self.gps_reset_min_rejections < 1 or self.mag_learn_samples < 1:
             raise ValueError("gps_reset_min_rejections and mag_learn_samples must be >= 1")
         if len(self.lever_arm_body_m) != 3 or not all(math.isfinite(v) for v in self.lever_arm_body_m):
@@ -318,7 +341,11 @@ class RobustNavigator(NavigatorCounters):
     def __init__(self, settings: RobustSettings | None = None) -> None:
         self.settings = settings or RobustSettings()
         s = self.settings
-        self.ekf = ErrorStateEkf(s.ekf)
+        ekf_settings = s.ekf
+        if s.nonholonomic_std_m_s is not None and s.nonholonomic_mount_states and not ekf_settings.mount_states:
+            ekf_settings = dataclasses.replace(ekf_settings, mount_states=True)
+        self.ekf = ErrorStateEkf(ekf_settings)
+        self.ekf.nhc_angle_var = s.nonholonomic_angle_std_rad**2
         self._g = s.gravity_m_s2 if s.gravity_m_s2 is not None else normal_gravity_m_s2(_PROVISIONAL_LAT_DEG, 0.0)
         self.ekf.g = self._g
         self._gate_pos = {k: chi2_ppf(s.gps_gate_prob, k) for k in (2, 3)}
@@ -365,6 +392,10 @@ class RobustNavigator(NavigatorCounters):
         self._pending_fix: GpsFix | None = None  # last fix seen while calibrating
         self._consec_rej = 0
         self._t_first_rej_ns: int | None = None
+        # honest accuracy: the receiver's own variance at the last fused fix (per axis NED)
+        # and diag P(position) right after it (``_honest_std``)
+        self._floor_var = [0.0, 0.0, 0.0]
+        self._p_at_fix = [0.0, 0.0, 0.0]
         # counters
         self._n_imu = self._n_rej = self._n_fix = self._n_fix_rej = self._n_resets = 0
         self._n_gaps = self._n_cal_restarts = self._n_mag = self._n_mag_rej = 0
@@ -1063,6 +1094,57 @@ class RobustNavigator(NavigatorCounters):
         self._n_fix += 1
         self._t_fused_ns = fix.t_mono_ns
         self._pos_fix_type = int(fix.fix_type)
+        self._mark_floor(fix)
+
+    def _mark_floor(self, fix: GpsFix) -> None:
+        """Remember the fix's own accuracy (the floor) and diag P(position) after it."""
+        s = self.settings
+        c, c0 = s.gps_accuracy_floor, s.gps_accuracy_floor_default
+        h = fix.h_acc_m
+        fh = (c * h) ** 2 if h is not None and math.isfinite(h) and h > 0 else (c0 * s.gps_h_acc_default_m) ** 2
+        self._floor_var[0] = self._floor_var[1] = fh / 2.0  # radial -> per axis
+        if fix.fix_type >= GpsFixType.FIX_3D and fix.alt_msl_m is not None:
+            va = fix.v_acc_m
+            self._floor_var[2] = (
+                (c * va) ** 2 if va is not None and math.isfinite(va) and va > 0 else (c0 * s.gps_v_acc_default_m) ** 2
+            )
+        self.ekf.flush_covariance()
+        P = self.ekf.P
+        self._p_at_fix = [float(P[0, 0]), float(P[1, 1]), float(P[2, 2])]
+
+    def _honest_std(self, v: list, q: list) -> tuple[tuple, tuple]:
+        """Reported position and velocity 1-sigma (NED): the filter's sqrt(diag P), but
+        never below the receiver's own accuracy at the last fused fix plus what P has
+        grown since (dead reckoning), plus the latency uncertainty times |v| (position)
+        and |a| (velocity). docs/robust.md "Honest accuracy"."""
+        s = self.settings
+        ekf = self.ekf
+        P = ekf.P
+        sl = s.gps_latency_std_s
+        a = self._accel_ned_now(q)
+        pos, vel = [], []
+        for i in range(3):
+            pii = float(P[i, i])
+            var = max(pii, self._floor_var[i] + max(0.0, pii - self._p_at_fix[i]))
+            pos.append(math.sqrt(max(0.0, var) + (sl * v[i]) ** 2))
+            vii = float(P[3 + i, 3 + i])
+            vel.append(math.sqrt(max(0.0, vii) + (sl * a[i]) ** 2))
+        return (pos[0], pos[1], pos[2]), (vel[0], vel[1], vel[2])
+
+    def _accel_ned_now(self, q: list) -> tuple[float, float, float]:
+        """Kinematic acceleration (NED) from the newest IMU sample and the bias estimate."""
+        if self._buf:
+            f = self._buf[-1][1]
+        else:
+            f = self._last_accel_filt
+        ba = self.ekf.ba
+        r = rotmat_from_quat(*q)
+        fx, fy, fz = f[0] - ba[0], f[1] - ba[1], f[2] - ba[2]
+        return (
+            r[0] * fx + r[1] * fy + r[2] * fz,
+            r[3] * fx + r[4] * fy + r[5] * fz,
+            r[6] * fx + r[7] * fy + r[8] * fz + self.ekf.g,
+        )
 
     # ------------------------------------------------------------ resets
     def _reset_filter(self, reason: str) -> None:
@@ -1126,8 +1208,7 @@ class RobustNavigator(NavigatorCounters):
         lat, lon, h = ned_to_geodetic(p[0], p[1], p[2], o[0], o[1], o[2])
         roll, pitch, yaw = quat_to_euler(np.array(q))
         yaw = wrap_pi(yaw)
-        pos_std = ekf.std(IP)
-        vel_std = ekf.std(IV)
+        pos_std, vel_std = self._honest_std(v, q)
         age_s = math.inf if self._t_fused_ns is None else (t - self._t_fused_ns) * _NS
         fix_type, dead = dead_reckoning_fix_type(
             self._pos_fix_type, age_s, s.gps_timeout_s, s.dead_reckoning_2d_s
@@ -1183,7 +1264,8 @@ class RobustNavigator(NavigatorCounters):
         return (b[0], b[1], b[2])
 
     def covariance(self) -> np.ndarray:
-        """A copy of the 15x15 error-state covariance (order: p, v, theta, bg, ba)."""
+        """A copy of the error-state covariance, 15x15 (order: p, v, theta, bg, ba), 17x17
+        with the mount states (then + mount pitch, yaw)."""
         self.ekf.flush_covariance()
         return self.ekf.P.copy()
 
