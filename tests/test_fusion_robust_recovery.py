@@ -28,6 +28,7 @@ class Probe:
         self.nav = nav
         self.actions = sorted(actions)  # [(t_s, callable(vehicle, nav))]
         self.rows = []
+        self.restarts = []  # (t_s, health.attitude_restarts)
         self._next = 0.0
 
     def __call__(self, v, t_s):
@@ -40,6 +41,7 @@ class Probe:
                 tr = v.truth_at(est.t_mono_ns)
                 err = math.degrees(abs(math.remainder(est.yaw_rad - tr.yaw_rad, 2 * math.pi)))
                 self.rows.append((t_s, err, est.heading_valid))
+                self.restarts.append((t_s, self.nav.health.attitude_restarts))
 
     def errors(self, t_from, t_to):
         return [e for t, e, _ in self.rows if t_from <= t < t_to]
@@ -119,3 +121,29 @@ def test_with_a_good_magnetometer_nothing_is_reset():
     assert not h.mag_inconsistent and h.yaw_resets_gps == 0 and h.yaw_resets_mag == 0
     assert h.heading_source == "mag"
     assert max(probe.errors(12.0, 70.0)) < HEADING_OK_DEG
+
+
+def test_heading_is_not_reported_while_recovering_or_too_uncertain():
+    """GPS_INPUT.yaw carries a heading only when ``heading_valid``: the yaw's 1-sigma below
+    ``fusion.heading_max_std_deg`` and no recovery in progress."""
+    import dataclasses
+
+    from companion.config import Config
+    from companion.daemon import make_navigator
+    from mavlink_bridge.messages import CDEG_UNKNOWN, gps_input_fields
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, heading_max_std_deg=0.5))
+    strict = make_navigator(cfg)
+    assert strict.settings.heading_valid_max_std_rad == pytest.approx(math.radians(0.5))
+    nav, probe = _run(NO_MAG, [(29.5, _imu(True)), (32.5, _imu(False))], 40.0)
+    # right after the IMU's return (the attitude restarted) no heading is claimed until a
+    # source sets it again
+    t_restart = min(t for t, n in probe.restarts if n >= 1)
+    assert not any(ok for t, _, ok in probe.rows if t_restart <= t < t_restart + 0.2)
+    est = nav.estimate()
+    assert est.heading_valid and est.yaw_std_rad < math.radians(5.0)
+    assert gps_input_fields(est, 0)["yaw"] != CDEG_UNKNOWN
+    nav._heading_lost("test")  # noqa: SLF001 - a recovery in progress
+    est = nav.estimate()
+    assert not est.heading_valid and gps_input_fields(est, 0)["yaw"] == CDEG_UNKNOWN
