@@ -127,10 +127,10 @@ _CHOICES: dict[str, tuple] = {
     "fusion.declination_source": ("configured", "wmm"),
     "mavlink.profile": ("ardupilot", "px4", "standalone"),
     "imu.accel_range_g": (2, 4, 8, 16),
+    "imu.address": (0x68, 0x69),  # the MPU-9150's AD0 low / high
     "imu.gyro_range_dps": (250, 500, 1000, 2000),
 }
 _RANGES: dict[str, tuple[float, float]] = {
-    "imu.address": (0x03, 0x77),
     "imu.dlpf_cfg": (0, 6),
     "imu.sample_rate_hz": (4.0, 1000.0),
     "imu.mag_rate_hz": (1.0, 100.0),
@@ -233,6 +233,9 @@ def _check_semantics(cfg: Config) -> None:
 
     if cfg.version != CONFIG_VERSION:
         raise ConfigError("version", f"this daemon reads config version {CONFIG_VERSION}, got {cfg.version}")
+    problem = imu_rate_problem(cfg.imu.sample_rate_hz, cfg.imu.dlpf_cfg)
+    if problem is not None:
+        raise ConfigError("imu.sample_rate_hz", problem)
     if cfg.imu.mounting not in MOUNTINGS:
         raise ConfigError("imu.mounting", f"unknown mounting {cfg.imu.mounting!r} (known: {', '.join(sorted(MOUNTINGS))})")
     if cfg.gps.baudrate != 0 and not 1200 <= cfg.gps.baudrate <= 921600:
@@ -253,16 +256,13 @@ def _check_semantics(cfg: Config) -> None:
             f"(use >= {cfg.imu.sample_rate_hz / MAX_READ_BATCH_SAMPLES:.1f} Hz)"))
     if not cfg.mavlink.endpoints:
         raise ConfigError("mavlink.endpoints", "at least one endpoint is required")
-    from mavlink_bridge.config import parse_endpoint_config
+    from mavlink_bridge.config import parse_endpoint_config, parse_endpoint_url
 
     for i, ep in enumerate(cfg.mavlink.endpoints):
-        if isinstance(ep, dict):
-            try:
-                parse_endpoint_config(ep)
-            except ValueError as exc:
-                raise ConfigError(f"mavlink.endpoints[{i}]", str(exc)) from None
-        elif not ep.strip():
-            raise ConfigError(f"mavlink.endpoints[{i}]", "empty endpoint")
+        try:
+            parse_endpoint_config(ep) if isinstance(ep, dict) else parse_endpoint_url(ep)
+        except ValueError as exc:
+            raise ConfigError(f"mavlink.endpoints[{i}]", str(exc)) from None
     sid = cfg.mavlink.system_id
     if isinstance(sid, str) and sid != "auto":
         raise ConfigError("mavlink.system_id", f"expected 1..255 or \"auto\", got {sid!r}")
@@ -270,6 +270,20 @@ def _check_semantics(cfg: Config) -> None:
         raise ConfigError("mavlink.system_id", f"{sid!r} is outside [1, 255]")
     if cfg.mavlink.require_signed and not cfg.mavlink.signing_key:
         raise ConfigError("mavlink.require_signed", "needs mavlink.signing_key")
+
+
+def imu_rate_problem(rate_hz: float, dlpf_cfg: int = 3) -> str | None:
+    """Why the MPU-9150 cannot sample at ``rate_hz`` (its gyro output rate divided by
+    1 + SMPLRT_DIV, an integer 0..255: 1 kHz with the DLPF on, 8 kHz with DLPF_CFG 0),
+    with the nearest rates it can; None if it can. Not rounded: the timestamps and the
+    fusion step follow the configured rate, so it must be the one the chip runs at."""
+    from drivers.mpu9150 import Mpu9150Config
+
+    try:
+        Mpu9150Config(sample_rate_hz=rate_hz, dlpf_cfg=dlpf_cfg)
+    except ValueError as exc:
+        return str(exc).removeprefix("sample_rate_hz ")
+    return None
 
 
 def config_from_dict(data: dict) -> Config:

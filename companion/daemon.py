@@ -31,7 +31,7 @@ import numpy as np
 
 from companion import __version__
 from companion.config import Config
-from companion.health import HealthMonitor
+from companion.health import EndpointHealth, HealthMonitor
 from drivers.gps_time import utc_to_gps_week_ms
 from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
 from fusion.frames import mounting_matrix
@@ -66,6 +66,9 @@ class RunSummary:
     rms_pos_err_m: float | None = None
     max_att_err_deg: float | None = None
     nav_phase: str = ""
+    endpoints: list[str] = field(default_factory=list)  # MAVLink endpoint names
+    # endpoint name -> (why it was down at the end, failed open attempts)
+    endpoint_problems: dict[str, tuple[str, int]] = field(default_factory=dict)
 
 
 def quat_angle_deg(q1, q2) -> float:
@@ -397,9 +400,12 @@ class Daemon:
         next_wd = t_start
         next_truth = t_start
         last_sent: dict[str, int] = {}
+        s = self.summary
         score = TruthScore() if self.sim is not None else None
         hcfg = self.cfg.health
         health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start)
+        links = self.links = EndpointHealth()
+        s.endpoints = [ep.name for ep in bridge.endpoints]
         next_health = t_start
         if self.calibration is None:
             log.warning("calibration missing: %s", self.calibration_error)
@@ -410,7 +416,6 @@ class Daemon:
         last_fix: list = [None]  # the latest fix with a position (GPS-only degraded mode)
         fix_meta = FixMeta()
         feed = NavigatorFeed.for_config(nav, self._maps, self.cfg)
-        s = self.summary
         steps_at_tick = 0  # feed.imu_steps at the last bridge tick
         to_record: list = []  # raw samples fed since the last tick: (write, sample, recv_ns)
 
@@ -532,6 +537,8 @@ class Daemon:
                         counters=nav_event_counters(nav_health),
                     ):
                         self._report_event(event, now, bridge, rec)
+                    for name, reason in links.update(bridge.endpoint_problems):
+                        self._report_endpoint(name, reason, now, rec)
 
                 while self._nav_faults:
                     self._apply_nav_fault(self._nav_faults.popleft(), nav, rec, now)
@@ -543,7 +550,7 @@ class Daemon:
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
                     if rec is not None:
-                        rec.write_health(self._health_record(nav, health), now)
+                        rec.write_health(self._health_record(nav, health, links), now)
                         rec.flush()  # a quiet second still reaches the disk
                     line = self._status_line(now, t_start, last_est[0], nav, s, last_sent,
                                              None if score is None else score.last)
@@ -560,6 +567,8 @@ class Daemon:
             s.duration_s = (self.clock_ns() - t_start) / 1e9
             s.dropped_samples = self.dropped
             s.nav_phase = nav.status.phase
+            s.endpoint_problems = {ep.name: (ep.problem, ep.stats.open_errors)
+                                   for ep in bridge.endpoints if ep.problem is not None}
             if score is not None and score.n:
                 s.rms_pos_err_m = math.sqrt(score.pos_err_sq / score.n)
                 s.max_pos_err_m = score.max_pos_m
@@ -580,20 +589,40 @@ class Daemon:
 
     def _summary_text(self) -> str:
         s = self.summary
-        sent = ", ".join(f"{k} {v}" for k, v in sorted(s.sent.items()))
-        return (f"summary: {s.duration_s:.1f} s, phase {s.nav_phase}, imu {s.imu_samples} "
+        sent = ", ".join(f"{k} {v}" for k, v in sorted(s.sent.items())) or "nothing"
+        text = (f"summary: {s.duration_s:.1f} s, phase {s.nav_phase}, imu {s.imu_samples} "
                 f"({s.imu_rejected} not fused), mag {s.mag_samples}, gps {s.gps_fixes}, "
                 f"dropped {s.dropped_samples}; sent {sent}")
+        for name, (reason, _) in s.endpoint_problems.items():
+            text += f"; MAVLink endpoint {name} down: {reason}"
+        return text
 
     @staticmethod
-    def _health_record(nav, health) -> dict:
+    def _health_record(nav, health, links=None) -> dict:
         flags = getattr(nav, "health", None)
+        sources = {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
+                   "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok}
+        if links is not None:  # MAVLink endpoints: all working, else name -> why not
+            sources["mavlink_ok"] = links.ok
+            sources["mavlink_down"] = dict(links.problems)
         return {
             "status": dataclasses.asdict(nav.status),
             "flags": None if flags is None else dataclasses.asdict(flags),
-            "sources": {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
-                        "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok},
+            "sources": sources,
         }
+
+    @staticmethod
+    def _report_endpoint(name: str, reason: str | None, now_ns: int, rec) -> None:
+        """An endpoint went down (or down for another reason), or works again: a warning
+        on stderr and in /log; it is retried with backoff meanwhile."""
+        if reason is None:
+            level, text = "info", f"MAVLink endpoint {name}: up"
+            log.info(text)
+        else:
+            level, text = "warning", f"MAVLink endpoint {name}: {reason} (retrying)"
+            log.warning(text)
+        if rec is not None:
+            rec.write_log(level, text, now_ns)
 
     def _first_fix(self, fix, nav, rec, now_ns: int) -> None:
         """Things that wait for a position: the World Magnetic Model declination."""
@@ -661,6 +690,8 @@ class Daemon:
     def _status_line(self, now, t_start, est, nav, s, last_sent, truth_err) -> str:
         rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
         parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}", self.health.summary()]
+        if not self.links.ok:
+            parts.append(self.links.summary())
         if est is not None:
             fix = GpsFixType(est.fix_type).name if est.fix_type in GpsFixType._value2member_map_ else est.fix_type
             parts.append(f"fix={fix}")

@@ -107,3 +107,30 @@ class HealthMonitor:
         if not self.logging_ok:
             parts.append("log=STOPPED")
         return " ".join(parts)
+
+
+class EndpointHealth:
+    """Which MAVLink endpoints are down or failing (``MavlinkBridge.endpoint_problems``:
+    name -> reason) and what changed since the last update, for the daemon to report
+    once per change (warning on stderr and in /log, the STATUS line, /nav/health)."""
+
+    def __init__(self) -> None:
+        self.problems: dict[str, str] = {}
+
+    def update(self, problems: dict[str, str]) -> list[tuple[str, str | None]]:
+        """(name, reason) for each endpoint newly down or down for another reason;
+        (name, None) for each one that works again."""
+        changes: list[tuple[str, str | None]] = [
+            (name, reason) for name, reason in problems.items()
+            if self.problems.get(name) != reason]
+        changes += [(name, None) for name in self.problems if name not in problems]
+        self.problems = dict(problems)
+        return changes
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def summary(self) -> str:
+        """"" while every endpoint works, else ``mavlink=DOWN(name;...)``."""
+        return "" if self.ok else f"mavlink=DOWN({';'.join(self.problems)})"

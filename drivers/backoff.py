@@ -19,6 +19,12 @@ class Backoff:
     def reset(self) -> None:
         self.current_s = self.initial_s
 
-    def wait(self, stop_event: threading.Event) -> None:
-        stop_event.wait(self.current_s)
+    def next_delay_s(self) -> float:
+        """The wait before the next attempt, doubling the one after (for callers that
+        schedule the retry themselves instead of sleeping: the MAVLink endpoints)."""
+        delay = self.current_s
         self.current_s = min(2.0 * self.current_s, self.max_s)
+        return delay
+
+    def wait(self, stop_event: threading.Event) -> None:
+        stop_event.wait(self.next_delay_s())

@@ -13,6 +13,20 @@ each with optional ``messages=["GPS_INPUT", "HEARTBEAT", ...]`` (allow-list: onl
 sent there) and ``rates={ATTITUDE=20}`` (Hz, overriding the bridge's rate for this endpoint;
 0 disables the message there), and ``name`` (for stats/logs). mavlink-router's UDP
 ``mode="normal"`` is accepted as "client"; a ``baud`` list (``"57600,115200"``) uses the first.
+
+Connection strings (``parse_endpoint_url``), as ``pymavlink.mavutil.mavlink_connection``
+reads them::
+
+    udpout:HOST:PORT     send to HOST:PORT
+    udpin:HOST:PORT      listen on HOST:PORT, answer whoever sent to us
+    udp:HOST:PORT        pymavlink's legacy form: listen, the same as udpin
+    tcp:HOST:PORT        connect to a TCP server
+    tcpin:HOST:PORT      listen for one TCP client
+    /dev/ttyAMA0,921600  a serial device (absolute path) at a baud rate (default 115200)
+
+Anything else (another scheme, a port that is not 1..65535, a relative device path) is a
+``ValueError`` saying what was expected; whether a host resolves or a port is free is
+found out when the endpoint opens (``mavlink_bridge.link``), and retried.
 """
 
 from __future__ import annotations
@@ -23,7 +37,72 @@ from dataclasses import dataclass, field
 from pymavlink import mavutil
 
 DEFAULT_SERIAL_BAUD = 115_200
+MAX_SERIAL_BAUD = 12_000_000
 MAX_RATE_HZ = 1000.0
+# scheme -> (kind the link opens, what it does); "udp:" listens, as in pymavlink
+URL_SCHEMES = {
+    "udpout": ("udpout", "send to HOST:PORT"),
+    "udpin": ("udpin", "listen on HOST:PORT"),
+    "udp": ("udpin", "listen on HOST:PORT (pymavlink's udp: is udpin:)"),
+    "tcp": ("tcp", "connect to HOST:PORT"),
+    "tcpin": ("tcpin", "listen on HOST:PORT for a TCP client"),
+}
+_UNSUPPORTED = ("udpbcast", "mcast", "ws", "wss", "wsserver", "uds", "unix", "csv")
+
+
+@dataclass(frozen=True)
+class EndpointUrl:
+    """A parsed connection string: ``kind`` is udpout, udpin, tcp, tcpin or serial;
+    ``address`` is "HOST:PORT" or the serial device."""
+
+    kind: str
+    address: str
+    baud: int | None = None  # serial only
+
+    @property
+    def host_port(self) -> tuple[str, int]:
+        host, _, port = self.address.rpartition(":")
+        return host, int(port)
+
+
+def parse_endpoint_url(url, baud: int | None = None) -> EndpointUrl:
+    """Validate a pymavlink connection string (module doc); ``ValueError`` saying what is
+    wrong and what was expected. ``baud``: a serial device's rate when the URL has none."""
+    if not isinstance(url, str):
+        raise ValueError(f"expected a connection string or a table, got {url!r}")
+    text = url.strip()
+    if not text:
+        raise ValueError("empty endpoint")
+    forms = "udpout:HOST:PORT, udpin:HOST:PORT, udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or /dev/DEVICE,BAUD"
+    scheme, sep, rest = text.partition(":")
+    if sep and not text.startswith("/"):
+        if scheme.lower() in URL_SCHEMES:
+            kind = URL_SCHEMES[scheme.lower()][0]
+            host, sep2, port = rest.rpartition(":")
+            if not sep2 or not host:
+                raise ValueError(f"{url!r}: expected {scheme}:HOST:PORT")
+            if ":" in host:
+                raise ValueError(f"{url!r}: expected {scheme}:HOST:PORT (IPv4 address or name; IPv6 is not supported)")
+            if not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"{url!r}: port must be 1..65535, got {port!r}")
+            return EndpointUrl(kind, f"{host}:{int(port)}")
+        if scheme.lower() in _UNSUPPORTED:
+            raise ValueError(f"{url!r}: the {scheme}: form is not supported here (use {forms})")
+        if scheme.replace(".", "").replace("-", "").isalnum() and rest.isdigit():
+            raise ValueError(f"{url!r}: no scheme: write udpin:{text} (listen) or udpout:{text} (send)")
+        raise ValueError(f"{url!r}: unknown scheme {scheme!r} (expected {forms})")
+    device, sep, baud_text = text.partition(",")
+    if not device.startswith("/"):
+        raise ValueError(f"{url!r}: a serial device is an absolute path (expected {forms})")
+    if sep:
+        if not baud_text.strip().isdigit():
+            raise ValueError(f"{url!r}: serial URL must be DEVICE,BAUD with an integer baud rate")
+        rate = int(baud_text)
+    else:
+        rate = DEFAULT_SERIAL_BAUD if baud is None else int(baud)
+    if not 0 < rate <= MAX_SERIAL_BAUD:
+        raise ValueError(f"{url!r}: baud rate must be 1..{MAX_SERIAL_BAUD}, got {rate}")
+    return EndpointUrl("serial", device, rate)
 
 
 @dataclass(frozen=True)
@@ -131,4 +210,5 @@ def parse_endpoint_config(entry: dict) -> EndpointConfig:
     name = d.get("name")
     if name is not None and not isinstance(name, str):
         raise ValueError("name must be a string")
+    parse_endpoint_url(url)  # the same rules as a connection string (port, device path)
     return EndpointConfig(url=url, name=name or url, messages=messages, rates=rates)

@@ -26,13 +26,15 @@ import os
 import select
 import socket
 import struct
+import threading
 import time
 from collections import Counter, deque
 from dataclasses import asdict, dataclass
 from typing import Callable, Iterable
 
 from fusion.estimate import NavEstimate
-from mavlink_bridge.config import DEFAULT_SERIAL_BAUD, EndpointConfig, parse_endpoint_config
+from drivers.backoff import Backoff
+from mavlink_bridge.config import EndpointConfig, parse_endpoint_config, parse_endpoint_url
 from mavlink_bridge.messages import (
     COMPANION_COMPONENT_ID,
     DEFAULT_SOURCE_SYSTEM_ID,
@@ -252,34 +254,47 @@ class EndpointStats:
         return asdict(self)
 
 
-def _parse_url(url: str, baud: int | None) -> tuple[str, str, int | None]:
-    """-> (kind, address, baud) with kind in udpout, udpin, tcp, tcpin, serial."""
-    for prefix in ("udpout", "udpin", "tcpin", "tcp"):
-        if url.startswith(prefix + ":"):
-            address = url[len(prefix) + 1 :]
-            host, sep, port = address.rpartition(":")
-            if not sep or not host or not port.isdigit():
-                raise ValueError(f"{prefix} URL must be {prefix}:HOST:PORT, got {url!r}")
-            return prefix, address, None
-    if url.startswith(("udp:", "udpbcast:", "mcast:", "ws:", "wss:", "uds:", "unix:")):
-        raise ValueError(f"unsupported MAVLink URL scheme: {url!r}")
-    device, sep, baud_text = url.partition(",")
-    if sep:
-        if not baud_text.isdigit():
-            raise ValueError(f"serial URL must be DEVICE,BAUD, got {url!r}")
-        return "serial", device, int(baud_text)
-    if not device:
-        raise ValueError("empty MAVLink URL")
-    return "serial", device, baud if baud is not None else DEFAULT_SERIAL_BAUD
+class _Resolver:
+    """A host name resolved on a helper thread (``getaddrinfo`` can block for seconds
+    when DNS is unreachable; the fusion loop must not). ``result`` is the IPv4 address,
+    ``error`` the reason it failed; both None while it runs."""
+
+    def __init__(self, host: str) -> None:
+        self.host = host
+        self.result: str | None = None
+        self.error: str | None = None
+        self.done = threading.Event()
+        threading.Thread(target=self._run, name=f"resolve-{host}", daemon=True).start()
+
+    def _run(self) -> None:
+        try:
+            infos = socket.getaddrinfo(self.host, None, socket.AF_INET)
+            self.result = infos[0][4][0]
+        except (OSError, IndexError) as e:
+            self.error = f"cannot resolve host {self.host!r}: {e}"
+        finally:
+            self.done.set()
+
+
+def _is_ipv4(host: str) -> bool:
+    try:
+        socket.inet_aton(host)
+    except OSError:
+        return False
+    return host.count(".") == 3
 
 
 class MavlinkEndpoint:
     """One MAVLink link. ``send`` and ``poll`` never raise and never block for long.
 
-    URL forms: ``udpout:HOST:PORT``, ``udpin:HOST:PORT``, ``tcp:HOST:PORT`` (client),
-    ``tcpin:HOST:PORT`` (server, one client), serial ``/dev/ttyX,BAUD`` or ``/dev/ttyX``
-    with ``baud``. A link that cannot be opened (or a TCP peer that went away) is
-    reopened on later calls with backoff 0.5 s doubling to 1 s.
+    URL forms (``mavlink_bridge.config.parse_endpoint_url``; a bad one is a ``ValueError``):
+    ``udpout:HOST:PORT``, ``udpin:HOST:PORT`` (and pymavlink's ``udp:HOST:PORT``, which
+    listens too), ``tcp:HOST:PORT`` (client), ``tcpin:HOST:PORT`` (server, one client),
+    serial ``/dev/ttyX,BAUD`` or ``/dev/ttyX`` with ``baud``. A host name is resolved on
+    a helper thread. A link that cannot be opened (no such host, port in use, connection
+    refused, no such device) or a TCP peer that went away is reopened on later calls
+    with backoff 0.5 s doubling to 1 s (``drivers.backoff.Backoff``); ``problem`` says
+    why it is down meanwhile (None while it works).
 
     ``messages`` (allow-list of message names) and ``rates`` (``{name: Hz}``, 0 disables)
     are per-endpoint scheduling for ``MavlinkBridge``; ``from_config`` builds an endpoint
@@ -300,7 +315,12 @@ class MavlinkEndpoint:
     ) -> None:
         self.url = url
         self.name = name or url
-        self.kind, self._address, self._baud = _parse_url(url, baud)
+        parsed = parse_endpoint_url(url, baud)
+        self.kind, self._address, self._baud = parsed.kind, parsed.address, parsed.baud
+        self._resolver: _Resolver | None = None
+        self._resolved: str | None = None  # "IP:PORT" once the host name is resolved
+        self.problem: str | None = None  # why the link is down / failing (None: fine)
+        self.problem_kind: str | None = None  # resolve, listen, open, connect, send
         self.source_system = int(source_system)
         self.source_component = int(source_component)
         self.messages: frozenset[str] | None = (
@@ -317,7 +337,7 @@ class MavlinkEndpoint:
         self.last_error: str | None = None
         self.autopilot_system_id: int | None = None
         self.autopilot_component_id: int | None = None
-        self._backoff_s = REOPEN_BACKOFF_MIN_S
+        self._backoff = Backoff(REOPEN_BACKOFF_MIN_S, REOPEN_BACKOFF_MAX_S)
         self._next_open_ns = 0
         self._pending_sock: socket.socket | None = None
         self._pending_since_ns = 0
@@ -388,20 +408,65 @@ class MavlinkEndpoint:
         """Transport open (for tcpin/udpin: listening, maybe without a client)."""
         return self.conn is not None
 
-    def _open_failed(self, exc: BaseException) -> None:
+    @property
+    def address(self) -> str:
+        """HOST:PORT or the serial device, as configured."""
+        return self._address
+
+    def _open_failed(self, exc: BaseException | str, kind: str | None = None) -> None:
         self.stats.open_errors += 1
-        self.last_error = f"{type(exc).__name__}: {exc}"
+        self.last_error = exc if isinstance(exc, str) else f"{type(exc).__name__}: {exc}"
+        if kind is None:
+            kind = {"udpin": "listen", "tcpin": "listen", "tcp": "connect",
+                    "serial": "open"}.get(self.kind, "open")
+        what = {"listen": f"cannot listen on {self._address}",
+                "connect": f"cannot connect to {self._address}",
+                "open": f"cannot open {self._address}" if self.kind == "serial"
+                        else f"cannot send to {self._address}",
+                "resolve": "", "send": ""}[kind]
+        self.problem = f"{what}: {self._reason(exc)}" if what else self._reason(exc)
+        self.problem_kind = kind
         self._schedule_reopen()
 
+    @staticmethod
+    def _reason(exc: BaseException | str) -> str:
+        if isinstance(exc, str):
+            return exc
+        if isinstance(exc, OSError) and isinstance(exc.errno, int) and exc.errno > 0:
+            return f"[Errno {exc.errno}] {os.strerror(exc.errno)}"  # pyserial repeats the path
+        return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+
     def _schedule_reopen(self) -> None:
-        self._next_open_ns = self._clock_ns() + int(self._backoff_s * NS_PER_S)
-        self._backoff_s = min(self._backoff_s * 2.0, REOPEN_BACKOFF_MAX_S)
+        self._next_open_ns = self._clock_ns() + int(self._backoff.next_delay_s() * NS_PER_S)
 
     def _opened(self, conn: mavutil.mavfile) -> None:
         self._apply_signing(conn)
         self.conn = conn
         self.stats.opens += 1
-        self._backoff_s = REOPEN_BACKOFF_MIN_S
+        self.problem = self.problem_kind = None
+        self._backoff.reset()
+
+    def _target(self) -> str | None:
+        """HOST:PORT with the host as an IPv4 address (serial: the device); None while a
+        name is being resolved (the failure, if any, is reported through _open_failed)."""
+        if self.kind == "serial":
+            return self._address
+        host, _, port = self._address.rpartition(":")
+        if _is_ipv4(host):
+            return self._address
+        if self._resolved is not None:
+            return self._resolved
+        if self._resolver is None:
+            self._resolver = _Resolver(host)
+        r = self._resolver
+        if not r.done.is_set():
+            return None
+        self._resolver = None
+        if r.result is None:
+            self._open_failed(r.error or f"cannot resolve host {host!r}", "resolve")
+            return None
+        self._resolved = f"{r.result}:{port}"
+        return self._resolved
 
     def _kwargs(self) -> dict:
         return {"source_system": self.source_system, "source_component": self.source_component}
@@ -414,22 +479,26 @@ class MavlinkEndpoint:
             return
         if self._clock_ns() < self._next_open_ns:
             return
+        target = self._target()
+        if target is None:
+            return
         try:
             if self.kind == "udpout":
-                self._opened(_UdpOut(self._address, input=False, **self._kwargs()))
+                self._opened(_UdpOut(target, input=False, **self._kwargs()))
             elif self.kind == "udpin":
-                self._opened(_UdpIn(self._address, input=True, **self._kwargs()))
+                self._opened(_UdpIn(target, input=True, **self._kwargs()))
             elif self.kind == "tcpin":
-                self._opened(_TcpServer(self._address, **self._kwargs()))
+                self._opened(_TcpServer(target, **self._kwargs()))
             elif self.kind == "serial":
-                self._opened(_Serial(self._address, baud=self._baud, **self._kwargs()))
+                self._opened(_Serial(target, baud=self._baud, **self._kwargs()))
             else:
-                self._start_tcp_connect()
+                self._start_tcp_connect(target)
         except Exception as e:  # noqa: BLE001 - any open failure means "retry later"
+            self._resolved = None  # a name is resolved again on the next attempt
             self._open_failed(e)
 
-    def _start_tcp_connect(self) -> None:
-        host, _, port = self._address.rpartition(":")
+    def _start_tcp_connect(self, target: str) -> None:
+        host, _, port = target.rpartition(":")
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         sock.setblocking(False)
         err = sock.connect_ex((host, int(port)))
@@ -466,6 +535,8 @@ class MavlinkEndpoint:
         """Close a broken client connection and schedule a reconnect with backoff."""
         self.stats.disconnects += 1
         self.last_error = reason
+        self.problem, self.problem_kind = f"disconnected: {reason}", "connect"
+        self._resolved = None
         self.signing_timestamp  # keep the last one for the next connection  # noqa: B018
         self._close_conn()
         self._schedule_reopen()
@@ -520,8 +591,13 @@ class MavlinkEndpoint:
             self.last_error = f"send {name}: {type(e).__name__}: {e}"
             if getattr(conn, "peer_closed", False):
                 self._drop_connection(self.last_error)
+            else:  # e.g. network unreachable: the link stays open, the sends fail
+                self.problem = f"cannot send to {self._address}: {self._reason(e)}"
+                self.problem_kind = "send"
             return False
         self.stats.sent += 1
+        if self.problem_kind == "send":
+            self.problem = self.problem_kind = None
         return True
 
     def poll(self, max_messages: int = POLL_MAX_MESSAGES) -> list:
@@ -844,6 +920,11 @@ class MavlinkBridge:
             "gps_time_resyncs": {n: g.resyncs for n, g in self._time_guards.items()},
             "statustext": dict(self.statustext_stats),
         }
+
+    @property
+    def endpoint_problems(self) -> dict[str, str]:
+        """Endpoint name -> why it is down or failing, for the endpoints that are."""
+        return {ep.name: ep.problem for ep in self.endpoints if ep.problem is not None}
 
     @property
     def gps_time_skipped(self) -> int:

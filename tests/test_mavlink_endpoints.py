@@ -1,6 +1,7 @@
 """Endpoints: mavlink-router-style config, several at once, slow/dead/restarted peers, fuzz."""
 
 import os
+import re
 import select
 import pty
 import socket
@@ -14,7 +15,7 @@ from hypothesis import strategies as st
 
 from conftest import assert_fields_equal, drain, free_tcp_port, free_udp_port
 from conftest import make_nav_estimate as make_est
-from mavlink_bridge.config import parse_endpoint_config
+from mavlink_bridge.config import parse_endpoint_config, parse_endpoint_url
 from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
 from mavlink_bridge.messages import gps_input_fields
 from pymavlink import mavutil
@@ -400,3 +401,173 @@ def test_fuzzed_bytes_never_raise_out_of_the_bridge(kind):
         assert f.ep.stats.bad_frames > 0
     finally:
         f.close()
+
+
+# --- connection strings, and links that are unreachable or busy (issue 13) --------------------
+@pytest.mark.parametrize("url, kind, address, baud", [
+    ("udpout:127.0.0.1:14550", "udpout", "127.0.0.1:14550", None),
+    ("udpin:0.0.0.0:14550", "udpin", "0.0.0.0:14550", None),
+    ("udp:127.0.0.1:14550", "udpin", "127.0.0.1:14550", None),  # pymavlink: udp: listens
+    ("tcp:gcs.local:5760", "tcp", "gcs.local:5760", None),
+    ("tcpin:0.0.0.0:5760", "tcpin", "0.0.0.0:5760", None),
+    ("/dev/ttyAMA0,921600", "serial", "/dev/ttyAMA0", 921600),
+    ("/dev/ttyUSB0", "serial", "/dev/ttyUSB0", 115200),
+    ("/dev/serial/by-path/platform-usb-0:1.3:1.0-port0,57600", "serial",
+     "/dev/serial/by-path/platform-usb-0:1.3:1.0-port0", 57600),
+])
+def test_connection_string_forms(url, kind, address, baud):
+    parsed = parse_endpoint_url(url)
+    assert (parsed.kind, parsed.address, parsed.baud) == (kind, address, baud)
+
+
+@pytest.mark.parametrize("url, says", [
+    ("bogus:xyz", "unknown scheme 'bogus'"),
+    ("udpout:127.0.0.1:14550o", "port must be 1..65535"),
+    ("udpout:127.0.0.1:0", "port must be 1..65535"),
+    ("udpin:127.0.0.1", "expected udpin:HOST:PORT"),
+    ("127.0.0.1:14550", "udpin:127.0.0.1:14550 (listen) or udpout:127.0.0.1:14550 (send)"),
+    ("ttyS0,57600", "absolute path"),
+    ("/dev/ttyS0,fast", "integer baud"),
+    ("/dev/ttyS0,0", "baud rate must be"),
+    ("mcast:", "not supported"),
+    ("udpout:::1:14550", "IPv6"),
+])
+def test_bad_connection_strings_say_what_is_expected(url, says):
+    with pytest.raises(ValueError, match=re.escape(says)):
+        parse_endpoint_url(url)
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0
+
+    def __call__(self):
+        return self.t
+
+
+def _hb(ep):
+    return ep.send("HEARTBEAT", {"type": 18, "autopilot": 8, "base_mode": 0, "custom_mode": 0,
+                                 "system_status": 4})
+
+
+def test_refused_tcp_is_reported_retried_with_backoff_and_recovers():
+    port = free_tcp_port()
+    clock = FakeClock()
+    ep = MavlinkEndpoint(f"tcp:127.0.0.1:{port}", clock_ns=clock)
+    try:
+        deadline = time.monotonic() + 2.0
+        while ep.problem is None and time.monotonic() < deadline:
+            _hb(ep)  # a refused non-blocking connect may need a second look
+            time.sleep(0.01)
+        assert not ep.connected and ep.problem_kind == "connect"
+        assert ep.problem == f"cannot connect to 127.0.0.1:{port}: [Errno 111] Connection refused"
+        errors = ep.stats.open_errors
+        _hb(ep)
+        assert ep.stats.open_errors == errors  # within the backoff: no new attempt
+        server = socket.socket()
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        server.bind(("127.0.0.1", port))
+        server.listen(1)
+        try:
+            clock.t += 1_000_000_000  # past the backoff (0.5 s, then 1 s)
+            deadline = time.monotonic() + 2.0
+            while not ep.connected and time.monotonic() < deadline:
+                _hb(ep)
+                time.sleep(0.01)
+            assert ep.connected and ep.problem is None
+        finally:
+            server.close()
+    finally:
+        ep.close()
+
+
+@pytest.mark.parametrize("scheme", ["udpin", "udp", "tcpin"])
+def test_port_already_bound_is_reported_and_retried(scheme):
+    kind = socket.SOCK_STREAM if scheme == "tcpin" else socket.SOCK_DGRAM
+    other = socket.socket(socket.AF_INET, kind)  # no SO_REUSEADDR: the port is taken
+    other.bind(("127.0.0.1", 0))
+    port = other.getsockname()[1]
+    if kind == socket.SOCK_STREAM:
+        other.listen(1)
+    clock = FakeClock()
+    ep = MavlinkEndpoint(f"{scheme}:127.0.0.1:{port}", clock_ns=clock)
+    try:
+        assert not ep.connected and ep.problem_kind == "listen"
+        assert ep.problem == f"cannot listen on 127.0.0.1:{port}: [Errno 98] Address already in use"
+        assert MavlinkBridge([ep]).endpoint_problems == {f"{scheme}:127.0.0.1:{port}": ep.problem}
+        other.close()
+        clock.t += 1_000_000_000
+        ep.poll()
+        assert ep.connected and ep.problem is None and ep.stats.open_errors == 1
+    finally:
+        other.close()
+        ep.close()
+
+
+def test_unresolvable_host_is_reported_without_blocking():
+    ep = MavlinkEndpoint("udpout:no-such-host.invalid:14550")
+    try:
+        t0 = time.monotonic()
+        _hb(ep)  # the name is resolved on a helper thread: this returns at once
+        assert time.monotonic() - t0 < 0.1
+        deadline = time.monotonic() + 10.0
+        while ep.problem is None and time.monotonic() < deadline:
+            _hb(ep)
+            time.sleep(0.02)
+        assert ep.problem_kind == "resolve" and not ep.connected
+        assert ep.problem.startswith("cannot resolve host 'no-such-host.invalid'")
+        assert ep.stats.dropped_no_peer >= 1
+    finally:
+        ep.close()
+
+
+def test_host_name_resolved_then_sent_to():
+    port = free_udp_port()
+    rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    ep = MavlinkEndpoint(f"udpout:localhost:{port}")
+    try:
+        deadline = time.monotonic() + 5.0
+        while not ep.connected and time.monotonic() < deadline:
+            _hb(ep)
+            time.sleep(0.01)
+        assert _hb(ep) and ep.problem is None
+        assert any(m.get_type() == "HEARTBEAT" for m in drain(rx, timeout_s=0.3))
+    finally:
+        ep.close()
+        rx.close()
+
+
+def test_missing_serial_device_reported_then_opened_when_it_appears(tmp_path):
+    link = tmp_path / "autopilot"  # a stable name, as udev's /dev/serial/by-id/...
+    clock = FakeClock()
+    ep = MavlinkEndpoint(f"{link},921600", clock_ns=clock)
+    master, slave = pty.openpty()
+    try:
+        assert not ep.connected and ep.problem_kind == "open"
+        assert ep.problem == f"cannot open {link}: [Errno 2] No such file or directory"
+        tty.setraw(slave)
+        os.symlink(os.ttyname(slave), link)
+        clock.t += 1_000_000_000
+        assert _hb(ep) and ep.connected and ep.problem is None
+        r, _, _ = select.select([master], [], [], 1.0)
+        assert r and os.read(master, 512)[:1] == b"\xfd"  # a MAVLink 2 frame
+    finally:
+        ep.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_serial_table_form_with_baud_over_a_pty():
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    ep = MavlinkEndpoint.from_config({"type": "serial", "device": path, "baud": 921600})
+    try:
+        assert ep.url == f"{path},921600" and ep.connected
+        assert _hb(ep)
+        r, _, _ = select.select([master], [], [], 1.0)
+        assert r and os.read(master, 512)[:1] == b"\xfd"
+    finally:
+        ep.close()
+        os.close(master)
+        os.close(slave)

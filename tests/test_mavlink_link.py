@@ -413,7 +413,9 @@ def test_fuzzed_bytes_into_udpin_never_raise_and_count_bad_frames():
 
 
 def test_bad_urls_raise_value_error():
-    for url in ("udpout:nohost", "tcp:127.0.0.1", "udp:127.0.0.1:14550", "/dev/ttyS0,fast"):
+    for url in ("udpout:nohost", "tcp:127.0.0.1", "bogus:xyz", "udpout:127.0.0.1:14550o",
+                "udpout:127.0.0.1:70000", "127.0.0.1:14550", "ttyS0,57600", "/dev/ttyS0,fast",
+                "mcast:", ""):
         with pytest.raises(ValueError):
             MavlinkEndpoint(url)
 
