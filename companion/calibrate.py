@@ -647,14 +647,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         f"with --sim: ./{SIM_DEFAULT_OUT})")
     p.add_argument("--yes", action="store_true", help="do not wait for Enter between steps (scripts, tests)")
     p.add_argument("--force", action="store_true", help="write the result even if the verdict is poor")
-    p.add_argument("--pose-seconds", type=float, default=2.0, metavar="S", help="samples per pose (default 2)")
-    p.add_argument("--duration", type=float, default=90.0, metavar="S",
-                   help="mag: stop after S seconds even if the coverage is short (default 90)")
-    p.add_argument("--latitude", type=float, default=None, metavar="DEG",
+    from companion import argtypes
+
+    p.add_argument("--pose-seconds", type=argtypes.number(0.5, 60.0, unit="s"), default=2.0, metavar="S",
+                   help="samples per pose, 0.5..60 (default 2)")
+    p.add_argument("--duration", type=argtypes.number(5.0, 3600.0, unit="s"), default=90.0, metavar="S",
+                   help="mag: stop after S seconds (5..3600) even if the coverage is short (default 90)")
+    p.add_argument("--latitude", type=argtypes.number(-90.0, 90.0, unit="deg"), default=None, metavar="DEG",
                    help="imu: use the WGS-84 normal gravity here instead of 9.80665 m/s^2")
-    p.add_argument("--altitude", type=float, default=0.0, metavar="M", help="height for --latitude (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="--sim: simulator seed (default 0)")
-    p.add_argument("--sim-shake", type=int, default=None, metavar="N",
+    p.add_argument("--altitude", type=argtypes.number(*argtypes.ORIGIN_ALT_RANGE_M, unit="m"), default=0.0,
+                   metavar="M", help="height for --latitude (default 0)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="--sim: simulator seed (default 0)")
+    p.add_argument("--sim-shake", type=argtypes.number(0, len(POSES), integer=True), default=None, metavar="N",
                    help="--sim: keep the unit rocking during the first attempt at pose N (0 = the rest step), "
                         "to show the stillness check")
     p.set_defaults(func=_cmd_calibrate)

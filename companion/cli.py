@@ -10,7 +10,9 @@ import signal
 import sys
 import tempfile
 
+from companion import __version__, argtypes
 from companion.config import (
+    _RANGES,
     DEFAULT_CONFIG_PATH,
     Config,
     ConfigError,
@@ -21,6 +23,7 @@ from companion.config import (
     SimConfig,
     check_devices,
     check_signing_key,
+    imu_rate_problem,
     load_config,
 )
 from drivers.errors import DriverError
@@ -29,59 +32,105 @@ EXIT_CONFIG = 2  # bad configuration or missing device: do not restart in a loop
 EXIT_RUNTIME = 1
 
 
-def _parse_origin(text: str) -> list[float]:
-    try:
-        parts = [float(p) for p in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT_M, got {text!r}") from None
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT_M, got {text!r}")
-    return parts
-
-
 def _parse_baud(text: str) -> int:
     try:
         baud = int(text)
     except ValueError:
         baud = -1
-    if baud < 0:
-        raise argparse.ArgumentTypeError(f"expected a baud rate or 0 (detect), got {text!r}")
+    if baud != 0 and not 1200 <= baud <= 921600:
+        raise argparse.ArgumentTypeError(
+            f"expected a baud rate in [1200, 921600] or 0 (detect), got {text!r}")
     return baud
 
 
+def _config_range(key: str, unit: str = ""):
+    """The type function of a flag that sets config key ``key``: the config's range."""
+    from companion.config import _RANGES
+
+    lo, hi = _RANGES[key]
+    return argtypes.number(lo, hi, unit=unit)
+
+
+def _imu_rate(text: str) -> float:
+    def divider(rate: float) -> None:
+        problem = imu_rate_problem(rate, ImuConfig().dlpf_cfg)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem)
+
+    lo, hi = _RANGES["imu.sample_rate_hz"]
+    return argtypes.number(lo, hi, unit="Hz", extra=divider)(text)
+
+
+def _endpoint(text: str) -> str:
+    from mavlink_bridge.config import parse_endpoint_url
+
+    try:
+        parse_endpoint_url(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _fault(text: str):
+    from drivers.sim.faults import parse_fault
+
+    try:
+        return parse_fault(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+# options whose value may start with '-' (argtypes.join_negative_values)
+_VALUE_OPTIONS = ("--origin", "--duration", "--imu-rate", "--gps-rate", "--gps-baud", "--seed",
+                  "--latitude", "--altitude", "--pose-seconds", "--sim-shake")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="companion", description="GPS/INS companion navigation daemon")
+    from drivers.sim.faults import DEFAULT_FAULT_DURATION_S, FAULT_KINDS
+
+    p = argtypes.OneLineParser(prog="companion", description="GPS/INS companion navigation daemon")
+    p.add_argument("--version", action="version", version=f"companion {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("demo", help="run the daemon on the simulated vehicle")
-    d.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds to run (default 60)")
+    d.add_argument("--duration", type=argtypes.seconds, default=60.0, metavar="S",
+                   help="seconds to run (default 60)")
     d.add_argument("--scenario", default="tennis_court", help="tennis_court (default), car_drive, static")
-    d.add_argument("--origin", type=_parse_origin, default=None, metavar="LAT,LON,ALT_M",
-                   help="start point of the simulated trajectory (default 37.5665,126.9780,30)")
-    d.add_argument("--endpoint", action="append", default=None, metavar="URL",
-                   help="pymavlink connection string, repeatable (default udpout:127.0.0.1:14550)")
+    d.add_argument("--origin", type=argtypes.origin, default=None, metavar="LAT,LON,ALT_M",
+                   help="start point of the simulated trajectory (default 37.5665,126.9780,30; "
+                        "negative values as typed: --origin -33.86,151.21,20)")
+    d.add_argument("--endpoint", action="append", default=None, type=_endpoint, metavar="URL",
+                   help="pymavlink connection string, repeatable (default udpout:127.0.0.1:14550): "
+                        "udpout:HOST:PORT, udpin:HOST:PORT, udp:HOST:PORT (listens, like udpin), "
+                        "tcp:HOST:PORT, tcpin:HOST:PORT, /dev/DEVICE,BAUD")
     d.add_argument("--log-dir", default="./logs", help="where the MCAP log goes (default ./logs)")
     d.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
-    d.add_argument("--seed", type=int, default=0, help="simulator random seed")
+    d.add_argument("--seed", type=argtypes.seed, default=0, help="simulator random seed")
     d.add_argument("--profile", choices=("paper", "robust"), default="robust",
                    help="fusion profile (default robust)")
     d.add_argument("--wmm", action="store_true",
                    help="magnetic declination from the World Magnetic Model (simulated field and fusion)")
-    d.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="IMU sample rate (default 100)")
-    d.add_argument("--gps-rate", type=float, default=5.0, metavar="HZ", help="simulated GPS rate (default 5)")
+    d.add_argument("--imu-rate", type=_imu_rate, default=100.0, metavar="HZ",
+                   help="IMU sample rate, 1000/(1+n) Hz in [4, 1000] (default 100)")
+    d.add_argument("--gps-rate", type=_config_range("sim.gps_rate_hz", "Hz"), default=5.0, metavar="HZ",
+                   help="simulated GPS rate in [1, 10] (default 5)")
     d.add_argument("--gps-baud", type=_parse_baud, default=115200, metavar="BAUD",
                    help="the daemon's gps.baudrate (default 115200; 0: detect on every open); the "
                         "simulated receiver runs at that rate (9600 when detected)")
-    d.add_argument("--fault", action="append", default=[], metavar="KIND@START[+DUR]",
-                   help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3 "
-                        "(kinds: gps_unplug, gps_garbage, gps_freeze, gps_jump, gps_baud, i2c_eio, "
-                        "imu_unresponsive, imu_saturate)")
+    d.add_argument("--fault", action="append", default=[], type=_fault, metavar="KIND@START[+DUR]",
+                   help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3: "
+                        f"from START s for DUR s (default {DEFAULT_FAULT_DURATION_S:g} s; bursts and "
+                        f"test hooks are one-off) (kinds: {', '.join(FAULT_KINDS)})")
 
     r = sub.add_parser("run", help="run the daemon on the devices named in a TOML config")
     r.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help=f"config file (default {DEFAULT_CONFIG_PATH})")
-    r.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
-    r.add_argument("--check", action="store_true", help="validate the config and devices, then exit")
+    r.add_argument("--duration", type=argtypes.seconds, default=None, metavar="S",
+                   help="stop after S seconds")
+    r.add_argument("--check", action="store_true",
+                   help="open and probe everything the run would use (I2C bus and MPU-9150, GPS port "
+                        "and its data, MAVLink endpoints, log directory, calibration file, signing "
+                        "key), print a checklist, exit 2 on a failure")
 
     from companion import calibrate, gps_decode, logtools, replay, review
 
@@ -144,8 +193,23 @@ def _install_signals(daemon) -> None:
     signal.signal(signal.SIGHUP, lambda signum, frame: daemon.request_reopen())  # logrotate-style
 
 
+def _quiet_stdout() -> None:
+    """stdout's reader went away (``| head``): later writes go nowhere, and the
+    interpreter's final flush does not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
+
+
 def _print_status(line: str) -> None:
-    print(line, flush=True)
+    """A status line on stdout; a closed pipe stops the lines, never the daemon."""
+    try:
+        print(line, flush=True)
+    except BrokenPipeError:
+        _quiet_stdout()
 
 
 def _print_summary(s) -> None:
@@ -155,7 +219,9 @@ def _print_summary(s) -> None:
           f"mag {s.mag_samples}, gps fixes {s.gps_fixes}, dropped {s.dropped_samples}")
     if s.duration_s > 0:
         rates = ", ".join(f"{k} {v} ({v / s.duration_s:.1f} Hz)" for k, v in sorted(s.sent.items()))
-        print(f"MAVLink sent: {rates}")
+        print(f"MAVLink sent: {rates or 'nothing (no endpoint reached)'}")
+    for name, (reason, attempts) in s.endpoint_problems.items():
+        print(f"MAVLink endpoint {name}: DOWN at the end: {reason} ({attempts} failed attempts)")
     if s.rms_pos_err_m is not None:
         print(f"error vs simulator truth: horizontal RMS {s.rms_pos_err_m:.2f} m, max {s.max_pos_err_m:.2f} m; "
               f"attitude max {s.max_att_err_deg:.2f} deg")
@@ -173,11 +239,28 @@ def _run_daemon(cfg: Config, duration, sim=None, script=None) -> int:
         script.start()
     _install_signals(daemon)
     summary = daemon.run(duration_s=duration)
-    _print_summary(summary)
+    try:
+        _print_summary(summary)
+    except BrokenPipeError:
+        _quiet_stdout()
     return 0
 
 
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE  # as a tool killed by SIGPIPE (``yes | head``)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The ``companion`` command; a closed stdout (``companion gps-decode F | head``)
+    ends it quietly with ``EXIT_BROKEN_PIPE``."""
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_BROKEN_PIPE
+
+
+def _main(argv: list[str] | None) -> int:
+    argv = argtypes.join_negative_values(sys.argv[1:] if argv is None else argv, _VALUE_OPTIONS)
     args = _build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -190,12 +273,9 @@ def main(argv: list[str] | None = None) -> int:
 
             if cfg.sim.scenario not in SCENARIOS:
                 raise ConfigError("--scenario", f"unknown scenario {cfg.sim.scenario!r} (known: {', '.join(sorted(SCENARIOS))})")
-            from drivers.sim.faults import FaultScript, parse_fault
+            from drivers.sim.faults import FaultScript
 
-            try:
-                faults = [parse_fault(f) for f in args.fault]
-            except ValueError as exc:
-                raise ConfigError("--fault", str(exc)) from None
+            faults = args.fault  # parsed (drivers.sim.faults.parse_fault) by argparse
             with tempfile.TemporaryDirectory(prefix="companion-sim-") as tmp:
                 # a stable name for the receiver, as udev gives /dev/serial/by-id/...:
                 # the driver finds the receiver again after an unplug

@@ -3,8 +3,8 @@
 One JSON object per fix on stdout; one JSON line of counts (accepted/rejected items by
 kind) on stderr. gpsd test-log ``#`` comment lines are skipped; anything else that is not
 a verified sentence or frame (e.g. tcp-torture's ``|`` delay cookies, which break the
-sentences they sit in) is counted as rejected. Exit 0 even on garbage; 2 if the file
-cannot be read.
+sentences they sit in) is counted as rejected. ``-`` reads standard input. Exit 0 even on
+garbage; 2 if the file cannot be read; a closed stdout (``| head``) ends it quietly.
 """
 
 from __future__ import annotations
@@ -70,11 +70,14 @@ def decode_bytes(data: bytes, prefer_ubx: bool = False) -> tuple[list[GpsFix], d
 
 
 def decode_file(path: str | Path, prefer_ubx: bool = False) -> tuple[list[GpsFix], dict]:
-    return decode_bytes(Path(path).read_bytes(), prefer_ubx=prefer_ubx)
+    """``path`` "-": standard input."""
+    data = sys.stdin.buffer.read() if str(path) == "-" else Path(path).read_bytes()
+    return decode_bytes(data, prefer_ubx=prefer_ubx)
 
 
 def _build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    p.add_argument("capture", metavar="CAPTURE", help="raw receiver capture file (NMEA/UBX/mixed)")
+    p.add_argument("capture", metavar="CAPTURE",
+                   help="raw receiver capture file (NMEA/UBX/mixed); - reads standard input")
     p.add_argument("--prefer-ubx", action="store_true",
                    help="drop NMEA fixes once the receiver has produced a UBX fix")
     return p
@@ -82,7 +85,13 @@ def _build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gps-decode", description=__doc__.splitlines()[0])
-    return _run(_build_parser(parser).parse_args(sys.argv[1:] if argv is None else argv))
+    try:
+        return _run(_build_parser(parser).parse_args(sys.argv[1:] if argv is None else argv))
+    except BrokenPipeError:
+        from companion.cli import EXIT_BROKEN_PIPE, _quiet_stdout
+
+        _quiet_stdout()
+        return EXIT_BROKEN_PIPE
 
 
 def _run(args: argparse.Namespace) -> int:

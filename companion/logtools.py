@@ -314,7 +314,9 @@ def run_subcommand(add_parser_fn, command: str, argv: list[str] | None = None) -
     with ``add_parser_fn`` on a ``companion`` parser, prepend ``command`` to ``argv`` unless
     it is already there, and return ``args.func(args)``."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="companion")
+    from companion.argtypes import OneLineParser
+
+    parser = OneLineParser(prog="companion")
     add_parser_fn(parser.add_subparsers(dest="command", required=True))
     if argv[:1] != [command]:
         argv = [command, *argv]

@@ -2,8 +2,11 @@
 
 A fault spec is ``KIND@START[+DURATION]`` (seconds from the vehicle's start), e.g.
 ``gps_unplug@12+3`` (the USB receiver vanishes at 12 s and comes back 3 s later) or
-``i2c_eio@10`` (a burst of I2C errors at 10 s). Each fault acts through the hooks the
-simulated devices already have, so the daemon meets it through its real drivers.
+``i2c_eio@10`` (a burst of I2C errors at 10 s). A fault that lasts (every kind but the
+one-off bursts ``gps_garbage``, ``i2c_eio`` and the navigator hooks) lasts
+``DEFAULT_FAULT_DURATION_S`` (5 s) when the spec gives no ``+DURATION``. Each fault acts
+through the hooks the simulated devices already have, so the daemon meets it through its
+real drivers.
 
 ``mag_hard_iron@START+DUR``: the magnetometer reads an extra hard-iron offset
 (``MAG_FAULT_HARD_IRON_UT``) that no calibration removed: its heading is wrong by an
@@ -33,6 +36,7 @@ from typing import Callable
 import numpy as np
 
 NS_PER_S = 1_000_000_000
+DEFAULT_FAULT_DURATION_S = 5.0  # a lasting fault given as KIND@START, without +DURATION
 I2C_ERROR_BURST = 20  # bus transactions that fail in one i2c_eio burst (a glitch, not a dead bus)
 GPS_GARBAGE_BYTES = 4096  # random bytes in one gps_garbage burst
 GPS_JUMP_NORTH_M = 100.0  # offset of a gps_jump
@@ -102,7 +106,11 @@ def parse_fault(spec: str) -> Fault:
     kind = m.group("kind")
     if kind not in FAULT_KINDS:
         raise ValueError(f"fault {spec!r}: unknown kind {kind!r} (known: {', '.join(FAULT_KINDS)})")
-    return Fault(kind, float(m.group("start")), float(m.group("dur") or 0.0))
+    dur = m.group("dur")
+    if dur is not None and float(dur) <= 0.0:
+        raise ValueError(f"fault {spec!r}: the duration must be > 0 s")
+    return Fault(kind, float(m.group("start")),
+                 DEFAULT_FAULT_DURATION_S if dur is None else float(dur))
 
 
 class FaultScript:
