@@ -230,6 +230,29 @@ def _print_summary(s) -> None:
         print(f"log: {s.log_path} ({counts})")
 
 
+def _check(cfg: Config, path: str, sim) -> int:
+    """``run --check``: the checklist on stdout (``companion.preflight``: every item, each
+    failure among them); the first failure also as the one ``config error`` line on stderr
+    naming its key, as for a bad config; exit 2 on a failure."""
+    from companion.preflight import FAIL, WARN, Preflight
+
+    print(f"companion run --check {path}", flush=True)
+    pf = Preflight(cfg, path, sim, on_item=lambda item: print(item.line(), flush=True))
+    try:
+        items = pf.run()
+    finally:
+        if sim is not None:
+            sim.stop()
+    failed = [i for i in items if i.status == FAIL]
+    warned = sum(1 for i in items if i.status == WARN)
+    if failed:
+        print(f"check: {len(failed)} failed, {warned} warning(s)", flush=True)
+        print(f"companion: config error: {failed[0].key}: {failed[0].text}", file=sys.stderr)
+        return EXIT_CONFIG
+    print(f"check: OK ({warned} warning(s))" if warned else "check: OK", flush=True)
+    return 0
+
+
 def _run_daemon(cfg: Config, duration, sim=None, script=None) -> int:
     from companion.daemon import Daemon
 
@@ -294,12 +317,12 @@ def _main(argv: list[str] | None) -> int:
                 if not (cfg.imu.backend == "sim" and cfg.gps.backend == "sim"):
                     raise ConfigError("imu.backend", "the simulated vehicle provides both sensors: set imu.backend and gps.backend to \"sim\" together")
                 sim = _make_sim(cfg)
-                check_signing_key(cfg)
-            else:
-                check_devices(cfg)
             if args.check:
-                print(f"config {args.config}: OK")
-                return 0
+                return _check(cfg, args.config, sim)
+            if sim is None:
+                check_devices(cfg)  # the quick part of --check: device nodes, the I2C adapter, key
+            else:
+                check_signing_key(cfg)
             if sim is not None:
                 sim.start()
             try:

@@ -312,11 +312,13 @@ def load_config(path: str | os.PathLike) -> Config:
 
 
 def check_devices(cfg: Config) -> None:
-    """Fail early, naming the key, when a configured device node does not exist."""
+    """Fail early, naming the key, when a configured device node does not exist or the
+    I2C bus is not an I2C adapter (``run`` without ``--check``; ``companion.preflight``
+    probes deeper)."""
     if cfg.imu.backend == "i2c":
-        path = cfg.imu.bus if cfg.imu.bus.startswith("/") else f"/dev/i2c-{cfg.imu.bus}"
-        if not os.path.exists(path):
-            raise ConfigError("imu.bus", f"I2C device {path} does not exist (is i2c-dev loaded and the bus enabled?)")
+        from companion.preflight import open_i2c_bus
+
+        open_i2c_bus(cfg.imu.bus).close()
     if cfg.gps.backend == "serial" and not os.path.exists(cfg.gps.port):
         raise ConfigError("gps.port", f"serial device {cfg.gps.port} does not exist")
     check_signing_key(cfg)

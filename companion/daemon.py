@@ -271,9 +271,9 @@ class Daemon:
         if self.sim is not None:
             bus = self.sim.i2c_bus
         else:
-            from drivers.i2c import open_smbus
+            from companion.preflight import open_i2c_bus
 
-            bus = open_smbus(icfg.bus)
+            bus = open_i2c_bus(icfg.bus)  # ConfigError("imu.bus") when it is no I2C adapter
         dcfg = Mpu9150Config(
             address=icfg.address,
             accel_range_g=icfg.accel_range_g,

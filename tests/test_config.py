@@ -65,5 +65,8 @@ def test_types_are_checked_not_coerced():
 
 
 def test_sim_config_check_passes(tmp_path):
-    r = _run_with(tmp_path, "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='sim'\n", "--check")
+    # --check loads the calibration file and probes the log directory (issue 13): a sim
+    # config passes with no calibration file configured and a log directory it can write
+    r = _run_with(tmp_path, "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='sim'\n"
+                            f"[fusion]\ncalibration_file = ''\n[log]\ndir = '{tmp_path}'\n", "--check")
     assert r.returncode == 0, r.stderr

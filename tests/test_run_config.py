@@ -65,7 +65,8 @@ def test_group_readable_key_is_a_config_error(tmp_path):
     key.write_bytes(KEY)
     key.chmod(0o640)
     cfg = tmp_path / "config.toml"
-    cfg.write_text(f'version = 1\n[imu]\nbackend = "sim"\n[gps]\nbackend = "sim"\n[mavlink]\nsigning_key = "{key}"\n')
+    cfg.write_text(f'version = 1\n[imu]\nbackend = "sim"\n[gps]\nbackend = "sim"\n[fusion]\ncalibration_file = ""\n'
+                   f'[mavlink]\nsigning_key = "{key}"\n[log]\ndir = "{tmp_path / "logs"}"\n')
     r = subprocess.run(companion_cmd("run", "--config", str(cfg), "--check"), cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "mavlink.signing_key" in r.stderr and "Traceback" not in r.stderr
