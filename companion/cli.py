@@ -225,7 +225,9 @@ def _print_summary(s) -> None:
     if s.rms_pos_err_m is not None:
         print(f"error vs simulator truth: horizontal RMS {s.rms_pos_err_m:.2f} m, max {s.max_pos_err_m:.2f} m; "
               f"attitude max {s.max_att_err_deg:.2f} deg")
-    if s.log_path is not None:
+    if s.log_path is not None and not s.log_path.exists():
+        print(f"log: none written in {s.log_path.parent} (logging stopped: see the errors above)")
+    elif s.log_path is not None:
         counts = ", ".join(f"{k} {v}" for k, v in sorted(s.log_counts.items()))
         print(f"log: {s.log_path} ({counts})")
 

@@ -193,3 +193,11 @@ def test_bad_endpoint_in_config_is_a_config_error(tmp_path):
     r = run_cli("run", "--config", str(cfg))
     assert r.returncode == 2
     assert one_error_line(r).startswith("companion: config error: mavlink.endpoints[1]: 'bogus:xyz': unknown scheme")
+
+
+def test_unwritable_log_dir_is_said_in_the_summary():
+    r = run_cli("demo", "--duration", "1.5", "--log-dir", "/proc/no-such-dir")
+    assert r.returncode == 0, r.stderr
+    assert "ERROR companion: cannot create log directory /proc/no-such-dir" in r.stderr
+    assert r.stdout.strip().splitlines()[-1] == (
+        "log: none written in /proc/no-such-dir (logging stopped: see the errors above)")
