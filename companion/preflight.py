@@ -150,6 +150,10 @@ class Preflight:
             try:
                 who = bus.read_byte_data(icfg.address, R.WHO_AM_I)
             except OSError as exc:
+                if exc.errno == errno.EBUSY:
+                    raise ConfigError("imu.address", (
+                        f"0x{icfg.address:02X} on {where} is claimed by a kernel driver "
+                        "(inv_mpu6050 loaded? unbind it, or it owns the chip)")) from None
                 raise ConfigError("imu.address", f"no device answers at 0x{icfg.address:02X} on {where}: "
                                                  f"{_oserr(exc)} (wiring, power, AD0 level?)") from None
         finally:

@@ -355,3 +355,37 @@ def test_wrong_fixed_baud_says_which_rate_the_receiver_uses():
     assert gps.status == "FAIL" and gps.key == "gps.baudrate"
     assert gps.text.endswith("but no valid NMEA/UBX; the receiver sends at 38400 baud "
                              "(set gps.baudrate = 38400, or 0 to detect)"), gps.text
+
+
+class _Bus:
+    """An smbus2-shaped bus whose reads fail with ``err`` (or return ``who``)."""
+
+    def __init__(self, err=None, who=0x68):
+        self.err, self.who = err, who
+
+    def read_byte_data(self, addr, reg):
+        if self.err is not None:
+            raise OSError(self.err, os.strerror(self.err))
+        return self.who
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("bus, says", [
+    (_Bus(who=0x71), "WHO_AM_I at 0x68 on simulated I2C bus is 0x71 (MPU-9250), expected 0x68 (MPU-9150)"),
+    (_Bus(err=16), "0x68 on simulated I2C bus is claimed by a kernel driver"),
+    (_Bus(err=121), "no device answers at 0x68 on simulated I2C bus: [Errno 121] Remote I/O error"),
+])
+def test_who_am_i_answers(bus, says):
+    import dataclasses
+    import types
+
+    from companion.config import Config, ConfigError, ImuConfig
+    from companion.preflight import Preflight
+
+    cfg = dataclasses.replace(Config(), imu=ImuConfig(backend="sim"))
+    pf = Preflight(cfg, "test", types.SimpleNamespace(i2c_bus=bus))
+    with pytest.raises(ConfigError) as info:
+        pf.check_imu()  # the IMU item alone
+    assert info.value.key == "imu.address" and info.value.reason.startswith(says), info.value.reason
