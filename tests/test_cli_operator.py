@@ -4,7 +4,6 @@ Each reproduction runs ``python -m companion.cli`` as a subprocess, as an operat
 """
 
 import json
-import os
 import re
 import socket
 import subprocess
