@@ -1,7 +1,8 @@
 """``gps-decode CAPTURE``: decode a raw receiver capture (NMEA, UBX or mixed) to JSON.
 
 One JSON object per fix on stdout; one JSON line of counts (accepted/rejected items by
-kind) on stderr. gpsd test-log ``#`` comment lines are skipped; anything else that is not
+kind, and the fixes the driver's plausibility gate, ``drivers.plausible.FixGate``, rejected
+or lowered to 2D) on stderr: the fixes are what the daemon's GPS source would emit. gpsd test-log ``#`` comment lines are skipped; anything else that is not
 a verified sentence or frame (e.g. tcp-torture's ``|`` delay cookies, which break the
 sentences they sit in) is counted as rejected. Exit 0 even on garbage; 2 if the file
 cannot be read.
@@ -17,6 +18,7 @@ from pathlib import Path
 
 from companion.recorder import to_jsonable
 from drivers.gps_stream import GnssFixAssembler
+from drivers.plausible import FixGate
 from drivers.samples import GpsFix
 
 CHUNK_BYTES = 4096  # feed like a UART read would: frames straddle chunks
@@ -54,10 +56,11 @@ def fix_to_json(f: GpsFix) -> dict:
 def decode_bytes(data: bytes, prefer_ubx: bool = False) -> tuple[list[GpsFix], dict]:
     """Decode a whole capture in-process: (fixes, counts)."""
     asm = GnssFixAssembler(prefer_ubx=prefer_ubx)
+    gate = FixGate()  # the one the drivers' source loop applies (drivers.source)
     fixes: list[GpsFix] = []
     for off in range(0, len(data), CHUNK_BYTES):
-        fixes.extend(asm.feed_bytes(data[off:off + CHUNK_BYTES], off))
-    fixes.extend(asm.flush(len(data)))
+        fixes.extend(gate.filter(asm.feed_bytes(data[off:off + CHUNK_BYTES], off)))
+    fixes.extend(gate.filter(asm.flush(len(data))))
     st = asm.stats
     counts = {
         "fixes": len(fixes),
@@ -65,6 +68,8 @@ def decode_bytes(data: bytes, prefer_ubx: bool = False) -> tuple[list[GpsFix], d
         "rejected": dict(sorted(st.rejected.items())),
         "garbage_bytes": st.garbage_bytes,
         "nmea_assembler_rejected": asm.nmea.stats.rejected,
+        "implausible": dict(sorted(gate.rejected.items())),
+        "lowered_to_2d": gate.lowered_to_2d,
     }
     return fixes, counts
 

@@ -51,17 +51,16 @@ from typing import Callable
 import dronecan
 from dronecan.driver.python_can import PythonCAN
 
-from drivers.backoff import Backoff
 from drivers.errors import DeviceNotFound
 from drivers.gps_time import GPS_UTC_LEAP_S
+from drivers.plausible import FixGate
 from drivers.samples import GpsFix, GpsFixType
+from drivers.source import run_source
 
 DEFAULT_BITRATE = 1_000_000  # DroneCAN's usual 1 Mbit/s
 SPIN_TIMEOUT_S = 0.05
 AUX_MAX_AGE_S = 2.0
 COURSE_MIN_SPEED_M_S = 0.05
-REOPEN_BACKOFF_INITIAL_S = 0.1
-REOPEN_BACKOFF_MAX_S = 2.0
 NS_PER_S = 1_000_000_000
 MS_PER_S = 1000.0
 DEG_1E8 = 1e8
@@ -249,7 +248,8 @@ class DroneCanGnssSource:
 
     def __init__(self, bus_channel: str, interface: str = "socketcan", node_id: int | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns, bitrate: int = DEFAULT_BITRATE,
-                 source_node_id: int | None = None, spin_timeout_s: float = SPIN_TIMEOUT_S):
+                 source_node_id: int | None = None, spin_timeout_s: float = SPIN_TIMEOUT_S,
+                 latency_s: float = 0.0):
         """``interface``: python-can interface ("socketcan", "virtual", ...). ``node_id``:
         None for a passive listener. ``source_node_id``: accept only this GNSS node."""
         if node_id is not None and not 1 <= node_id <= 127:
@@ -260,6 +260,9 @@ class DroneCanGnssSource:
         self.source_node_id = source_node_id
         self.spin_timeout_s = spin_timeout_s
         self.stats = DroneCanStats()
+        self.gate = FixGate()
+        self._latency_s = float(latency_s)
+        self._polls = 0
         self._node = None
         self._adapter: _DronecanBusAdapter | None = None
         self._pending: list[GpsFix] = []
@@ -333,29 +336,26 @@ class DroneCanGnssSource:
             exc, self._adapter.rx_error = self._adapter.rx_error, None
             raise OSError(f"CAN receive failed: {exc}") from exc
         out, self._pending = self._pending, []
+        self._polls += 1
         return out
 
+    # -- the Source protocol (drivers.source) ---------------------------------------------
+    # any bus/driver failure (python-can and dronecan raise many types): reopen, never raise
+    FAILURES = (Exception,)
+
+    @property
+    def latency_s(self) -> float:
+        """Receiver output delay, as configured."""
+        return self._latency_s
+
+    def progress(self) -> int:
+        return self._polls  # a poll that returned is a working bus (the bus is quiet between fixes)
+
+    def on_failure(self, exc: BaseException) -> None:
+        self.stats.bus_errors += 1
+        log.debug("DroneCAN bus failed", exc_info=exc)
+
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
-        """Emit fixes until ``stop_event`` is set; reopen the bus (backoff) when it fails."""
-        backoff = Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
-        try:
-            while not stop_event.is_set():
-                if self._node is None:
-                    try:
-                        self.open()
-                    except DeviceNotFound:
-                        backoff.wait(stop_event)
-                        continue
-                try:
-                    fixes = self.poll()
-                    backoff.reset()
-                except Exception:  # noqa: BLE001 - any bus/driver failure: reopen, never raise
-                    self.stats.bus_errors += 1
-                    log.debug("DroneCAN bus failed", exc_info=True)
-                    self.close()
-                    backoff.wait(stop_event)
-                    continue
-                for fix in fixes:
-                    emit(fix)
-        finally:
-            self.close()
+        """Emit fixes until ``stop_event`` is set; reopen the bus (backoff) when it fails
+        (``drivers.source.run_source``; implausible fixes dropped and counted in ``gate``)."""
+        run_source(self, stop_event, emit, gate=self.gate)

@@ -27,16 +27,15 @@ from typing import Callable
 
 import serial
 
-from drivers.backoff import Backoff
 from drivers.baud import DEFAULT_CANDIDATES, detect_baud
 from drivers.errors import DeviceNotFound
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
 from drivers.gps_stream import GnssFixAssembler
+from drivers.plausible import FixGate
 from drivers.samples import GpsFix
+from drivers.source import run_source
 
 READ_TIMEOUT_S = 0.05
-REOPEN_BACKOFF_INITIAL_S = 0.1
-REOPEN_BACKOFF_MAX_S = 2.0
 MAX_LINE_BYTES = 256  # NMEA allows 82; longer "lines" are noise
 READ_CHUNK_MAX_BYTES = 4096
 REDETECT_AFTER_S = 3.0  # auto baud: no valid sentence for this long -> detect again
@@ -72,6 +71,7 @@ class GpsSerialSource:
         detect_per_baud_s: float = 1.5,
         redetect_after_s: float = REDETECT_AFTER_S,
         ubx_rate_hz: float | None = None,
+        latency_s: float = 0.0,
     ):
         """``protocol``: "nmea" (line reader, the default) or "auto" (NMEA + UBX + RTCM3
         mixed stream via ``drivers.gps_stream.GnssFixAssembler``; UBX fixes preferred).
@@ -105,6 +105,8 @@ class GpsSerialSource:
         self.read_timeout_s = read_timeout_s
         self.assembler = NmeaFixAssembler()
         self.stats = GpsSourceStats()
+        self.gate = FixGate()  # implausible fixes: dropped in run(), counted here
+        self._latency_s = float(latency_s)
         self._ser: serial.Serial | None = None
         self._buf = bytearray()
         self._line_t0_ns: int | None = None
@@ -246,40 +248,37 @@ class GpsSerialSource:
         self.stats.fixes += len(fixes)
         return fixes
 
+    # -- the Source protocol (drivers.source) ---------------------------------------------
+    FAILURES = (serial.SerialException, OSError)
+
+    @property
+    def latency_s(self) -> float:
+        """Receiver output delay, as configured (a UART stamp is the first byte's arrival)."""
+        return self._latency_s
+
+    def progress(self) -> int:
+        return self.stats.lines
+
+    def on_failure(self, exc: BaseException) -> None:
+        self.stats.disconnects += 1
+        self._reset_decoders()
+
+    def _reset_decoders(self) -> None:
+        self.assembler.reset()
+        if self.gnss is not None:
+            self.gnss.reset()
+
+    def _redetect_if_silent(self) -> None:
+        if self.needs_redetect():
+            self.stats.redetects += 1
+            self.close()
+            self._reset_decoders()
+
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
-        """Read and emit fixes until ``stop_event`` is set; reopen the port when it fails."""
-        backoff = Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
+        """Read and emit fixes until ``stop_event`` is set; reopen the port when it fails
+        (``drivers.source.run_source``; implausible fixes dropped and counted in ``gate``)."""
         self._stop_event = stop_event
         try:
-            while not stop_event.is_set():
-                if self._ser is None:
-                    try:
-                        self.open()
-                        backoff.reset()
-                    except DeviceNotFound:
-                        backoff.wait(stop_event)
-                        continue
-                try:
-                    lines_before = self.stats.lines
-                    fixes = self.poll()
-                    if self.stats.lines != lines_before:
-                        backoff.reset()  # data flows: the port is healthy
-                except (serial.SerialException, OSError):
-                    self.stats.disconnects += 1
-                    self.close()
-                    self.assembler.reset()
-                    if self.gnss is not None:
-                        self.gnss.reset()
-                    backoff.wait(stop_event)  # a port that opens but fails must not spin
-                    continue
-                for fix in fixes:
-                    emit(fix)
-                if self.needs_redetect():
-                    self.stats.redetects += 1
-                    self.close()
-                    self.assembler.reset()
-                    if self.gnss is not None:
-                        self.gnss.reset()
+            run_source(self, stop_event, emit, gate=self.gate, after_poll=self._redetect_if_silent)
         finally:
             self._stop_event = None
-            self.close()

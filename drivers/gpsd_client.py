@@ -56,9 +56,10 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Callable
 
-from drivers.backoff import Backoff
 from drivers.errors import DeviceNotFound
+from drivers.plausible import FixGate
 from drivers.samples import GpsFix, GpsFixType
+from drivers.source import run_source
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 2947  # IANA-registered gpsd port
@@ -66,8 +67,6 @@ EP95_TO_SIGMA = 1.0 / 1.96  # a 1-D 95 % bound of a Gaussian is 1.96 sigma
 CONNECT_TIMEOUT_S = 2.0
 READ_TIMEOUT_S = 0.1
 IDLE_TIMEOUT_S = 5.0  # gpsd sends nothing while no device reports: reconnect after this
-RECONNECT_BACKOFF_INITIAL_S = 0.1
-RECONNECT_BACKOFF_MAX_S = 2.0
 SKY_MAX_AGE_S = 2.0
 MAX_LINE_BYTES = 1 << 16  # a SKY with 100+ satellites is ~10 kB
 RECV_CHUNK_BYTES = 65536
@@ -199,7 +198,7 @@ class GpsdSource:
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  clock_ns: Callable[[], int] = time.monotonic_ns, device: str | None = None,
                  ep_to_sigma: float = EP95_TO_SIGMA, read_timeout_s: float = READ_TIMEOUT_S,
-                 idle_timeout_s: float = IDLE_TIMEOUT_S):
+                 idle_timeout_s: float = IDLE_TIMEOUT_S, latency_s: float = 0.0):
         """``device``: watch only this gpsd device path (None: every device)."""
         if not (math.isfinite(ep_to_sigma) and ep_to_sigma > 0):
             raise ValueError("ep_to_sigma must be positive")
@@ -209,6 +208,8 @@ class GpsdSource:
         self.read_timeout_s = read_timeout_s
         self.idle_timeout_s = idle_timeout_s
         self.stats = GpsdSourceStats()
+        self.gate = FixGate()
+        self._latency_s = float(latency_s)
         self.version: dict | None = None  # gpsd's VERSION report
         self._sock: socket.socket | None = None
         self._reset_stream()
@@ -352,28 +353,21 @@ class GpsdSource:
         self.stats.fixes += 1
         return [fix]
 
+    # -- the Source protocol (drivers.source) ---------------------------------------------
+    FAILURES = (OSError,)
+
+    @property
+    def latency_s(self) -> float:
+        """Receiver output delay, as configured (gpsd's own delay is in the stamp)."""
+        return self._latency_s
+
+    def progress(self) -> int:
+        return self.stats.lines
+
+    def on_failure(self, exc: BaseException) -> None:
+        self.stats.disconnects += 1
+
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
-        """Receive and emit fixes until ``stop_event`` is set; reconnect when gpsd fails."""
-        backoff = Backoff(RECONNECT_BACKOFF_INITIAL_S, RECONNECT_BACKOFF_MAX_S)
-        try:
-            while not stop_event.is_set():
-                if self._sock is None:
-                    try:
-                        self.open()
-                    except DeviceNotFound:
-                        backoff.wait(stop_event)
-                        continue
-                try:
-                    lines_before = self.stats.lines
-                    fixes = self.poll()
-                    if self.stats.lines != lines_before:
-                        backoff.reset()  # data flows: healthy
-                except OSError:
-                    self.stats.disconnects += 1
-                    self.close()
-                    backoff.wait(stop_event)  # a gpsd that accepts and drops must not spin
-                    continue
-                for fix in fixes:
-                    emit(fix)
-        finally:
-            self.close()
+        """Receive and emit fixes until ``stop_event`` is set; reconnect when gpsd fails
+        (``drivers.source.run_source``; implausible fixes dropped and counted in ``gate``)."""
+        run_source(self, stop_event, emit, gate=self.gate)

@@ -45,10 +45,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from drivers.backoff import Backoff
 from drivers.errors import DeviceNotFound
 from drivers.mpu9150 import ak8975_to_accel_axes
 from drivers.samples import ImuFlags, ImuSample, MagSample
+from drivers.source import run_source
 
 SYSFS_IIO_DEVICES = "/sys/bus/iio/devices"
 IMU_NAMES = ("mpu9150", "mpu6050", "mpu6500", "mpu9250")
@@ -64,8 +64,6 @@ DEFAULT_BUFFER_LENGTH = 128  # records in the kernel buffer
 READ_TIMEOUT_S = 0.02
 MAX_READ_RECORDS = 64
 GAP_PERIODS = 3.0
-REOPEN_BACKOFF_INITIAL_S = 0.1
-REOPEN_BACKOFF_MAX_S = 2.0
 INT16_MIN, INT16_MAX = -32768, 32767
 
 _TYPE_RE = re.compile(r"^(be|le):([su])(\d+)/(\d+)(?:X(\d+))?>>(\d+)$")
@@ -383,26 +381,21 @@ class IioMpu9150Source:
                 out.append(m)
         return out
 
+    # -- the Source protocol (drivers.source) ---------------------------------------------
+    FAILURES = (OSError,)
+
+    @property
+    def latency_s(self) -> float:
+        """0: the stamps are the kernel's interrupt times of the samples themselves."""
+        return 0.0
+
+    def progress(self) -> int:
+        return self.stats.samples + self.stats.mag_samples
+
+    def on_failure(self, exc: BaseException) -> None:
+        self.stats.read_errors += 1
+
     def run(self, stop_event: threading.Event, emit: Callable[[ImuSample | MagSample], None]) -> None:
-        """Emit samples until ``stop_event`` is set; reopen (with backoff) on failures."""
-        backoff = Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
-        try:
-            while not stop_event.is_set():
-                if self._fd is None:
-                    try:
-                        self.open()
-                        backoff.reset()
-                    except DeviceNotFound:
-                        backoff.wait(stop_event)
-                        continue
-                try:
-                    samples = self.poll()
-                except OSError:
-                    self.stats.read_errors += 1
-                    self.close()
-                    backoff.wait(stop_event)
-                    continue
-                for s in samples:
-                    emit(s)
-        finally:
-            self.close()
+        """Emit samples until ``stop_event`` is set; reopen (with backoff) on failures
+        (``drivers.source.run_source``)."""
+        run_source(self, stop_event, emit)
