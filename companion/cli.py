@@ -20,7 +20,6 @@ from companion.config import (
     MavlinkConfig,
     SimConfig,
     check_devices,
-    check_signing_key,
     load_config,
 )
 from drivers.errors import DriverError
@@ -209,14 +208,10 @@ def main(argv: list[str] | None = None) -> int:
                     sim.stop()
         if args.command == "run":
             cfg = load_config(args.config)
-            sim = None
-            if cfg.imu.backend == "sim" or cfg.gps.backend == "sim":
-                if not (cfg.imu.backend == "sim" and cfg.gps.backend == "sim"):
-                    raise ConfigError("imu.backend", "the simulated vehicle provides both sensors: set imu.backend and gps.backend to \"sim\" together")
-                sim = _make_sim(cfg)
-                check_signing_key(cfg)
-            else:
-                check_devices(cfg)
+            # a simulated part beside a real one is allowed (bench-testing one real sensor):
+            # the simulated vehicle then stands in for the part configured "sim" only
+            sim = _make_sim(cfg) if "sim" in (cfg.imu.backend, cfg.gps.backend) else None
+            check_devices(cfg)  # the real parts' devices (and the signing key)
             if args.check:
                 print(f"config {args.config}: OK")
                 return 0

@@ -29,7 +29,10 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class ImuConfig:
-    backend: str = "i2c"  # "i2c" (Linux /dev/i2c-N through smbus2) or "sim"
+    # "i2c" (Linux /dev/i2c-N through smbus2), "iio" (the kernel's inv_mpu6050 + ak8975
+    # drivers), "sim" (the simulated vehicle's IMU) or "none" (no IMU: the receiver's fix is
+    # passed through as GPS_INPUT, no ATTITUDE)
+    backend: str = "i2c"
     bus: str = "/dev/i2c-1"  # device path, or a bus number as a string ("1")
     address: int = 0x68  # MPU-9150 I2C address (0x68 with AD0 low, 0x69 high)
     accel_range_g: int = 2  # +-2/4/8/16 g (the paper uses +-2 g)
@@ -38,15 +41,28 @@ class ImuConfig:
     sample_rate_hz: float = 100.0  # the paper processes at 100 Hz; up to 1000
     mag_rate_hz: float = 50.0  # AK8975 single-measurement trigger rate
     mounting: str = "chip_up_x_forward"  # see fusion.frames.MOUNTINGS
+    # iio: the IIO device's sysfs directory ("" = the first named mpu9150/mpu6050/... under
+    # /sys/bus/iio/devices); its magnetometer (ak8975) is looked up beside it
+    iio_device: str = ""
+    iio_dev_node: str = ""  # iio: the buffer's character device ("" = /dev/<device dir name>)
 
 
 @dataclass(frozen=True)
 class GpsConfig:
-    backend: str = "serial"  # "serial" (NMEA over a UART or USB port) or "sim"
+    # "serial" (NMEA/UBX over a UART or USB port), "gpsd" (a running gpsd's JSON),
+    # "dronecan" (uavcan.equipment.gnss.Fix2 on a CAN bus, python-can) or "sim"
+    backend: str = "serial"
     port: str = "/dev/ttyAMA0"
     baudrate: int = 9600  # 0: detect the receiver's rate on every (re)open
     protocol: str = "nmea"  # "nmea", or "auto": NMEA + u-blox UBX (+ RTCM3 skipped) mixed
     ubx_rate_hz: float = 0.0  # > 0: configure a u-blox receiver to this rate + NAV-PVT on open
+    gpsd_host: str = "127.0.0.1"  # gpsd: where gpsd listens
+    gpsd_port: int = 2947
+    gpsd_device: str = ""  # gpsd: watch only this device path ("" = every device)
+    can_interface: str = "socketcan"  # dronecan: python-can interface (socketcan, slcan, ...)
+    can_channel: str = "can0"  # dronecan: e.g. "can0", or "/dev/ttyACM0" for slcan
+    can_bitrate: int = 1_000_000  # dronecan: bit/s (DroneCAN's usual 1 Mbit/s)
+    can_source_node: int = 0  # dronecan: accept Fix2 only from this node id (0 = any node)
 
 
 @dataclass(frozen=True)
@@ -120,8 +136,8 @@ class Config:
 
 
 _CHOICES: dict[str, tuple] = {
-    "imu.backend": ("i2c", "sim"),
-    "gps.backend": ("serial", "sim"),
+    "imu.backend": ("i2c", "iio", "sim", "none"),
+    "gps.backend": ("serial", "gpsd", "dronecan", "sim"),
     "gps.protocol": ("nmea", "auto"),
     "fusion.profile": ("paper", "robust"),
     "fusion.declination_source": ("configured", "wmm"),
@@ -137,6 +153,9 @@ _RANGES: dict[str, tuple[float, float]] = {
     "fusion.declination_deg": (-180.0, 180.0),
     "fusion.calibration_s": (0.5, 60.0),
     "gps.ubx_rate_hz": (0.0, 25.0),
+    "gps.gpsd_port": (1, 65535),
+    "gps.can_bitrate": (10_000, 8_000_000),  # CAN 2.0 from 10 kbit/s; CAN FD data phase up to 8 Mbit/s
+    "gps.can_source_node": (0, 127),
     "fusion.gps_latency_s": (0.0, 1.0),
     "fusion.update_rate_hz": (10.0, 1000.0),
     "fusion.heading_max_std_deg": (0.5, 45.0),
@@ -237,6 +256,17 @@ def _check_semantics(cfg: Config) -> None:
         raise ConfigError("imu.mounting", f"unknown mounting {cfg.imu.mounting!r} (known: {', '.join(sorted(MOUNTINGS))})")
     if cfg.gps.baudrate != 0 and not 1200 <= cfg.gps.baudrate <= 921600:
         raise ConfigError("gps.baudrate", f"{cfg.gps.baudrate!r} is outside [1200, 921600] (0: autodetect)")
+    if cfg.gps.backend == "gpsd" and not cfg.gps.gpsd_host.strip():
+        raise ConfigError("gps.gpsd_host", "empty host name")
+    if cfg.gps.backend == "dronecan":
+        from can.interfaces import VALID_INTERFACES
+
+        if cfg.gps.can_interface not in VALID_INTERFACES:
+            raise ConfigError("gps.can_interface", (
+                f"{cfg.gps.can_interface!r} is not a python-can interface "
+                f"(known: {', '.join(sorted(VALID_INTERFACES))})"))
+        if not cfg.gps.can_channel.strip():
+            raise ConfigError("gps.can_channel", "empty CAN channel")
     if len(cfg.sim.origin) != 3:
         raise ConfigError("sim.origin", "expected [lat_deg, lon_deg, alt_msl_m]")
     lat, lon, _ = cfg.sim.origin
@@ -303,8 +333,16 @@ def check_devices(cfg: Config) -> None:
         path = cfg.imu.bus if cfg.imu.bus.startswith("/") else f"/dev/i2c-{cfg.imu.bus}"
         if not os.path.exists(path):
             raise ConfigError("imu.bus", f"I2C device {path} does not exist (is i2c-dev loaded and the bus enabled?)")
+    if cfg.imu.backend == "iio":
+        if cfg.imu.iio_device and not os.path.isfile(os.path.join(cfg.imu.iio_device, "name")):
+            raise ConfigError("imu.iio_device", f"{cfg.imu.iio_device} is not an IIO device directory (no 'name' file)")
+        if cfg.imu.iio_dev_node and not os.path.exists(cfg.imu.iio_dev_node):
+            raise ConfigError("imu.iio_dev_node", f"IIO character device {cfg.imu.iio_dev_node} does not exist")
     if cfg.gps.backend == "serial" and not os.path.exists(cfg.gps.port):
         raise ConfigError("gps.port", f"serial device {cfg.gps.port} does not exist")
+    if (cfg.gps.backend == "dronecan" and cfg.gps.can_interface in ("slcan", "serial")
+            and not os.path.exists(cfg.gps.can_channel.split("@")[0])):
+        raise ConfigError("gps.can_channel", f"serial CAN adapter {cfg.gps.can_channel} does not exist")
     check_signing_key(cfg)
 
 

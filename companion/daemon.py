@@ -20,6 +20,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -47,6 +48,8 @@ STATUS_PERIOD_NS = 1_000_000_000
 TRUTH_PERIOD_NS = 50_000_000
 HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
+# estimate_from_fix's defaults for accuracies the fix lacks: zero = unknown (ignore bits)
+GPS_ONLY_UNKNOWN_ACCURACY = {"default_h_std_m": 0.0, "default_v_std_m": 0.0, "default_s_std_m_s": 0.0}
 CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)
 CALIBRATION_METADATA = "companion.calibration"  # the installation calibration in force  # simulator truth recorded at 20 Hz (demo only)
 
@@ -262,11 +265,28 @@ class Daemon:
 
     # -- construction -------------------------------------------------------------------
     def _make_imu(self):
+        """The IMU source of ``imu.backend`` (None for "none"), on the simulated vehicle's
+        I2C bus for "sim" (the other part may be real: bench-testing one sensor)."""
+        icfg = self.cfg.imu
+        if icfg.backend == "none":
+            return None
+        if icfg.backend == "iio":
+            from drivers.iio import SYSFS_IIO_DEVICES, IioMpu9150Source
+
+            dev = icfg.iio_device or None
+            return IioMpu9150Source(
+                device_dir=dev,
+                dev_node=icfg.iio_dev_node or None,
+                # the ak8975 is its own IIO device beside the MPU's
+                sysfs_root=os.path.dirname(os.path.normpath(dev)) if dev else SYSFS_IIO_DEVICES,
+                sampling_frequency_hz=round(icfg.sample_rate_hz),
+                mag_rate_hz=icfg.mag_rate_hz,
+                clock_ns=self.clock_ns,
+            )
         from drivers.mpu9150 import Mpu9150Config, Mpu9150Driver
 
-        icfg = self.cfg.imu
-        if self.sim is not None:
-            bus = self.sim.i2c_bus
+        if icfg.backend == "sim":
+            bus = self._sim_for("imu.backend").i2c_bus
         else:
             from drivers.i2c import open_smbus
 
@@ -283,16 +303,38 @@ class Daemon:
         )
         return Mpu9150Driver(bus, dcfg, clock_ns=self.clock_ns)
 
+    def _sim_for(self, key: str):
+        if self.sim is None:
+            from companion.config import ConfigError
+
+            raise ConfigError(key, '"sim" needs the simulated vehicle (companion run makes it)')
+        return self.sim
+
     def _make_gps(self):
+        """The GPS source of ``gps.backend``; each runs in ``drivers.source.run_source``,
+        whose plausibility gate every fix passes."""
+        g = self.cfg.gps
+        latency = self.cfg.fusion.gps_latency_s
+        if g.backend == "gpsd":
+            from drivers.gpsd_client import GpsdSource
+
+            return GpsdSource(g.gpsd_host, g.gpsd_port, clock_ns=self.clock_ns,
+                              device=g.gpsd_device or None, latency_s=latency)
+        if g.backend == "dronecan":
+            from drivers.dronecan_gnss import DroneCanGnssSource
+
+            return DroneCanGnssSource(g.can_channel, interface=g.can_interface,
+                                      clock_ns=self.clock_ns, bitrate=g.can_bitrate,
+                                      source_node_id=g.can_source_node or None, latency_s=latency)
         from drivers.gps_serial import GpsSerialSource
 
-        if self.sim is not None:
-            port = self.sim.gps_link_path or self.sim.gps_port_path
+        if g.backend == "sim":
+            sim = self._sim_for("gps.backend")
+            port = sim.gps_link_path or sim.gps_port_path
         else:
-            port = self.cfg.gps.port
-        g = self.cfg.gps
+            port = g.port
         return GpsSerialSource(port, baudrate=g.baudrate, clock_ns=self.clock_ns, protocol=g.protocol,
-                               ubx_rate_hz=g.ubx_rate_hz or None)
+                               ubx_rate_hz=g.ubx_rate_hz or None, latency_s=latency)
 
     def _make_bridge(self):
         from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint, SigningConfig
@@ -366,8 +408,9 @@ class Daemon:
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> RunSummary:
-        imu = self._make_imu()
-        imu.open()
+        imu = self._make_imu()  # None: imu.backend = "none" (GPS pass-through)
+        if imu is not None:
+            imu.open()
         gps = self._make_gps()
         nav = make_navigator(self.cfg)
         bridge = self._make_bridge()
@@ -386,7 +429,8 @@ class Daemon:
 
         t_start = self.clock_ns()
         t_end = None if duration_s is None else t_start + int(duration_s * 1e9)
-        self._start_source("imu", imu, batch=True)
+        if imu is not None:
+            self._start_source("imu", imu, batch=True)
         self._start_source("gps", gps)
 
         next_status = t_start + STATUS_PERIOD_NS
@@ -399,7 +443,8 @@ class Daemon:
         last_sent: dict[str, int] = {}
         score = TruthScore() if self.sim is not None else None
         hcfg = self.cfg.health
-        health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start)
+        health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start,
+                                             imu_expected=imu is not None)
         next_health = t_start
         if self.calibration is None:
             log.warning("calibration missing: %s", self.calibration_error)
@@ -430,8 +475,11 @@ class Daemon:
             from_nav = health.imu_ok or last_fix[0] is None
             if from_nav:
                 est = nav.estimate()
-            else:  # IMU lost: the navigator stands still; pass the GPS through, no attitude
-                est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta)
+            else:  # IMU lost or none: pass the GPS through, no attitude, no yaw; an
+                # accuracy the receiver did not give is sent as unknown (a zero sigma: the
+                # bridge sets its ignore bit), never a made-up one
+                est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta,
+                                        **GPS_ONLY_UNKNOWN_ACCURACY)
             last_est[0] = est
             computed.append((est, self.clock_ns(), from_nav))
             return est
@@ -497,7 +545,7 @@ class Daemon:
                 # between IMU reads, estimate messages wait for the next (fresher) step
                 hold = (not fresh and last_step_ns is not None
                         and now - last_step_ns < HOLD_FOR_IMU_MAX_NS)
-                if not ready_sent and s.imu_samples > 0 and s.gps_fixes > 0:
+                if not ready_sent and (imu is None or s.imu_samples > 0) and s.gps_fixes > 0:
                     ready_sent = True
                     notifier.ready("sensors delivering; calibrating")
                 if wd_period_ns and now >= next_wd:

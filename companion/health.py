@@ -24,7 +24,10 @@ class HealthMonitor:
     ``clock_stepped``."""
 
     def __init__(self, imu_stale_s: float, gps_stale_s: float, t_start_ns: int,
-                 clock_step_s: float = CLOCK_STEP_S):
+                 clock_step_s: float = CLOCK_STEP_S, imu_expected: bool = True):
+        """``imu_expected`` False (``imu.backend = "none"``): there is no IMU to lose; it is
+        never reported lost, and the summary says ``imu=none``."""
+        self.imu_expected = imu_expected
         self._imu_stale_ns = int(imu_stale_s * NS_PER_S)
         self._gps_stale_ns = int(gps_stale_s * NS_PER_S)
         self._t_imu: int | None = None
@@ -60,10 +63,10 @@ class HealthMonitor:
         -> a navigator counter (``yaw_reset_gps``: yaw resets from GPS, ...); each increase
         is the event once (``filter_resets`` is the counter of ``filter_reset``)."""
         out: list[str] = []
-        for name, t_last, stale_ns, was_ok in (
-            ("imu", self._t_imu, self._imu_stale_ns, self.imu_ok),
-            ("gps", self._t_gps, self._gps_stale_ns, self.gps_ok),
-        ):
+        sources = [("gps", self._t_gps, self._gps_stale_ns, self.gps_ok)]
+        if self.imu_expected:
+            sources.insert(0, ("imu", self._t_imu, self._imu_stale_ns, self.imu_ok))
+        for name, t_last, stale_ns, was_ok in sources:
             ok = t_last is not None and now_ns - t_last <= stale_ns
             if was_ok and not ok:
                 out.append(f"{name}_lost")
@@ -99,7 +102,8 @@ class HealthMonitor:
         return out
 
     def summary(self) -> str:
-        parts = [f"imu={'ok' if self.imu_ok else 'LOST'}", f"gps={'ok' if self.gps_ok else 'LOST'}"]
+        imu = ("ok" if self.imu_ok else "LOST") if self.imu_expected else "none"
+        parts = [f"imu={imu}", f"gps={'ok' if self.gps_ok else 'LOST'}"]
         if self.mag_disturbed:
             parts.append("mag=DISTURBED")
         if self.mag_inconsistent:

@@ -395,7 +395,8 @@ class IioMpu9150Source:
     def on_failure(self, exc: BaseException) -> None:
         self.stats.read_errors += 1
 
-    def run(self, stop_event: threading.Event, emit: Callable[[ImuSample | MagSample], None]) -> None:
+    def run(self, stop_event: threading.Event, emit: Callable, batch: bool = False) -> None:
         """Emit samples until ``stop_event`` is set; reopen (with backoff) on failures
-        (``drivers.source.run_source``)."""
-        run_source(self, stop_event, emit)
+        (``drivers.source.run_source``). ``batch``: one list per read, as the MPU-9150
+        driver's ``run(batch=True)``."""
+        run_source(self, stop_event, emit, batch=batch)

@@ -53,10 +53,11 @@ class Source(Protocol):
 
 def run_source(source, stop_event: threading.Event, emit: Callable, *, gate=None,
                after_poll: Callable[[], None] | None = None,
-               backoff: Backoff | None = None) -> None:
+               backoff: Backoff | None = None, batch: bool = False) -> None:
     """Open, poll and emit until ``stop_event`` is set; never raises for a device failure.
     ``gate``: a ``FixGate`` every ``GpsFix`` passes (dropped when implausible).
-    ``after_poll``: called after each successful poll (e.g. the serial re-detection)."""
+    ``after_poll``: called after each successful poll (e.g. the serial re-detection).
+    ``batch``: emit each poll's samples as one list (no gate: IMU sources)."""
     backoff = backoff or Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
     failures = tuple(source.FAILURES)
     try:
@@ -77,6 +78,10 @@ def run_source(source, stop_event: threading.Event, emit: Callable, *, gate=None
                 continue
             if source.progress() != before:
                 backoff.reset()  # data flows: the device is healthy
+            if batch:
+                if items:
+                    emit(items)
+                items = ()
             for item in items:
                 if gate is not None and type(item) is GpsFix:
                     item = gate.check(item)
