@@ -316,20 +316,39 @@ def test_iio_backend_with_the_simulated_receiver(tmp_path):
 FUZZ_CAPTURES = ("bundg_zeus_9.log", "sirfstarv-nmea.log", "nmea-rtk.log", "saab-r4.log")
 
 
+def _nmea_checksum(body: bytes) -> bytes:
+    x = 0
+    for b in body:
+        x ^= b
+    return b"%02X" % x
+
+
 def mutated_chunks(seed: int, n: int) -> list[bytes]:
-    """``n`` chunks of corpus bytes, each with a few bytes replaced at random (seeded):
-    digits for digits mostly (what line noise that survives the checksum looks like)."""
+    """``n`` chunks of 8 corpus sentences each, seeded: in about one sentence in three,
+    1-3 bytes of the body are replaced (digits by digits, signs, exponents or separators:
+    what line noise does to numbers), and half of those get a matching checksum again,
+    standing in for the ~1 in 256 corrupted sentences that NMEA's 8-bit XOR lets through
+    on a real UART (concentrated, so that a few thousand chunks hold enough of them)."""
     rng = random.Random(seed)
     data = b"".join(corpus(c).read_bytes() for c in FUZZ_CAPTURES)
-    lines = [ln for ln in data.splitlines(keepends=True) if ln.startswith((b"$", b"!"))]
+    lines = [ln.strip() for ln in data.splitlines() if ln.startswith((b"$", b"!")) and b"*" in ln]
     out = []
     for _ in range(n):
         start = rng.randrange(len(lines))
-        chunk = bytearray(b"".join(lines[start:start + 8]))
-        for _ in range(rng.randint(1, 3)):
-            i = rng.randrange(len(chunk))
-            chunk[i] = rng.choice(b"0123456789.,-E" if chunk[i] in b"0123456789." else b"0123456789.,$*")
-        out.append(bytes(chunk))
+        chunk = []
+        for ln in lines[start:start + 8]:
+            if rng.random() < 0.33:
+                star = ln.rindex(b"*")
+                body = bytearray(ln[1:star])
+                for _ in range(rng.randint(1, 3)):
+                    i = rng.randrange(len(body))
+                    body[i] = rng.choice(b"0123456789" if chr(body[i]).isdigit() else b"0123456789.,-E")
+                    if rng.random() < 0.3:
+                        body[i:i] = rng.choice((b"E9", b"E12", b"9999", b"-"))
+                cs = _nmea_checksum(bytes(body)) if rng.random() < 0.5 else ln[star + 1:star + 3]
+                ln = ln[:1] + bytes(body) + b"*" + cs
+            chunk.append(ln + b"\r\n")
+        out.append(b"".join(chunk))
     return out
 
 
@@ -354,7 +373,7 @@ def fix_problems(lat, lon, alt, speeds, hdop):
 def test_fuzzed_nmea_on_a_pty_never_puts_an_implausible_value_on_the_wire(tmp_path):
     from drivers.gps_stream import GnssFixAssembler
 
-    chunks = mutated_chunks(seed=12, n=3000)
+    chunks = mutated_chunks(seed=12, n=2500)
     # Without the gate, this very stream decodes to impossible fixes (so this test can fail)
     asm = GnssFixAssembler(prefer_ubx=False)
     raw = [f for c in chunks for f in asm.feed_bytes(c, 0)]
@@ -385,7 +404,7 @@ def test_fuzzed_nmea_on_a_pty_never_puts_an_implausible_value_on_the_wire(tmp_pa
             if stop.is_set():
                 return
             os.write(master, c)
-            time.sleep(0.004)
+            time.sleep(0.0035)
 
     th = threading.Thread(target=writer, daemon=True)
     th.start()

@@ -59,7 +59,7 @@ def test_daemon_load_runs_for_3_s():
     for key in ("cpu_pct_total", "cpu_pct_steady", "steady_daemon_only_cpu_pct", "wall_s", "peak_rss_mib",
                 "imu_ratio", "daemon_only_cpu_pct"):
         assert _finite(r[key]), (key, r[key])
-    assert r["dropped"] == 0 or isinstance(r["dropped"], int)
+    assert isinstance(r["dropped"], int) and r["dropped"] == 0  # none dropped at 100 Hz (README)
     assert isinstance(r["imu_received"], int) and r["imu_received"] > 0
     assert isinstance(r["imu_expected"], int) and r["imu_expected"] > 0
     assert "MainThread" in r["threads_cpu_s"] and "imu" in r["threads_cpu_s"]
@@ -112,5 +112,13 @@ def test_run_all_table_format(tiny_replay):
 
 @pytest.mark.parametrize("mod", ["benchmarks.latency", "benchmarks.run_all", "benchmarks.daemon_load",
                                  "benchmarks.replay_speed"])
-def test_modules_import(mod):
-    assert importlib.import_module(mod).__doc__
+def test_modules_import_and_their_command_lines_parse(mod, capsys):
+    """Each module imports, says what it measures, and its ``python -m`` entry point
+    parses (``--help`` exits 0 with a usage line)."""
+    m = importlib.import_module(mod)
+    assert m.__doc__ and m.__doc__.strip().splitlines()[0].strip()
+    assert callable(getattr(m, "main", None)), f"{mod} has no main()"
+    with pytest.raises(SystemExit) as exc:
+        m.main(["--help"])
+    assert exc.value.code == 0
+    assert "usage:" in capsys.readouterr().out

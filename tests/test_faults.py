@@ -111,8 +111,18 @@ def _texts(run):
     return [(t, m.text) for t, m in run["msgs"] if m.get_type() == "STATUSTEXT"]
 
 
-def _first(run, text, after=0.0):
-    return next(t for t, s in _texts(run) if s.startswith(text) and t > after)
+def _first(run, text, after=0.0, before=math.inf):
+    return next(t for t, s in _texts(run) if s.startswith(text) and after < t < before)
+
+
+def _fault_window(kind):
+    """(start, duration) in seconds of the scheduled fault ``kind``."""
+    (spec,) = [f for f in FAULTS if f.startswith(kind + "@")]
+    start, _, dur = spec.split("@")[1].partition("+")
+    return float(start), float(dur or 0)
+
+
+STARTUP_SLACK_S = 3.0  # the listener's clock starts before the daemon's fault schedule
 
 
 def test_daemon_survives_every_fault_and_exits_cleanly(fault_run):
@@ -187,8 +197,13 @@ def test_gps_jump_of_100m_is_gated_not_followed(fault_run):
 
 
 def test_frozen_receiver_is_reported_lost(fault_run):
-    unplug_back = _first(fault_run, "GPS regained")
-    assert _first(fault_run, "GPS lost", after=unplug_back + 5.0)
+    """gps_freeze@30+3: the receiver repeats its last epoch for 3 s; the daemon drops the
+    repeats as stale and says "GPS lost" after health.gps_stale_s (2 s), while the freeze
+    lasts: not later (the gps_baud fault at 40 s raises its own "GPS lost")."""
+    start, dur = _fault_window("gps_freeze")
+    baud_start, _ = _fault_window("gps_baud")
+    assert _first(fault_run, "GPS lost", after=start, before=start + dur + STARTUP_SLACK_S)
+    assert start + dur + STARTUP_SLACK_S < baud_start  # the window excludes the next fault
 
 
 def test_saturation_is_flagged_in_the_samples(fault_run):

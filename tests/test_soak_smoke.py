@@ -1,6 +1,7 @@
 """Smoke test of ``benchmarks.soak``: ~2 simulated minutes end to end (a few seconds of
-wall time), asserting only that the output is well formed. The soak's own verdict (memory,
-fds, counters, covariance) is not asserted: it needs hours of simulated time."""
+wall time): the output is well formed, the verdict is the conjunction of its checks, and
+the checks a 2-minute run can decide (open fds, error counters, filter resets, the
+recorder) pass. Memory and covariance growth are not asserted: they need hours.""" 
 
 from __future__ import annotations
 
@@ -42,8 +43,13 @@ def test_soak_two_simulated_minutes(tmp_path):
     assert hours == sorted(hours) and math.isclose(hours[-1], 2 / 60, rel_tol=0.02)
     assert reports[-1]["fed"]["imu"] > 0 and reports[-1]["fed"]["gps"] > 0
     assert CHECKS == set(verdict["checks"])
-    assert verdict["pass"] in (True, False, None)
-    assert all(c["ok"] in (True, False, None) for c in verdict["checks"].values())
+    oks = {k: c["ok"] for k, c in verdict["checks"].items()}
+    # the verdict is what its checks say: all True -> pass, any None (not decidable) -> None
+    expected = None if None in oks.values() else all(v is True for v in oks.values())
+    assert verdict["pass"] is expected, (verdict["pass"], oks)
+    # decidable and true even in 2 minutes: 3 reports after the warm-up, a clean recorder
+    for k in ("fds_constant", "error_counters_flat", "no_resets", "recorder_complete"):
+        assert oks[k] is True, (k, verdict["checks"][k])
     for k in ("wall_s", "wall_s_per_sim_hour", "projected_24h_wall_min", "sim_hours"):
         assert _num(verdict[k]), k
     # rotated-away files are deleted; what is left is the open/last file only
