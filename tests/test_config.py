@@ -19,7 +19,17 @@ def _run_with(tmp_path, text, *extra):
     "text, key",
     [
         ("version = 1\n[imu]\nbus = '/dev/i2c-99'\n[gps]\nport = '/dev/ttyNOPE'\n", "imu.bus"),
-        ("version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='serial'\nport = '/dev/ttyNOPE'\n", "imu.backend"),
+        # a simulated IMU beside a real receiver is allowed: the receiver's port is checked
+        ("version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='serial'\nport = '/dev/ttyNOPE'\n", "gps.port"),
+        ("version = 1\n[imu]\nbackend='tape'\n", "imu.backend"),
+        ("version = 1\n[gps]\nbackend='gpsd'\ngpsd_port = 70000\n", "gps.gpsd_port"),
+        ("version = 1\n[gps]\nbackend='gpsd'\ngpsd_host = ' '\n", "gps.gpsd_host"),
+        ("version = 1\n[gps]\nbackend='dronecan'\ncan_interface = 'canbus9'\n", "gps.can_interface"),
+        ("version = 1\n[gps]\nbackend='dronecan'\ncan_bitrate = 5\n", "gps.can_bitrate"),
+        ("version = 1\n[imu]\nbackend='none'\n[gps]\nbackend='dronecan'\ncan_interface = 'slcan'\n"
+         "can_channel = '/dev/ttyACM99'\n", "gps.can_channel"),
+        ("version = 1\n[imu]\nbackend='iio'\niio_device = '/sys/nope/iio:device7'\n[gps]\nbackend='sim'\n",
+         "imu.iio_device"),
         ("version = 1\n[imu]\nsample_rte_hz = 100\n", "imu.sample_rte_hz"),
         ("version = 1\n[imu]\nsample_rate_hz = 'fast'\n", "imu.sample_rate_hz"),
         ("version = 1\n[gps]\nbaudrate = 9600.5\n", "gps.baudrate"),
@@ -54,6 +64,29 @@ def test_example_config_parses_and_defaults_are_the_paper_set_up():
     assert cfg.imu.accel_range_g == 2 and cfg.imu.gyro_range_dps == 250  # the paper's ranges
     assert cfg.imu.sample_rate_hz == 100.0
     assert cfg.mavlink.component_id == 191
+
+
+def test_example_config_lists_every_key():
+    import dataclasses
+    import tomllib
+
+    raw = tomllib.loads((REPO / "systemd" / "config.example.toml").read_text())
+    for section in dataclasses.fields(Config):
+        if section.name == "version":
+            continue
+        keys = {f.name for f in dataclasses.fields(section.type if isinstance(section.type, type)
+                                                   else type(getattr(Config(), section.name)))}
+        assert section.name in raw, f"[{section.name}] missing from the example"
+        assert keys - set(raw[section.name]) == set(), (section.name, keys - set(raw[section.name]))
+
+
+def test_mixed_and_imu_less_configs_check(tmp_path):
+    for text in ("version = 1\n[imu]\nbackend='none'\n[gps]\nbackend='sim'\n",
+                 "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='gpsd'\n",
+                 "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='dronecan'\n"
+                 "can_interface='udp_multicast'\ncan_channel='239.74.163.2'\n"):
+        r = _run_with(tmp_path, text, "--check")
+        assert r.returncode == 0, (text, r.stderr)
 
 
 def test_types_are_checked_not_coerced():
