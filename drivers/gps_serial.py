@@ -5,8 +5,9 @@ unplug, pty closed): it closes the port, counts it, and reopens the same path wi
 backoff (0.1 s doubling to 2 s) until it is back. Configure a stable path (udev's
 ``/dev/serial/by-id/...``) so a replugged device is found again.
 
-Timestamps: a fix's ``t_mono_ns`` is the host monotonic time at which the first byte of
-the epoch's first sentence arrived (the closest host event to the measurement; output
+Timestamps (``drivers.framing``, one rule for lines and binary frames): a fix's
+``t_mono_ns`` is the host monotonic time at which the first byte of the epoch's first
+sentence (or UBX frame) arrived (the closest host event to the measurement; output
 latency and transmission time of the receiver are not removed). A read returns as soon
 as one byte is available, so the first byte of a burst is stamped when it arrives.
 
@@ -29,6 +30,7 @@ import serial
 
 from drivers.baud import DEFAULT_CANDIDATES, detect_baud
 from drivers.errors import DeviceNotFound
+from drivers.framing import LineFramer
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
 from drivers.gps_stream import GnssFixAssembler
 from drivers.plausible import FixGate
@@ -108,8 +110,7 @@ class GpsSerialSource:
         self.gate = FixGate()  # implausible fixes: dropped in run(), counted here
         self._latency_s = float(latency_s)
         self._ser: serial.Serial | None = None
-        self._buf = bytearray()
-        self._line_t0_ns: int | None = None
+        self.framer = LineFramer(MAX_LINE_BYTES)
 
     @property
     def is_open(self) -> bool:
@@ -135,8 +136,7 @@ class GpsSerialSource:
                 self.stats.open_failures += 1
                 raise DeviceNotFound(f"cannot configure GPS on {self.port}: {exc}") from exc
         self._last_valid_ns = self.clock_ns()
-        self._buf.clear()
-        self._line_t0_ns = None
+        self.framer.reset()
         self.assembler.reset()
         if self.gnss is not None:
             self.gnss.reset()
@@ -181,28 +181,20 @@ class GpsSerialSource:
         return self.feed_bytes(data, now)
 
     def feed_bytes(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
-        """Split ``data`` (received at ``t_rx_ns``) into lines and process them."""
+        """Split ``data`` (received at ``t_rx_ns``) into lines and process them; each line
+        is stamped with the receive time of its first byte (``drivers.framing``)."""
         if self.gnss is not None:
             return self._feed_mixed(data, t_rx_ns)
         fixes: list[GpsFix] = []
-        for byte_chunk in data.splitlines(keepends=True):
-            if self._line_t0_ns is None:
-                self._line_t0_ns = t_rx_ns
-            self._buf += byte_chunk
-            if self._buf.endswith(b"\n") or self._buf.endswith(b"\r"):
-                line, t0 = bytes(self._buf), self._line_t0_ns
-                self._buf.clear()
-                self._line_t0_ns = None
-                fixes.extend(self._line(line, t0))
-            elif len(self._buf) > MAX_LINE_BYTES:
-                self._buf.clear()
-                self._line_t0_ns = None
-                self.stats.rejected += 1
+        before = self.framer.overlong
+        for line, t0 in self.framer.feed(data, t_rx_ns):
+            fixes.extend(self._line(line, t0))
+        self.stats.rejected += self.framer.overlong - before
         return fixes
 
     def _feed_mixed(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
-        """protocol "auto": a frame is stamped with the receive time of the chunk that
-        completed it (not its first byte, unlike the line reader)."""
+        """protocol "auto": a frame is stamped with the receive time of its first byte, as
+        the line reader's lines (``drivers.framing``: one rule)."""
         st = self.gnss.stats
         before_items = sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3"))
         before_rej, before_com = sum(st.rejected.values()), st.accepted["comment"]

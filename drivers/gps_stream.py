@@ -30,6 +30,7 @@ from typing import Iterable, Union
 from pynmeagps import NMEAMessage
 from pyubx2 import GET, UBXMessage, UBXReader, VALCKSUM
 
+from drivers.framing import ChunkClock
 from drivers.gps_nmea import NmeaFixAssembler, checksum_ok, parse_nmea_line
 from drivers.gps_ubx import UbxFixAssembler
 from drivers.samples import GpsFix
@@ -83,6 +84,7 @@ class StreamItem:
     kind: str  # "nmea" or "ubx"
     msg: Union[NMEAMessage, UBXMessage]
     raw: bytes
+    t_rx_ns: int | None = None  # receive time of the frame's first byte (drivers.framing)
 
 
 @dataclass
@@ -99,18 +101,23 @@ class GnssStreamParser:
         self.strip_comments = strip_comments
         self.stats = StreamStats()
         self._buf = bytearray()
+        self._clock = ChunkClock()  # receive times of _buf's bytes
         self._at_line_start = True  # the byte before _buf[0] ended a line (or none yet)
         self._in_garbage = False
 
     def reset(self) -> None:
         self._buf.clear()
+        self._clock.clear()
         self._at_line_start = True
         self._in_garbage = False
 
     # -- public -----------------------------------------------------------------------------
-    def feed(self, data: bytes) -> list[StreamItem]:
-        """Add bytes; return the items they complete. Never raises."""
+    def feed(self, data: bytes, t_rx_ns: int | None = None) -> list[StreamItem]:
+        """Add bytes (received at ``t_rx_ns``); return the items they complete, each
+        stamped with the receive time of its first byte. Never raises."""
         try:
+            if t_rx_ns is not None:
+                self._clock.append(len(data), t_rx_ns)
             self._buf += data
             return self._scan(final=False)
         except Exception:  # noqa: BLE001 - defensive: a parser bug must not kill the reader
@@ -178,14 +185,17 @@ class GnssStreamParser:
                 i = j
                 break
             if item is not None:
-                out.append(item)
+                t = self._clock.time_at(j)
+                out.append(item if t is None else StreamItem(item.kind, item.msg, item.raw, t))
             i = j + step
         if i > 0:
             self._at_line_start = buf[i - 1] in (0x0A, 0x0D)
             del buf[:i]
+            self._clock.consume(i)
         if final and buf:
             self._reject("truncated")
             buf.clear()
+            self._clock.clear()
         return out
 
     def _nmea(self, buf: bytearray, j: int, final: bool) -> tuple[int, StreamItem | None]:
@@ -330,11 +340,12 @@ class GnssFixAssembler:
     def feed_items(self, items: Iterable[StreamItem], t_rx_ns: int) -> list[GpsFix]:
         out: list[GpsFix] = []
         for it in items:
+            t = it.t_rx_ns if it.t_rx_ns is not None else t_rx_ns
             try:
                 if it.kind == "ubx":
-                    fixes = self.ubx.feed(it.msg, t_rx_ns)
+                    fixes = self.ubx.feed(it.msg, t)
                 else:
-                    fixes = self.nmea.feed(it.msg, t_rx_ns)
+                    fixes = self.nmea.feed(it.msg, t)
             except Exception:  # noqa: BLE001 - odd content must never stop the stream
                 self.parser.stats.rejected[f"{it.kind}_assembly"] += 1
                 continue
@@ -354,7 +365,7 @@ class GnssFixAssembler:
 
     def feed_bytes(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
         """Bytes received at ``t_rx_ns`` in; completed fixes out. Never raises."""
-        return self.feed_items(self.parser.feed(data), t_rx_ns)
+        return self.feed_items(self.parser.feed(data, t_rx_ns), t_rx_ns)
 
     def flush(self, t_rx_ns: int = 0) -> list[GpsFix]:
         out = self.feed_items(self.parser.flush(), t_rx_ns)

@@ -57,6 +57,7 @@ from datetime import datetime, timezone
 from typing import Callable
 
 from drivers.errors import DeviceNotFound
+from drivers.framing import LineFramer
 from drivers.plausible import FixGate
 from drivers.samples import GpsFix, GpsFixType
 from drivers.source import run_source
@@ -215,8 +216,7 @@ class GpsdSource:
         self._reset_stream()
 
     def _reset_stream(self) -> None:
-        self._buf = bytearray()
-        self._line_t0_ns: int | None = None
+        self.framer = LineFramer(MAX_LINE_BYTES, cr_ends_line=False)  # JSON lines end in LF
         self._sky: dict | None = None
         self._sky_t_ns = 0
         self._gst: dict | None = None
@@ -280,21 +280,13 @@ class GpsdSource:
         return self.feed_bytes(data, now)
 
     def feed_bytes(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
-        """Split ``data`` (received at ``t_rx_ns``) into lines and process each."""
+        """Split ``data`` (received at ``t_rx_ns``) into lines and process each; a line is
+        stamped with the receive time of its first byte (``drivers.framing``)."""
         fixes: list[GpsFix] = []
-        for chunk in data.splitlines(keepends=True):
-            if self._line_t0_ns is None:
-                self._line_t0_ns = t_rx_ns
-            self._buf += chunk
-            if self._buf.endswith(b"\n"):
-                line, t0 = bytes(self._buf), self._line_t0_ns
-                self._buf.clear()
-                self._line_t0_ns = None
-                fixes.extend(self.feed_line(line, t0))
-            elif len(self._buf) > MAX_LINE_BYTES:
-                self._buf.clear()
-                self._line_t0_ns = None
-                self.stats.rejected += 1
+        before = self.framer.overlong
+        for line, t0 in self.framer.feed(data, t_rx_ns):
+            fixes.extend(self.feed_line(line, t0))
+        self.stats.rejected += self.framer.overlong - before
         return fixes
 
     def feed_line(self, line: bytes, t_rx_ns: int) -> list[GpsFix]:
