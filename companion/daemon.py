@@ -36,7 +36,8 @@ from companion.health import HealthMonitor
 from drivers.gps_time import utc_to_gps_week_ms
 from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
 from fusion.frames import mounting_matrix
-from fusion.gps_input import FixMeta, estimate_from_fix
+from fusion.estimate import NavEstimate
+from fusion.gps_input import FixMeta, estimate_from_fix, gps_velocity_ned
 from fusion.imu_integrator import ImuIntegrator, group_size
 
 log = logging.getLogger("companion")
@@ -50,6 +51,25 @@ HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
 # estimate_from_fix's defaults for accuracies the fix lacks: zero = unknown (ignore bits)
 GPS_ONLY_UNKNOWN_ACCURACY = {"default_h_std_m": 0.0, "default_v_std_m": 0.0, "default_s_std_m_s": 0.0}
+
+
+@dataclass(frozen=True, slots=True)
+class PassThroughEstimate(NavEstimate):
+    """The GPS-only estimate (IMU lost or ``imu.backend = "none"``) when the receiver gave
+    no vertical velocity (NMEA never does): ``vd_known`` False makes the bridge set
+    GPS_INPUT's VEL_VERT ignore bit instead of sending the placeholder 0 m/s as measured."""
+
+    vd_known: bool = True
+
+
+def gps_only_estimate(fix: GpsFix, t_mono_ns: int, meta: FixMeta):
+    """``fusion.gps_input.estimate_from_fix`` with unknown accuracies left unknown and an
+    unknown vertical velocity marked so (``PassThroughEstimate``); None without a position."""
+    est = estimate_from_fix(fix, t_mono_ns, meta, **GPS_ONLY_UNKNOWN_ACCURACY)
+    if est is None or gps_velocity_ned(fix)[1] is not None:
+        return est
+    return PassThroughEstimate(**{f.name: getattr(est, f.name) for f in dataclasses.fields(est)},
+                               vd_known=False)
 CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)
 CALIBRATION_METADATA = "companion.calibration"  # the installation calibration in force  # simulator truth recorded at 20 Hz (demo only)
 
@@ -478,8 +498,7 @@ class Daemon:
             else:  # IMU lost or none: pass the GPS through, no attitude, no yaw; an
                 # accuracy the receiver did not give is sent as unknown (a zero sigma: the
                 # bridge sets its ignore bit), never a made-up one
-                est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta,
-                                        **GPS_ONLY_UNKNOWN_ACCURACY)
+                est = gps_only_estimate(last_fix[0], self.clock_ns(), fix_meta)
             last_est[0] = est
             computed.append((est, self.clock_ns(), from_nav))
             return est
@@ -717,7 +736,9 @@ class Daemon:
             parts.append("fix=-")
         parts.append(f"GPS_INPUT={rate['GPS_INPUT']}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
         if est is not None:
-            parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/{math.degrees(est.yaw_rad):+6.1f}deg")
+            att = (f"{math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/"
+                   f"{math.degrees(est.yaw_rad):+6.1f}deg" if est.attitude_valid else "-")
+            parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={att}")
             if truth_err is not None:
                 parts.append(f"err pos={truth_err[0]:.2f}m att={truth_err[1]:.2f}deg")
         if self.dropped:

@@ -209,6 +209,10 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
     flags = GpsInputIgnoreFlags.NONE
     if fix_type < GPS_FIX_TYPE_3D:
         flags |= GpsInputIgnoreFlags.ALT | GpsInputIgnoreFlags.VEL_VERT
+    # a GPS pass-through estimate (companion.daemon.PassThroughEstimate) from a receiver
+    # that gave no vertical velocity: vd is a placeholder, not a measurement
+    if not getattr(est, "vd_known", True):
+        flags |= GpsInputIgnoreFlags.VEL_VERT
     if fix_type < GPS_FIX_TYPE_2D:
         flags |= GpsInputIgnoreFlags.VEL_HORIZ
 

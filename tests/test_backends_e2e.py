@@ -124,6 +124,8 @@ def test_no_imu_passes_the_fix_through_with_honest_fields(tmp_path):
         assert m.horiz_accuracy == pytest.approx(f["h_acc_m"], rel=1e-3)
         assert m.vert_accuracy == pytest.approx(f["v_acc_m"], rel=1e-3)
         assert m.ignore_flags & 32  # NMEA has no speed accuracy: SPEED_ACCURACY ignored, not invented
+        assert m.ignore_flags & 16  # nor a vertical velocity: VEL_VERT ignored, vd is no measurement
+        assert not m.ignore_flags & (1 | 2 | 8 | 64 | 128)  # alt, HDOP, horizontal velocity, accuracies known
     health = log["/nav/health"][-1]["sources"]
     assert health["gps_ok"] is True
 

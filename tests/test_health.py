@@ -39,3 +39,14 @@ def test_a_filter_reset_is_an_event_once_per_reset():
     assert h.check(S // 10, filter_resets=0) == []
     assert h.check(2 * S // 10, filter_resets=1) == ["filter_reset"]
     assert h.check(3 * S // 10, filter_resets=1) == []
+
+
+def test_no_imu_configured_is_never_lost():
+    """imu.backend = "none": there is no IMU to lose; GPS staleness still works."""
+    from companion.health import HealthMonitor
+
+    h = HealthMonitor(0.5, 2.0, 0, imu_expected=False)
+    h.on_position_fix(1_000_000_000)
+    events = h.check(1_500_000_000) + h.check(10_000_000_000) + h.check(60_000_000_000)
+    assert "imu_lost" not in events and events == ["gps_lost"]
+    assert h.summary().startswith("imu=none gps=LOST")
