@@ -334,6 +334,13 @@ def check_devices(cfg: Config) -> None:
         if not os.path.exists(path):
             raise ConfigError("imu.bus", f"I2C device {path} does not exist (is i2c-dev loaded and the bus enabled?)")
     if cfg.imu.backend == "iio":
+        if not cfg.imu.iio_device:
+            from drivers.iio import IMU_NAMES, SYSFS_IIO_DEVICES, find_iio_device
+
+            if find_iio_device(IMU_NAMES, SYSFS_IIO_DEVICES) is None:
+                raise ConfigError("imu.iio_device", (
+                    f"no IIO device named {'/'.join(IMU_NAMES)} under {SYSFS_IIO_DEVICES} "
+                    "(is the inv_mpu6050 driver bound? or name the device)"))
         if cfg.imu.iio_device and not os.path.isfile(os.path.join(cfg.imu.iio_device, "name")):
             raise ConfigError("imu.iio_device", f"{cfg.imu.iio_device} is not an IIO device directory (no 'name' file)")
         if cfg.imu.iio_dev_node and not os.path.exists(cfg.imu.iio_dev_node):

@@ -18,7 +18,9 @@ sentences, and when it ends it is emitted a second time only if its position dif
 (or was missing in) the fix already emitted for it.
 
 Mapping of GGA quality to ``GpsFixType`` (MAVLink GPS_FIX_TYPE):
-  0 invalid -> NO_FIX; 1 GPS and 3 PPS -> FIX_3D if an altitude is given, else FIX_2D;
+  0 invalid -> NO_FIX; 1 GPS and 3 PPS -> FIX_3D if an altitude is given, else FIX_2D
+  (and any 3D-class type without an altitude, e.g. DGPS, is lowered to FIX_2D by the
+  drivers' plausibility gate, ``drivers.plausible``, on the way out);
   2 DGPS -> DGPS; 4 RTK fixed -> RTK_FIXED; 5 RTK float -> RTK_FLOAT;
   6 dead reckoning, 7 manual input, 8 simulator -> NO_FIX (a position the receiver did not
   measure is not vouched for; lat/lon are still reported, ``has_position`` is False).

@@ -13,6 +13,10 @@ doubling to 2 s while it fails), poll, emit; on a failure the source counts it
 (``on_failure``), is closed and reopened after the backoff; the backoff is reset once data
 flows again (``progress()`` changed). GPS fixes pass the plausibility gate
 (``drivers.plausible.FixGate``) here, the one place every GPS source goes through.
+
+The user-space MPU-9150 driver (``drivers.mpu9150``) keeps a loop of its own: a failed
+I2C poll is retried as it is (chip state and FIFO kept) up to 8 times before the chip is
+re-initialised, which a close-and-reopen loop would lose (a sample gap for every glitch).
 """
 
 from __future__ import annotations
