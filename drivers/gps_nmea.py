@@ -322,7 +322,9 @@ class NmeaFixAssembler:
         lat = lon = alt = sep = None
         sats = None
         hdop = vdop = None
+        talker = e.talker  # the talker of the sentence the position comes from, once known
         if gga is not None:
+            talker = gga.talker
             quality = _int(getattr(gga, "quality", None))
             fix_type = GGA_QUALITY_FIX.get(quality, GpsFixType.NO_FIX) if quality is not None else GpsFixType.NO_FIX
             lat, lon = _num(getattr(gga, "lat", None)), _num(getattr(gga, "lon", None))
@@ -342,6 +344,7 @@ class NmeaFixAssembler:
                 mlat, mlon = _num(getattr(msg, "lat", None)), _num(getattr(msg, "lon", None))
                 if ft != GpsFixType.NO_FIX and mlat is not None and mlon is not None:
                     fix_type, lat, lon = ft, mlat, mlon
+                    talker = msg.talker
                     if kind == "GNS":
                         alt, sep = _num(getattr(msg, "alt", None)), _num(getattr(msg, "sep", None))
                         if fix_type == GpsFixType.FIX_3D and alt is None:
@@ -407,5 +410,6 @@ class NmeaFixAssembler:
             h_acc_m=h_acc,
             v_acc_m=v_acc,
             s_acc_m_s=None,
-            source=f"nmea:{e.talker}",
+            # not an echo sounder's "SD" that happened to start the epoch
+            source=f"nmea:{talker}",
         )

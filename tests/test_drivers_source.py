@@ -199,3 +199,17 @@ def test_line_reader_and_mixed_stream_stamp_alike(protocol):
     for t, tod in ((400, "123520"), (500, "123521"), (600, "123522")):
         out += src.feed_bytes(epoch(tod), t)
     assert [f.t_mono_ns for f in out][:3] == [100, 400, 500], [(f.t_mono_ns, f.time_utc) for f in out]
+
+
+def test_echo_sounder_stream_fixes_name_the_receiver_and_are_2d_without_altitude():
+    """bundg_zeus_9.log: a chartplotter's NMEA mix, the echo sounder's SD sentences among the
+    GPS's; epochs without a GGA (RMC + GLL only) have no altitude: 2D (gpsd's .chk carries
+    mode 3 over from the GSA), and the position is the GP talker's, not "SD"."""
+    from companion.gps_decode import decode_file
+    from conftest import corpus
+
+    fixes, _ = decode_file(corpus("bundg_zeus_9.log"))
+    assert len(fixes) > 100
+    assert all(f.source == "nmea:GP" for f in fixes), {f.source for f in fixes}
+    assert all((f.alt_msl_m is None) == (f.fix_type <= GpsFixType.FIX_2D) for f in fixes if f.has_position)
+    assert any(f.alt_msl_m is None and f.fix_type == GpsFixType.FIX_2D for f in fixes)
