@@ -274,6 +274,7 @@ class Daemon:
         self._arrived = threading.Event()
         self.dropped = 0
         self._threads: list[threading.Thread] = []
+        self._gps_source = None
         self.calibration, self.calibration_error = load_calibration(cfg.fusion.calibration_file)
         self._maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), self.calibration)
         self.summary = RunSummary()
@@ -431,7 +432,7 @@ class Daemon:
         imu = self._make_imu()  # None: imu.backend = "none" (GPS pass-through)
         if imu is not None:
             imu.open()
-        gps = self._make_gps()
+        gps = self._gps_source = self._make_gps()
         nav = make_navigator(self.cfg)
         bridge = self._make_bridge()
         rec = self._make_recorder()
@@ -652,14 +653,18 @@ class Daemon:
                 f"({s.imu_rejected} not fused), mag {s.mag_samples}, gps {s.gps_fixes}, "
                 f"dropped {s.dropped_samples}; sent {sent}")
 
-    @staticmethod
-    def _health_record(nav, health) -> dict:
+    def _health_record(self, nav, health) -> dict:
         flags = getattr(nav, "health", None)
+        gate = getattr(self._gps_source, "gate", None)  # the drivers' plausibility gate
         return {
             "status": dataclasses.asdict(nav.status),
             "flags": None if flags is None else dataclasses.asdict(flags),
             "sources": {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
-                        "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok},
+                        "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok,
+                        "imu_expected": health.imu_expected},
+            "gps_gate": None if gate is None else {
+                "passed": gate.passed, "lowered_to_2d": gate.lowered_to_2d,
+                "rejected": dict(sorted(gate.rejected.items()))},
         }
 
     def _first_fix(self, fix, nav, rec, now_ns: int) -> None:

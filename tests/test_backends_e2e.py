@@ -424,6 +424,8 @@ def test_fuzzed_nmea_on_a_pty_never_puts_an_implausible_value_on_the_wire(tmp_pa
             if isinstance(v, float):
                 assert math.isfinite(v), (k, v)
         assert not fix_problems(m.lat / 1e7, m.lon / 1e7, m.alt, [m.vn, m.ve, m.vd], m.hdop), m
+    gate = log["/nav/health"][-1]["gps_gate"]  # the daemon's own gate did the rejecting
+    assert sum(gate["rejected"].values()) >= 1 and gate["passed"] >= 20, gate
     fixes = log["/gps/fix"]
     assert len(fixes) >= 20
     for f in fixes:
