@@ -156,38 +156,54 @@ def gga_positions(path: Path) -> set[tuple[int, int]]:
     return out
 
 
-def test_gpsd_backend_through_a_real_gpsd(tmp_path):
+@pytest.mark.parametrize("imu", ["none", "sim"])
+def test_gpsd_backend_through_a_real_gpsd(tmp_path, imu):
+    """gpsfake replays a capture into a real gpsd; the daemon reads gpsd's JSON. With no
+    IMU each GPS_INPUT is a capture epoch's own position; with the simulated IMU (at rest,
+    as the capture's receiver nearly is) the fused estimate stays on the capture's track."""
     exe = need_gpsfake()
     capture = corpus("sirfstarv-nmea.log")
     gport, port = free_tcp_port(), free_udp_port()
     env = dict(os.environ, PATH="/usr/sbin:/usr/bin:/sbin:/bin:" + os.environ.get("PATH", ""))
-    # -c 0.03 s between sentences: the capture's ~120 epochs over ~11 s
-    fake = subprocess.Popen([exe, "-1", "-q", "-P", str(gport), "-c", "0.03", str(capture)],
+    # -c 0.03 s between sentences (imu none: the capture's ~120 epochs over ~11 s); the
+    # fused run first calibrates at rest (fusion.calibration_s): slower, ~23 s
+    cycle = "0.03" if imu == "none" else "0.06"
+    fake = subprocess.Popen([exe, "-1", "-q", "-P", str(gport), "-c", cycle, str(capture)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     try:
         cfg = write_config(tmp_path, f"""
             [imu]
-            backend = "none"
+            backend = "{imu}"
             [gps]
             backend = "gpsd"
             gpsd_host = "127.0.0.1"
             gpsd_port = {gport}
             """, port)
-        msgs, log, err = run_daemon(cfg, port, 25.0, until=lambda m: fake.poll() is not None)
+        done = fused_3d(25)
+        msgs, log, err = run_daemon(cfg, port, 40.0, until=lambda m: fake.poll() is not None
+                                    or (imu == "sim" and done(m)))
     finally:
         if fake.poll() is None:
             fake.kill()
         fake.wait()
         Path(f"/tmp/gpsfake-{fake.pid}.sock").unlink(missing_ok=True)
     truth = gga_positions(capture)
-    gi = [m for m in of_type(msgs, "GPS_INPUT") if m.fix_type >= 2]
-    assert len(gi) >= 20, (len(gi), err[-2000:])
-    assert all(any(abs(m.lat - a) <= 1 and abs(m.lon - b) <= 1 for a, b in truth) for m in gi)
-    seen = {(m.lat, m.lon) for m in gi}
-    # it followed the capture epoch by epoch (the first ones may come before the daemon connects)
-    assert len(seen) >= min(5, len(truth))
     assert all(f["source"].startswith("gpsd") for f in log["/gps/fix"])
-    assert not of_type(msgs, "ATTITUDE")
+    if imu == "none":
+        gi = [m for m in of_type(msgs, "GPS_INPUT") if m.fix_type >= 2]
+        assert len(gi) >= 20, (len(gi), err[-2000:])
+        assert all(any(abs(m.lat - a) <= 1 and abs(m.lon - b) <= 1 for a, b in truth) for m in gi)
+        # it followed the capture epoch by epoch (the first may come before the daemon connects)
+        assert len({(m.lat, m.lon) for m in gi}) >= min(5, len(truth))
+        assert not of_type(msgs, "ATTITUDE")
+        return
+    gi = [m for m in of_type(msgs, "GPS_INPUT") if m.fix_type >= 3]
+    assert len(gi) >= 20, (of_type(msgs, "GPS_INPUT")[-3:], err[-2000:])
+    lat0 = sum(a for a, _ in truth) / len(truth) / 1e7
+    lon0 = sum(b for _, b in truth) / len(truth) / 1e7
+    for m in gi:  # fused, within a few metres of the capture's (nearly fixed) position
+        assert abs(m.lat / 1e7 - lat0) < 5e-5 and abs(m.lon / 1e7 - lon0) < 5e-5, (m.lat, m.lon)
+    assert of_type(msgs, "ATTITUDE")
 
 
 # --- gps.backend = "dronecan" beside a simulated IMU ----------------------------------
