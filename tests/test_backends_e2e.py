@@ -179,15 +179,20 @@ def test_gpsd_backend_through_a_real_gpsd(tmp_path, imu):
             gpsd_host = "127.0.0.1"
             gpsd_port = {gport}
             """, port)
-        done = fused_3d(25)
-        msgs, log, err = run_daemon(cfg, port, 40.0, until=lambda m: fake.poll() is not None
-                                    or (imu == "sim" and done(m)))
+        truth = gga_positions(capture)
+
+        def done(msgs):  # enough seen (gpsfake itself stays up while a client is connected)
+            if imu == "sim":
+                return fused_3d(25)(msgs)
+            gi = [m for m in of_type(msgs, "GPS_INPUT") if m.fix_type >= 2]
+            return len(gi) >= 20 and len({(m.lat, m.lon) for m in gi}) >= min(5, len(truth))
+
+        msgs, log, err = run_daemon(cfg, port, 40.0, until=lambda m: fake.poll() is not None or done(m))
     finally:
         if fake.poll() is None:
             fake.kill()
         fake.wait()
         Path(f"/tmp/gpsfake-{fake.pid}.sock").unlink(missing_ok=True)
-    truth = gga_positions(capture)
     assert all(f["source"].startswith("gpsd") for f in log["/gps/fix"])
     if imu == "none":
         gi = [m for m in of_type(msgs, "GPS_INPUT") if m.fix_type >= 2]
