@@ -347,6 +347,11 @@ def check_devices(cfg: Config) -> None:
             raise ConfigError("imu.iio_dev_node", f"IIO character device {cfg.imu.iio_dev_node} does not exist")
     if cfg.gps.backend == "serial" and not os.path.exists(cfg.gps.port):
         raise ConfigError("gps.port", f"serial device {cfg.gps.port} does not exist")
+    if (cfg.gps.backend == "dronecan" and cfg.gps.can_interface == "socketcan"
+            and not os.path.exists(f"/sys/class/net/{cfg.gps.can_channel}")):
+        raise ConfigError("gps.can_channel", (
+            f"no CAN network interface {cfg.gps.can_channel!r} "
+            f"(ip link set {cfg.gps.can_channel} up type can bitrate {cfg.gps.can_bitrate})"))
     if (cfg.gps.backend == "dronecan" and cfg.gps.can_interface in ("slcan", "serial")
             and not os.path.exists(cfg.gps.can_channel.split("@")[0])):
         raise ConfigError("gps.can_channel", f"serial CAN adapter {cfg.gps.can_channel} does not exist")

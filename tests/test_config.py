@@ -28,6 +28,8 @@ def _run_with(tmp_path, text, *extra):
         ("version = 1\n[gps]\nbackend='dronecan'\ncan_bitrate = 5\n", "gps.can_bitrate"),
         ("version = 1\n[imu]\nbackend='none'\n[gps]\nbackend='dronecan'\ncan_interface = 'slcan'\n"
          "can_channel = '/dev/ttyACM99'\n", "gps.can_channel"),
+        ("version = 1\n[imu]\nbackend='none'\n[gps]\nbackend='dronecan'\ncan_channel = 'can77'\n",
+         "gps.can_channel"),
         ("version = 1\n[imu]\nbackend='iio'\niio_device = '/sys/nope/iio:device7'\n[gps]\nbackend='sim'\n",
          "imu.iio_device"),
         ("version = 1\n[imu]\nsample_rte_hz = 100\n", "imu.sample_rte_hz"),
