@@ -314,17 +314,12 @@ def _main(argv: list[str] | None) -> int:
                     sim.stop()
         if args.command == "run":
             cfg = load_config(args.config)
-            sim = None
-            if cfg.imu.backend == "sim" or cfg.gps.backend == "sim":
-                if not (cfg.imu.backend == "sim" and cfg.gps.backend == "sim"):
-                    raise ConfigError("imu.backend", "the simulated vehicle provides both sensors: set imu.backend and gps.backend to \"sim\" together")
-                sim = _make_sim(cfg)
+            # a simulated part beside a real one is allowed (bench-testing one real sensor):
+            # the simulated vehicle then stands in for the part configured "sim" only
+            sim = _make_sim(cfg) if "sim" in (cfg.imu.backend, cfg.gps.backend) else None
             if args.check:
                 return _check(cfg, args.config, sim)
-            if sim is None:
-                check_devices(cfg)  # the quick part of --check: device nodes, the I2C adapter, key
-            else:
-                check_signing_key(cfg)
+            check_devices(cfg)  # the quick part of --check: the real parts' devices, the key
             if sim is not None:
                 sim.start()
             try:

@@ -20,6 +20,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,7 +36,8 @@ from companion.health import EndpointHealth, HealthMonitor
 from drivers.gps_time import utc_to_gps_week_ms
 from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
 from fusion.frames import mounting_matrix
-from fusion.gps_input import FixMeta, estimate_from_fix
+from fusion.estimate import NavEstimate
+from fusion.gps_input import FixMeta, estimate_from_fix, gps_velocity_ned
 from fusion.imu_integrator import ImuIntegrator, group_size
 
 log = logging.getLogger("companion")
@@ -47,6 +49,27 @@ STATUS_PERIOD_NS = 1_000_000_000
 TRUTH_PERIOD_NS = 50_000_000
 HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
+# estimate_from_fix's defaults for accuracies the fix lacks: zero = unknown (ignore bits)
+GPS_ONLY_UNKNOWN_ACCURACY = {"default_h_std_m": 0.0, "default_v_std_m": 0.0, "default_s_std_m_s": 0.0}
+
+
+@dataclass(frozen=True, slots=True)
+class PassThroughEstimate(NavEstimate):
+    """The GPS-only estimate (IMU lost or ``imu.backend = "none"``) when the receiver gave
+    no vertical velocity (NMEA never does): ``vd_known`` False makes the bridge set
+    GPS_INPUT's VEL_VERT ignore bit instead of sending the placeholder 0 m/s as measured."""
+
+    vd_known: bool = True
+
+
+def gps_only_estimate(fix: GpsFix, t_mono_ns: int, meta: FixMeta):
+    """``fusion.gps_input.estimate_from_fix`` with unknown accuracies left unknown and an
+    unknown vertical velocity marked so (``PassThroughEstimate``); None without a position."""
+    est = estimate_from_fix(fix, t_mono_ns, meta, **GPS_ONLY_UNKNOWN_ACCURACY)
+    if est is None or gps_velocity_ned(fix)[1] is not None:
+        return est
+    return PassThroughEstimate(**{f.name: getattr(est, f.name) for f in dataclasses.fields(est)},
+                               vd_known=False)
 CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)
 CALIBRATION_METADATA = "companion.calibration"  # the installation calibration in force  # simulator truth recorded at 20 Hz (demo only)
 
@@ -254,6 +277,7 @@ class Daemon:
         self._arrived = threading.Event()
         self.dropped = 0
         self._threads: list[threading.Thread] = []
+        self._gps_source = None
         self.calibration, self.calibration_error = load_calibration(cfg.fusion.calibration_file)
         self._maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), self.calibration)
         self.summary = RunSummary()
@@ -265,11 +289,28 @@ class Daemon:
 
     # -- construction -------------------------------------------------------------------
     def _make_imu(self):
+        """The IMU source of ``imu.backend`` (None for "none"), on the simulated vehicle's
+        I2C bus for "sim" (the other part may be real: bench-testing one sensor)."""
+        icfg = self.cfg.imu
+        if icfg.backend == "none":
+            return None
+        if icfg.backend == "iio":
+            from drivers.iio import SYSFS_IIO_DEVICES, IioMpu9150Source
+
+            dev = icfg.iio_device or None
+            return IioMpu9150Source(
+                device_dir=dev,
+                dev_node=icfg.iio_dev_node or None,
+                # the ak8975 is its own IIO device beside the MPU's
+                sysfs_root=os.path.dirname(os.path.normpath(dev)) if dev else SYSFS_IIO_DEVICES,
+                sampling_frequency_hz=round(icfg.sample_rate_hz),
+                mag_rate_hz=icfg.mag_rate_hz,
+                clock_ns=self.clock_ns,
+            )
         from drivers.mpu9150 import Mpu9150Config, Mpu9150Driver
 
-        icfg = self.cfg.imu
-        if self.sim is not None:
-            bus = self.sim.i2c_bus
+        if icfg.backend == "sim":
+            bus = self._sim_for("imu.backend").i2c_bus
         else:
             from companion.preflight import open_i2c_bus
 
@@ -286,16 +327,38 @@ class Daemon:
         )
         return Mpu9150Driver(bus, dcfg, clock_ns=self.clock_ns)
 
+    def _sim_for(self, key: str):
+        if self.sim is None:
+            from companion.config import ConfigError
+
+            raise ConfigError(key, '"sim" needs the simulated vehicle (companion run makes it)')
+        return self.sim
+
     def _make_gps(self):
+        """The GPS source of ``gps.backend``; each runs in ``drivers.source.run_source``,
+        whose plausibility gate every fix passes."""
+        g = self.cfg.gps
+        latency = self.cfg.fusion.gps_latency_s
+        if g.backend == "gpsd":
+            from drivers.gpsd_client import GpsdSource
+
+            return GpsdSource(g.gpsd_host, g.gpsd_port, clock_ns=self.clock_ns,
+                              device=g.gpsd_device or None, latency_s=latency)
+        if g.backend == "dronecan":
+            from drivers.dronecan_gnss import DroneCanGnssSource
+
+            return DroneCanGnssSource(g.can_channel, interface=g.can_interface,
+                                      clock_ns=self.clock_ns, bitrate=g.can_bitrate,
+                                      source_node_id=g.can_source_node or None, latency_s=latency)
         from drivers.gps_serial import GpsSerialSource
 
-        if self.sim is not None:
-            port = self.sim.gps_link_path or self.sim.gps_port_path
+        if g.backend == "sim":
+            sim = self._sim_for("gps.backend")
+            port = sim.gps_link_path or sim.gps_port_path
         else:
-            port = self.cfg.gps.port
-        g = self.cfg.gps
+            port = g.port
         return GpsSerialSource(port, baudrate=g.baudrate, clock_ns=self.clock_ns, protocol=g.protocol,
-                               ubx_rate_hz=g.ubx_rate_hz or None)
+                               ubx_rate_hz=g.ubx_rate_hz or None, latency_s=latency)
 
     def _make_bridge(self):
         from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint, SigningConfig
@@ -369,9 +432,10 @@ class Daemon:
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> RunSummary:
-        imu = self._make_imu()
-        imu.open()
-        gps = self._make_gps()
+        imu = self._make_imu()  # None: imu.backend = "none" (GPS pass-through)
+        if imu is not None:
+            imu.open()
+        gps = self._gps_source = self._make_gps()
         nav = make_navigator(self.cfg)
         bridge = self._make_bridge()
         rec = self._make_recorder()
@@ -389,7 +453,8 @@ class Daemon:
 
         t_start = self.clock_ns()
         t_end = None if duration_s is None else t_start + int(duration_s * 1e9)
-        self._start_source("imu", imu, batch=True)
+        if imu is not None:
+            self._start_source("imu", imu, batch=True)
         self._start_source("gps", gps)
 
         next_status = t_start + STATUS_PERIOD_NS
@@ -403,7 +468,8 @@ class Daemon:
         s = self.summary
         score = TruthScore() if self.sim is not None else None
         hcfg = self.cfg.health
-        health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start)
+        health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start,
+                                             imu_expected=imu is not None)
         links = self.links = EndpointHealth()
         s.endpoints = [ep.name for ep in bridge.endpoints]
         next_health = t_start
@@ -435,8 +501,10 @@ class Daemon:
             from_nav = health.imu_ok or last_fix[0] is None
             if from_nav:
                 est = nav.estimate()
-            else:  # IMU lost: the navigator stands still; pass the GPS through, no attitude
-                est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta)
+            else:  # IMU lost or none: pass the GPS through, no attitude, no yaw; an
+                # accuracy the receiver did not give is sent as unknown (a zero sigma: the
+                # bridge sets its ignore bit), never a made-up one
+                est = gps_only_estimate(last_fix[0], self.clock_ns(), fix_meta)
             last_est[0] = est
             computed.append((est, self.clock_ns(), from_nav))
             return est
@@ -502,7 +570,7 @@ class Daemon:
                 # between IMU reads, estimate messages wait for the next (fresher) step
                 hold = (not fresh and last_step_ns is not None
                         and now - last_step_ns < HOLD_FOR_IMU_MAX_NS)
-                if not ready_sent and s.imu_samples > 0 and s.gps_fixes > 0:
+                if not ready_sent and (imu is None or s.imu_samples > 0) and s.gps_fixes > 0:
                     ready_sent = True
                     notifier.ready("sensors delivering; calibrating")
                 if wd_period_ns and now >= next_wd:
@@ -597,11 +665,12 @@ class Daemon:
             text += f"; MAVLink endpoint {name} down: {reason}"
         return text
 
-    @staticmethod
-    def _health_record(nav, health, links=None) -> dict:
+    def _health_record(self, nav, health, links=None) -> dict:
         flags = getattr(nav, "health", None)
+        gate = getattr(self._gps_source, "gate", None)  # the drivers' plausibility gate
         sources = {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
-                   "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok}
+                   "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok,
+                   "imu_expected": health.imu_expected}
         if links is not None:  # MAVLink endpoints: all working, else name -> why not
             sources["mavlink_ok"] = links.ok
             sources["mavlink_down"] = dict(links.problems)
@@ -609,6 +678,9 @@ class Daemon:
             "status": dataclasses.asdict(nav.status),
             "flags": None if flags is None else dataclasses.asdict(flags),
             "sources": sources,
+            "gps_gate": None if gate is None else {
+                "passed": gate.passed, "lowered_to_2d": gate.lowered_to_2d,
+                "rejected": dict(sorted(gate.rejected.items()))},
         }
 
     @staticmethod
@@ -700,7 +772,9 @@ class Daemon:
             parts.append("fix=-")
         parts.append(f"GPS_INPUT={rate['GPS_INPUT']}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
         if est is not None:
-            parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/{math.degrees(est.yaw_rad):+6.1f}deg")
+            att = (f"{math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/"
+                   f"{math.degrees(est.yaw_rad):+6.1f}deg" if est.attitude_valid else "-")
+            parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={att}")
             if truth_err is not None:
                 parts.append(f"err pos={truth_err[0]:.2f}m att={truth_err[1]:.2f}deg")
         if self.dropped:

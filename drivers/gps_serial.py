@@ -5,8 +5,9 @@ unplug, pty closed): it closes the port, counts it, and reopens the same path wi
 backoff (0.1 s doubling to 2 s) until it is back. Configure a stable path (udev's
 ``/dev/serial/by-id/...``) so a replugged device is found again.
 
-Timestamps: a fix's ``t_mono_ns`` is the host monotonic time at which the first byte of
-the epoch's first sentence arrived (the closest host event to the measurement; output
+Timestamps (``drivers.framing``, one rule for lines and binary frames): a fix's
+``t_mono_ns`` is the host monotonic time at which the first byte of the epoch's first
+sentence (or UBX frame) arrived (the closest host event to the measurement; output
 latency and transmission time of the receiver are not removed). A read returns as soon
 as one byte is available, so the first byte of a burst is stamped when it arrives.
 
@@ -27,16 +28,16 @@ from typing import Callable
 
 import serial
 
-from drivers.backoff import Backoff
 from drivers.baud import DEFAULT_CANDIDATES, detect_baud
 from drivers.errors import DeviceNotFound
+from drivers.framing import LineFramer
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
 from drivers.gps_stream import GnssFixAssembler
+from drivers.plausible import FixGate
 from drivers.samples import GpsFix
+from drivers.source import run_source
 
 READ_TIMEOUT_S = 0.05
-REOPEN_BACKOFF_INITIAL_S = 0.1
-REOPEN_BACKOFF_MAX_S = 2.0
 MAX_LINE_BYTES = 256  # NMEA allows 82; longer "lines" are noise
 READ_CHUNK_MAX_BYTES = 4096
 REDETECT_AFTER_S = 3.0  # auto baud: no valid sentence for this long -> detect again
@@ -72,6 +73,7 @@ class GpsSerialSource:
         detect_per_baud_s: float = 1.5,
         redetect_after_s: float = REDETECT_AFTER_S,
         ubx_rate_hz: float | None = None,
+        latency_s: float = 0.0,
     ):
         """``protocol``: "nmea" (line reader, the default) or "auto" (NMEA + UBX + RTCM3
         mixed stream via ``drivers.gps_stream.GnssFixAssembler``; UBX fixes preferred).
@@ -105,9 +107,10 @@ class GpsSerialSource:
         self.read_timeout_s = read_timeout_s
         self.assembler = NmeaFixAssembler()
         self.stats = GpsSourceStats()
+        self.gate = FixGate()  # implausible fixes: dropped in run(), counted here
+        self._latency_s = float(latency_s)
         self._ser: serial.Serial | None = None
-        self._buf = bytearray()
-        self._line_t0_ns: int | None = None
+        self.framer = LineFramer(MAX_LINE_BYTES)
 
     @property
     def is_open(self) -> bool:
@@ -133,8 +136,7 @@ class GpsSerialSource:
                 self.stats.open_failures += 1
                 raise DeviceNotFound(f"cannot configure GPS on {self.port}: {exc}") from exc
         self._last_valid_ns = self.clock_ns()
-        self._buf.clear()
-        self._line_t0_ns = None
+        self.framer.reset()
         self.assembler.reset()
         if self.gnss is not None:
             self.gnss.reset()
@@ -179,28 +181,20 @@ class GpsSerialSource:
         return self.feed_bytes(data, now)
 
     def feed_bytes(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
-        """Split ``data`` (received at ``t_rx_ns``) into lines and process them."""
+        """Split ``data`` (received at ``t_rx_ns``) into lines and process them; each line
+        is stamped with the receive time of its first byte (``drivers.framing``)."""
         if self.gnss is not None:
             return self._feed_mixed(data, t_rx_ns)
         fixes: list[GpsFix] = []
-        for byte_chunk in data.splitlines(keepends=True):
-            if self._line_t0_ns is None:
-                self._line_t0_ns = t_rx_ns
-            self._buf += byte_chunk
-            if self._buf.endswith(b"\n") or self._buf.endswith(b"\r"):
-                line, t0 = bytes(self._buf), self._line_t0_ns
-                self._buf.clear()
-                self._line_t0_ns = None
-                fixes.extend(self._line(line, t0))
-            elif len(self._buf) > MAX_LINE_BYTES:
-                self._buf.clear()
-                self._line_t0_ns = None
-                self.stats.rejected += 1
+        before = self.framer.overlong
+        for line, t0 in self.framer.feed(data, t_rx_ns):
+            fixes.extend(self._line(line, t0))
+        self.stats.rejected += self.framer.overlong - before
         return fixes
 
     def _feed_mixed(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
-        """protocol "auto": a frame is stamped with the receive time of the chunk that
-        completed it (not its first byte, unlike the line reader)."""
+        """protocol "auto": a frame is stamped with the receive time of its first byte, as
+        the line reader's lines (``drivers.framing``: one rule)."""
         st = self.gnss.stats
         before_items = sum(st.accepted[k] for k in ("nmea", "ubx", "rtcm3"))
         before_rej, before_com = sum(st.rejected.values()), st.accepted["comment"]
@@ -246,40 +240,37 @@ class GpsSerialSource:
         self.stats.fixes += len(fixes)
         return fixes
 
+    # -- the Source protocol (drivers.source) ---------------------------------------------
+    FAILURES = (serial.SerialException, OSError)
+
+    @property
+    def latency_s(self) -> float:
+        """Receiver output delay, as configured (a UART stamp is the first byte's arrival)."""
+        return self._latency_s
+
+    def progress(self) -> int:
+        return self.stats.lines
+
+    def on_failure(self, exc: BaseException) -> None:
+        self.stats.disconnects += 1
+        self._reset_decoders()
+
+    def _reset_decoders(self) -> None:
+        self.assembler.reset()
+        if self.gnss is not None:
+            self.gnss.reset()
+
+    def _redetect_if_silent(self) -> None:
+        if self.needs_redetect():
+            self.stats.redetects += 1
+            self.close()
+            self._reset_decoders()
+
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
-        """Read and emit fixes until ``stop_event`` is set; reopen the port when it fails."""
-        backoff = Backoff(REOPEN_BACKOFF_INITIAL_S, REOPEN_BACKOFF_MAX_S)
+        """Read and emit fixes until ``stop_event`` is set; reopen the port when it fails
+        (``drivers.source.run_source``; implausible fixes dropped and counted in ``gate``)."""
         self._stop_event = stop_event
         try:
-            while not stop_event.is_set():
-                if self._ser is None:
-                    try:
-                        self.open()
-                        backoff.reset()
-                    except DeviceNotFound:
-                        backoff.wait(stop_event)
-                        continue
-                try:
-                    lines_before = self.stats.lines
-                    fixes = self.poll()
-                    if self.stats.lines != lines_before:
-                        backoff.reset()  # data flows: the port is healthy
-                except (serial.SerialException, OSError):
-                    self.stats.disconnects += 1
-                    self.close()
-                    self.assembler.reset()
-                    if self.gnss is not None:
-                        self.gnss.reset()
-                    backoff.wait(stop_event)  # a port that opens but fails must not spin
-                    continue
-                for fix in fixes:
-                    emit(fix)
-                if self.needs_redetect():
-                    self.stats.redetects += 1
-                    self.close()
-                    self.assembler.reset()
-                    if self.gnss is not None:
-                        self.gnss.reset()
+            run_source(self, stop_event, emit, gate=self.gate, after_poll=self._redetect_if_silent)
         finally:
             self._stop_event = None
-            self.close()

@@ -56,9 +56,11 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Callable
 
-from drivers.backoff import Backoff
 from drivers.errors import DeviceNotFound
+from drivers.framing import LineFramer
+from drivers.plausible import FixGate
 from drivers.samples import GpsFix, GpsFixType
+from drivers.source import run_source
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 2947  # IANA-registered gpsd port
@@ -66,8 +68,6 @@ EP95_TO_SIGMA = 1.0 / 1.96  # a 1-D 95 % bound of a Gaussian is 1.96 sigma
 CONNECT_TIMEOUT_S = 2.0
 READ_TIMEOUT_S = 0.1
 IDLE_TIMEOUT_S = 5.0  # gpsd sends nothing while no device reports: reconnect after this
-RECONNECT_BACKOFF_INITIAL_S = 0.1
-RECONNECT_BACKOFF_MAX_S = 2.0
 SKY_MAX_AGE_S = 2.0
 MAX_LINE_BYTES = 1 << 16  # a SKY with 100+ satellites is ~10 kB
 RECV_CHUNK_BYTES = 65536
@@ -199,7 +199,7 @@ class GpsdSource:
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  clock_ns: Callable[[], int] = time.monotonic_ns, device: str | None = None,
                  ep_to_sigma: float = EP95_TO_SIGMA, read_timeout_s: float = READ_TIMEOUT_S,
-                 idle_timeout_s: float = IDLE_TIMEOUT_S):
+                 idle_timeout_s: float = IDLE_TIMEOUT_S, latency_s: float = 0.0):
         """``device``: watch only this gpsd device path (None: every device)."""
         if not (math.isfinite(ep_to_sigma) and ep_to_sigma > 0):
             raise ValueError("ep_to_sigma must be positive")
@@ -209,13 +209,14 @@ class GpsdSource:
         self.read_timeout_s = read_timeout_s
         self.idle_timeout_s = idle_timeout_s
         self.stats = GpsdSourceStats()
+        self.gate = FixGate()
+        self._latency_s = float(latency_s)
         self.version: dict | None = None  # gpsd's VERSION report
         self._sock: socket.socket | None = None
         self._reset_stream()
 
     def _reset_stream(self) -> None:
-        self._buf = bytearray()
-        self._line_t0_ns: int | None = None
+        self.framer = LineFramer(MAX_LINE_BYTES, cr_ends_line=False)  # JSON lines end in LF
         self._sky: dict | None = None
         self._sky_t_ns = 0
         self._gst: dict | None = None
@@ -279,21 +280,13 @@ class GpsdSource:
         return self.feed_bytes(data, now)
 
     def feed_bytes(self, data: bytes, t_rx_ns: int) -> list[GpsFix]:
-        """Split ``data`` (received at ``t_rx_ns``) into lines and process each."""
+        """Split ``data`` (received at ``t_rx_ns``) into lines and process each; a line is
+        stamped with the receive time of its first byte (``drivers.framing``)."""
         fixes: list[GpsFix] = []
-        for chunk in data.splitlines(keepends=True):
-            if self._line_t0_ns is None:
-                self._line_t0_ns = t_rx_ns
-            self._buf += chunk
-            if self._buf.endswith(b"\n"):
-                line, t0 = bytes(self._buf), self._line_t0_ns
-                self._buf.clear()
-                self._line_t0_ns = None
-                fixes.extend(self.feed_line(line, t0))
-            elif len(self._buf) > MAX_LINE_BYTES:
-                self._buf.clear()
-                self._line_t0_ns = None
-                self.stats.rejected += 1
+        before = self.framer.overlong
+        for line, t0 in self.framer.feed(data, t_rx_ns):
+            fixes.extend(self.feed_line(line, t0))
+        self.stats.rejected += self.framer.overlong - before
         return fixes
 
     def feed_line(self, line: bytes, t_rx_ns: int) -> list[GpsFix]:
@@ -352,28 +345,21 @@ class GpsdSource:
         self.stats.fixes += 1
         return [fix]
 
+    # -- the Source protocol (drivers.source) ---------------------------------------------
+    FAILURES = (OSError,)
+
+    @property
+    def latency_s(self) -> float:
+        """Receiver output delay, as configured (gpsd's own delay is in the stamp)."""
+        return self._latency_s
+
+    def progress(self) -> int:
+        return self.stats.lines
+
+    def on_failure(self, exc: BaseException) -> None:
+        self.stats.disconnects += 1
+
     def run(self, stop_event: threading.Event, emit: Callable[[GpsFix], None]) -> None:
-        """Receive and emit fixes until ``stop_event`` is set; reconnect when gpsd fails."""
-        backoff = Backoff(RECONNECT_BACKOFF_INITIAL_S, RECONNECT_BACKOFF_MAX_S)
-        try:
-            while not stop_event.is_set():
-                if self._sock is None:
-                    try:
-                        self.open()
-                    except DeviceNotFound:
-                        backoff.wait(stop_event)
-                        continue
-                try:
-                    lines_before = self.stats.lines
-                    fixes = self.poll()
-                    if self.stats.lines != lines_before:
-                        backoff.reset()  # data flows: healthy
-                except OSError:
-                    self.stats.disconnects += 1
-                    self.close()
-                    backoff.wait(stop_event)  # a gpsd that accepts and drops must not spin
-                    continue
-                for fix in fixes:
-                    emit(fix)
-        finally:
-            self.close()
+        """Receive and emit fixes until ``stop_event`` is set; reconnect when gpsd fails
+        (``drivers.source.run_source``; implausible fixes dropped and counted in ``gate``)."""
+        run_source(self, stop_event, emit, gate=self.gate)
