@@ -350,28 +350,56 @@ def check_devices(cfg: Config) -> None:
 
         open_i2c_bus(cfg.imu.bus).close()
     if cfg.imu.backend == "iio":
-        if not cfg.imu.iio_device:
-            from drivers.iio import IMU_NAMES, SYSFS_IIO_DEVICES, find_iio_device
-
-            if find_iio_device(IMU_NAMES, SYSFS_IIO_DEVICES) is None:
-                raise ConfigError("imu.iio_device", (
-                    f"no IIO device named {'/'.join(IMU_NAMES)} under {SYSFS_IIO_DEVICES} "
-                    "(is the inv_mpu6050 driver bound? or name the device)"))
-        if cfg.imu.iio_device and not os.path.isfile(os.path.join(cfg.imu.iio_device, "name")):
-            raise ConfigError("imu.iio_device", f"{cfg.imu.iio_device} is not an IIO device directory (no 'name' file)")
-        if cfg.imu.iio_dev_node and not os.path.exists(cfg.imu.iio_dev_node):
-            raise ConfigError("imu.iio_dev_node", f"IIO character device {cfg.imu.iio_dev_node} does not exist")
+        check_iio_device(cfg)
     if cfg.gps.backend == "serial" and not os.path.exists(cfg.gps.port):
         raise ConfigError("gps.port", f"serial device {cfg.gps.port} does not exist")
-    if (cfg.gps.backend == "dronecan" and cfg.gps.can_interface == "socketcan"
-            and not os.path.exists(f"/sys/class/net/{cfg.gps.can_channel}")):
-        raise ConfigError("gps.can_channel", (
-            f"no CAN network interface {cfg.gps.can_channel!r} "
-            f"(ip link set {cfg.gps.can_channel} up type can bitrate {cfg.gps.can_bitrate})"))
-    if (cfg.gps.backend == "dronecan" and cfg.gps.can_interface in ("slcan", "serial")
-            and not os.path.exists(cfg.gps.can_channel.split("@")[0])):
-        raise ConfigError("gps.can_channel", f"serial CAN adapter {cfg.gps.can_channel} does not exist")
+    if cfg.gps.backend == "dronecan":
+        check_can_channel(cfg)
     check_signing_key(cfg)
+
+
+def check_iio_device(cfg: Config) -> str:
+    """The IIO device directory of ``imu.backend = "iio"`` (found by name when not
+    configured); ConfigError naming the key otherwise."""
+    if not cfg.imu.iio_device:
+        from drivers.iio import IMU_NAMES, SYSFS_IIO_DEVICES, find_iio_device
+
+        found = find_iio_device(IMU_NAMES, SYSFS_IIO_DEVICES)
+        if found is None:
+            raise ConfigError("imu.iio_device", (
+                f"no IIO device named {'/'.join(IMU_NAMES)} under {SYSFS_IIO_DEVICES} "
+                "(is the inv_mpu6050 driver bound? or name the device)"))
+        return str(found)
+    if not os.path.isfile(os.path.join(cfg.imu.iio_device, "name")):
+        raise ConfigError("imu.iio_device", f"{cfg.imu.iio_device} is not an IIO device directory (no 'name' file)")
+    if cfg.imu.iio_dev_node and not os.path.exists(cfg.imu.iio_dev_node):
+        raise ConfigError("imu.iio_dev_node", f"IIO character device {cfg.imu.iio_dev_node} does not exist")
+    return cfg.imu.iio_device
+
+
+def check_can_channel(cfg: Config) -> str:
+    """The CAN channel of ``gps.backend = "dronecan"`` exists (a socketcan network
+    interface, up; a serial adapter's device); ConfigError naming the key otherwise.
+    Returns a description."""
+    g = cfg.gps
+    if g.can_interface == "socketcan":
+        net = f"/sys/class/net/{g.can_channel}"
+        hint = f"(ip link set {g.can_channel} up type can bitrate {g.can_bitrate})"
+        if not os.path.exists(net):
+            raise ConfigError("gps.can_channel", f"no CAN network interface {g.can_channel!r} {hint}")
+        try:
+            state = Path(net, "operstate").read_text().strip()
+        except OSError:
+            state = "unknown"
+        if state == "down":
+            raise ConfigError("gps.can_channel", f"CAN interface {g.can_channel} is down {hint}")
+        return f"socketcan {g.can_channel} ({state})"
+    if g.can_interface in ("slcan", "serial"):
+        dev = g.can_channel.split("@")[0]
+        if not os.path.exists(dev):
+            raise ConfigError("gps.can_channel", f"serial CAN adapter {g.can_channel} does not exist")
+        return f"{g.can_interface} {g.can_channel}"
+    return f"{g.can_interface} {g.can_channel}"
 
 
 def check_signing_key(cfg: Config) -> None:

@@ -21,8 +21,11 @@ worth knowing), ``FAIL`` (the run would not work: exit 2) or ``--`` (not used):
 
 With ``imu.backend``/``gps.backend = "sim"`` the simulated devices are probed the same
 way: WHO_AM_I on the smbus2-shaped simulated bus, bytes from the pseudo-terminal the
-simulated receiver writes into. gpsd and DroneCAN receivers are not config backends
-(yet), so nothing is probed for them.
+simulated receiver writes into. ``gps.backend = "gpsd"``: a TCP connection to
+``gps.gpsd_host:gpsd_port`` must get gpsd's VERSION greeting; ``"dronecan"``: the CAN
+interface exists and is up (socketcan ``operstate``; a serial adapter's device) and
+python-can opens it; ``imu.backend = "iio"``: the IIO device directory is found;
+``"none"``: nothing to probe.
 """
 
 from __future__ import annotations
@@ -141,6 +144,14 @@ class Preflight:
         from drivers import mpu9150_regs as R
 
         icfg = self.cfg.imu
+        if icfg.backend == "none":
+            self._add(SKIP, "imu.backend", "none: the receiver's fix is passed through, no attitude")
+            return
+        if icfg.backend == "iio":
+            from companion.config import check_iio_device
+
+            self._add(OK, "imu.iio_device", f"{check_iio_device(self.cfg)}: kernel IIO device")
+            return
         if icfg.backend == "sim":
             bus, where, owned = self.sim.i2c_bus, "simulated I2C bus", False
         else:
@@ -169,6 +180,12 @@ class Preflight:
     # -- GPS -----------------------------------------------------------------------------
     def check_gps(self) -> None:
         g = self.cfg.gps
+        if g.backend == "gpsd":
+            self._probe_gpsd()
+            return
+        if g.backend == "dronecan":
+            self._probe_can()
+            return
         if g.backend == "sim":
             self.sim.start()  # the simulated receiver writes into a real pty from now on
             port, label = self.sim.gps_port_path, "simulated receiver"
@@ -177,6 +194,42 @@ class Preflight:
             if not os.path.exists(port):
                 raise ConfigError("gps.port", f"serial device {port} does not exist")
         self._probe_gps(port, label)
+
+    def _probe_gpsd(self) -> None:
+        """gpsd reachable: it greets every client with a VERSION object."""
+        import json
+        import socket
+
+        g = self.cfg.gps
+        where = f"gpsd at {g.gpsd_host}:{g.gpsd_port}"
+        try:
+            with socket.create_connection((g.gpsd_host, g.gpsd_port), timeout=GPS_PROBE_S) as sock:
+                sock.settimeout(GPS_PROBE_S)
+                line = sock.makefile("rb").readline(4096)
+        except OSError as exc:
+            raise ConfigError("gps.gpsd_host", f"{where}: {_oserr(exc)} (is gpsd running?)") from None
+        try:
+            hello = json.loads(line)
+        except ValueError:
+            hello = {}
+        if hello.get("class") != "VERSION":
+            raise ConfigError("gps.gpsd_port", f"{where} answered {line[:60]!r}, not gpsd's VERSION")
+        self._add(OK, "gps.gpsd_host", f"{where}: gpsd {hello.get('release', '?')}")
+
+    def _probe_can(self) -> None:
+        """The CAN interface exists and is up, and python-can opens it."""
+        from companion.config import check_can_channel
+
+        g = self.cfg.gps
+        what = check_can_channel(self.cfg)
+        try:
+            import can
+
+            bus = can.Bus(interface=g.can_interface, channel=g.can_channel, bitrate=g.can_bitrate)
+        except Exception as exc:  # noqa: BLE001 - python-can raises many kinds
+            raise ConfigError("gps.can_channel", f"python-can cannot open {what}: {exc}") from None
+        bus.shutdown()
+        self._add(OK, "gps.can_channel", f"{what} opens, {g.can_bitrate} bit/s")
 
     def _probe_gps(self, port: str, label: str) -> None:
         import serial

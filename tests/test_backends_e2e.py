@@ -453,3 +453,36 @@ def test_fuzzed_nmea_on_a_pty_never_puts_an_implausible_value_on_the_wire(tmp_pa
         if f["lat_deg"] is not None:
             speeds = [f["speed_m_s"], *(f["vel_ned_m_s"] or ())]
             assert not fix_problems(f["lat_deg"], f["lon_deg"], f["alt_msl_m"], speeds, f["hdop"]), f
+
+
+def test_run_check_reaches_a_real_gpsd(tmp_path):
+    """``run --check`` with ``gps.backend = "gpsd"``: gpsd (from gpsfake) greets the probe
+    with its VERSION object; the checklist names it."""
+    exe = need_gpsfake()
+    gport = free_tcp_port()
+    env = dict(os.environ, PATH="/usr/sbin:/usr/bin:/sbin:/bin:" + os.environ.get("PATH", ""))
+    fake = subprocess.Popen([exe, "-q", "-P", str(gport), "-c", "0.2", str(corpus("sirfstarv-nmea.log"))],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    try:
+        cfg = write_config(tmp_path, f"""
+            [imu]
+            backend = "none"
+            [gps]
+            backend = "gpsd"
+            gpsd_host = "127.0.0.1"
+            gpsd_port = {gport}
+            """, free_udp_port())
+        deadline = time.monotonic() + 10.0
+        while True:  # gpsfake starts its gpsd in the background
+            r = subprocess.run(companion_cmd("run", "--config", str(cfg), "--check"), cwd=REPO,
+                               capture_output=True, text=True, timeout=30)
+            if r.returncode == 0 or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert r.returncode == 0, r.stdout + r.stderr
+        line = next(s for s in r.stdout.splitlines() if "gps.gpsd_host" in s)
+        assert line.split()[0] == "ok" and "gpsd 3" in line, line
+    finally:
+        fake.kill()
+        fake.wait()
+        Path(f"/tmp/gpsfake-{fake.pid}.sock").unlink(missing_ok=True)

@@ -1,5 +1,6 @@
 """Configuration: a bad config exits with one line naming the key, never a traceback."""
 
+import socket
 import subprocess
 
 import pytest
@@ -83,12 +84,21 @@ def test_example_config_lists_every_key():
 
 
 def test_mixed_and_imu_less_configs_check(tmp_path):
+    """A simulated part beside a real one, and no IMU, are valid configs; --check probes the
+    real part (issue 13: gpsd reachable, the CAN interface opens)."""
+    base = f"[fusion]\ncalibration_file = ''\n[log]\ndir = '{tmp_path}'\n"
     for text in ("version = 1\n[imu]\nbackend='none'\n[gps]\nbackend='sim'\n",
-                 "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='gpsd'\n",
                  "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='dronecan'\n"
                  "can_interface='udp_multicast'\ncan_channel='239.74.163.2'\n"):
-        r = _run_with(tmp_path, text, "--check")
+        r = _run_with(tmp_path, text + base, "--check")
         assert r.returncode == 0, (text, r.stderr)
+    # nothing listens on this port: gpsd is not reachable, and the line names the key
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = _run_with(tmp_path, "version = 1\n[imu]\nbackend='sim'\n[gps]\nbackend='gpsd'\n"
+                            f"gpsd_port = {port}\n" + base, "--check")
+    assert r.returncode == 2 and "gps.gpsd_host" in r.stderr and "gpsd" in r.stderr, r.stderr
 
 
 def test_types_are_checked_not_coerced():
