@@ -270,6 +270,8 @@ class Daemon:
         self.stop_event = threading.Event()
         self.reopen_requested = False  # SIGHUP: start a new log file from the loop
         self._nav_faults: collections.deque = collections.deque()  # test hook (demo --fault)
+        self.supervisors: dict = {}  # source name -> companion.supervisor.SourceSupervisor
+        self._source_events: collections.deque = collections.deque()  # (kind, name), from threads
         # Sources append, the fusion loop pops: deque.append/popleft are atomic, and the
         # event wakes the loop (cleared before each drain, so no wake-up is lost). Cheaper
         # than queue.Queue's lock + condition per item at 1 kHz.
@@ -413,11 +415,18 @@ class Daemon:
         self._arrived.set()
 
     def _start_source(self, name: str, source, **run_kw) -> None:
+        """The source's ``run`` on its own thread, supervised (``companion.supervisor``):
+        restarted with backoff after an unexpected exception, given up after repeated
+        ones (then the watchdog is no longer fed)."""
+        from companion.supervisor import SourceSupervisor, supervise
+
+        sup = self.supervisors[name] = SourceSupervisor(name)
+
         def target():
-            try:
-                source.run(self.stop_event, self._emit, **run_kw)
-            except Exception:  # a source must never take the daemon down silently
-                log.exception("%s source stopped with an error", name)
+            supervise(name, lambda: source.run(self.stop_event, self._emit, **run_kw),
+                      self.stop_event, self.clock_ns, sup,
+                      on_event=lambda kind, st: self._source_events.append((kind, st.name)),
+                      cleanup=getattr(source, "close", None))
 
         t = threading.Thread(target=target, name=name, daemon=True)
         t.start()
@@ -425,6 +434,10 @@ class Daemon:
 
     def stop(self) -> None:
         self.stop_event.set()
+
+    def failed_sources(self) -> list[str]:
+        """Sources whose supervisor gave up (the service needs a restart)."""
+        return [n for n, sup in self.supervisors.items() if sup.state.failed]
 
     def request_reopen(self) -> None:
         """Signal-safe: the fusion loop closes the current log and opens the next."""
@@ -573,7 +586,8 @@ class Daemon:
                 if not ready_sent and (imu is None or s.imu_samples > 0) and s.gps_fixes > 0:
                     ready_sent = True
                     notifier.ready("sensors delivering; calibrating")
-                if wd_period_ns and now >= next_wd:
+                # a source that gave up: no more WATCHDOG=1, so that systemd restarts us
+                if wd_period_ns and now >= next_wd and not self.failed_sources():
                     next_wd = now + wd_period_ns
                     notifier.watchdog()
                 time_boot_ms = (now - t_start) // 1_000_000
@@ -610,6 +624,9 @@ class Daemon:
 
                 while self._nav_faults:
                     self._apply_nav_fault(self._nav_faults.popleft(), nav, rec, now)
+                while self._source_events:
+                    kind, name = self._source_events.popleft()
+                    self._report_event(f"{name}_source_{kind}", now, bridge, rec)
 
                 if self.reopen_requested and rec is not None:
                     self.reopen_requested = False
@@ -671,6 +688,8 @@ class Daemon:
         sources = {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
                    "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok,
                    "imu_expected": health.imu_expected}
+        sources["restarts"] = {n: sup.state.restarts for n, sup in self.supervisors.items()}
+        sources["failed"] = self.failed_sources()
         if links is not None:  # MAVLink endpoints: all working, else name -> why not
             sources["mavlink_ok"] = links.ok
             sources["mavlink_down"] = dict(links.problems)
@@ -762,6 +781,9 @@ class Daemon:
     def _status_line(self, now, t_start, est, nav, s, last_sent, truth_err) -> str:
         rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
         parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}", self.health.summary()]
+        for name in self.failed_sources():  # the STATUS line says why systemd will restart us
+            st = self.supervisors[name].state
+            parts.append(f"{name}=FAILED(after {st.restarts} restarts: {st.last_error[:60]})")
         if not self.links.ok:
             parts.append(self.links.summary())
         if est is not None:

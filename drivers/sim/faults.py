@@ -18,6 +18,10 @@ the daemon rotates the navigator's attitude about the vertical by 90 or 180 degr
 (its covariance untouched: a corrupted state the filter does not know about), to test
 that every estimate recovers from its own wrong state (``NAV_FAULTS``).
 
+``imu_crash@START+DUR``: every I2C transaction raises an exception no driver expects
+(``SimulatedDriverBug``): the IMU thread dies as from a bug, and the daemon's source
+supervisor restarts it (given up after repeated crashes: the watchdog stops).
+
 ``gps_baud@START+DUR``: the receiver's UART is reconfigured from its rate to another
 (``GPS_BAUD_FAULT_TO``: 9600 -> 38400; a receiver already at 38400 goes to 9600) and back
 at the end. A reader at a fixed rate sees framing garbage meanwhile; one in auto-baud mode
@@ -83,6 +87,7 @@ def _faults(vehicle) -> dict[str, tuple[Callable[[], None], Callable[[], None] |
         "i2c_eio": (lambda: bus.inject_errors(I2C_ERROR_BURST, errno.EIO), None),
         "imu_unresponsive": (lambda: bus.set_unresponsive(True), lambda: bus.set_unresponsive(False)),
         "imu_saturate": (lambda: bus.force_saturation(True), lambda: bus.force_saturation(False)),
+        "imu_crash": (lambda: bus.set_crashing(True), lambda: bus.set_crashing(False)),
         "mag_hard_iron": (lambda: _set_mag_offset(bus, MAG_FAULT_HARD_IRON_UT),
                           lambda: _set_mag_offset(bus, (0.0, 0.0, 0.0))),
     }
@@ -94,7 +99,7 @@ def _set_mag_offset(bus, offset_ut) -> None:
 
 
 FAULT_KINDS = ("gps_unplug", "gps_garbage", "gps_freeze", "gps_jump", "gps_baud", "i2c_eio",
-               "imu_unresponsive", "imu_saturate", "mag_hard_iron", *NAV_FAULTS)
+               "imu_unresponsive", "imu_saturate", "mag_hard_iron", "imu_crash", *NAV_FAULTS)
 _SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)@(?P<start>\d+(\.\d+)?)(\+(?P<dur>\d+(\.\d+)?))?$")
 
 

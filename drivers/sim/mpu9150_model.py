@@ -516,6 +516,10 @@ class Mpu9150Model:
         return bytes(out)
 
 
+class SimulatedDriverBug(RuntimeError):
+    """What the imu_crash fault raises from the simulated bus: no driver catches it."""
+
+
 class Ak8975Model:
     """AK8975 magnetometer: single-measurement mode, fuse ROM, status registers."""
 
@@ -647,6 +651,7 @@ class SimI2CBus:
         self._inject_count = 0
         self._inject_errno = errno.EIO
         self._unresponsive = False
+        self._crashing = False
         self._closed = False
         self.transactions = 0
         self.failed_transactions = 0
@@ -668,6 +673,12 @@ class SimI2CBus:
             self._inject_count = int(count)
             self._inject_errno = err
 
+    def set_crashing(self, flag: bool) -> None:
+        """The imu_crash fault: every transaction raises an exception no driver expects
+        (``SimulatedDriverBug``), as a bug would: the daemon's source supervisor is tested."""
+        with self._lock:
+            self._crashing = bool(flag)
+
     def set_unresponsive(self, flag: bool) -> None:
         with self._lock:
             self._unresponsive = bool(flag)
@@ -683,6 +694,8 @@ class SimI2CBus:
         if self._closed:
             raise OSError(errno.EBADF, os.strerror(errno.EBADF))
         self.transactions += 1
+        if self._crashing:
+            raise SimulatedDriverBug("simulated driver bug (imu_crash fault)")
         if self._unresponsive:
             self.failed_transactions += 1
             raise OSError(errno.EREMOTEIO, os.strerror(errno.EREMOTEIO))
