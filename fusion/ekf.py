@@ -543,11 +543,18 @@ class ErrorStateEkf:
         return self.update("pseudo_vel", -np.array(self.v), H, np.eye(3) * var_m2_s2, math.inf, correct_rows=rows)
 
     def fuse_gravity(
-        self, accel_body_m_s2: tuple[float, float, float], var_m2_s4: float, gate: float
+        self,
+        accel_body_m_s2: tuple[float, float, float],
+        var_m2_s4: float,
+        gate: float,
+        *,
+        correct_accel_bias: bool = True,
     ) -> UpdateResult:
         """Accelerometer as a gravity (tilt) sensor, for an unaccelerated body:
         ``h = R^T (0, 0, -g) + ba``; ``H_theta = R^T [u]x`` with ``u = (0, 0, -g)``,
-        ``H_ba = I``."""
+        ``H_ba = I``. ``correct_accel_bias`` False: the update corrects everything but
+        ``ba`` (without velocity aiding a tilt error and a horizontal accelerometer bias
+        are indistinguishable; the accelerometer must not "explain" a tilt as a bias)."""
         r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
         u = np.array([0.0, 0.0, -self.g])
         h = r.T @ u + np.array(self.ba)
@@ -555,7 +562,8 @@ class ErrorStateEkf:
         H[:, 6:9] = r.T @ _skew(*u)
         H[:, 12:15] = np.eye(3)
         y = np.asarray(accel_body_m_s2, float) - h
-        return self.update("gravity", y, H, np.eye(3) * var_m2_s4, gate)
+        rows = None if correct_accel_bias else slice(0, IBA)
+        return self.update("gravity", y, H, np.eye(3) * var_m2_s4, gate, correct_rows=rows)
 
     def fuse_yaw(self, yaw_meas_rad: float, var_rad2: float, gate: float, kind: str = "mag_yaw") -> UpdateResult:
         """Scalar heading (ZYX yaw) measurement; innovation wrapped to (-pi, pi]."""
@@ -578,6 +586,26 @@ class ErrorStateEkf:
         self.P[i, :] = 0.0
         self.P[:, i] = 0.0
         self.P[i, i] = var_rad2
+
+    def reset_tilt(self, roll_rad: float, pitch_rad: float, var_rad2: float) -> None:
+        """Re-level: set roll and pitch (ZYX, yaw kept) and restart the tilt error states
+        (NED x, y): their rows/columns of P are decorrelated and set to ``var_rad2``. The
+        recovery of a tilt that the gravity gate keeps rejecting (``RobustNavigator``)."""
+        self.flush_covariance()
+        yaw = self.yaw_rad
+        cr, sr = math.cos(0.5 * roll_rad), math.sin(0.5 * roll_rad)
+        cp, sp = math.cos(0.5 * pitch_rad), math.sin(0.5 * pitch_rad)
+        cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+        self.q = [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+        for i in (ITH, ITH + 1):
+            self.P[i, :] = 0.0
+            self.P[:, i] = 0.0
+            self.P[i, i] = var_rad2
 
     def _reset_block(self, i0: int, values: tuple[float, float, float], var: tuple[float, float, float]) -> None:
         self.flush_covariance()

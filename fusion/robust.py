@@ -139,6 +139,12 @@ class RobustSettings:
     nonholonomic_interval_s: float = 0.1
     unaided_vel_std_m_s: float = 1.0  # waiting_gps pseudo-measurement sigma
     unaided_vel_corrects_attitude: bool = True  # the v = 0 pseudo-measurement also levels
+    # --- attitude without velocity aiding (VQF-style, see docs/robust.md)
+    accel_lp_tau_s: float = 3.0  # gravity update from the rotation-compensated low-pass accel (VQF tauAcc)
+    unaided_gravity_corrects_accel_bias: bool = False  # no GPS: tilt is not "explained" as ba
+    rest_speed_check_unaided: bool = False  # no GPS: the filter's speed is unobservable, not a rest test
+    gravity_recovery_s: float = 5.0  # gravity gated this long with |a_lp| ~ g: re-level (tilt reset)
+    tilt_reset_std_rad: float = 0.1  # tilt std after such a re-level
 
     def __post_init__(self) -> None:
         for name in (
@@ -171,6 +177,9 @@ class RobustSettings:
             "gravity_std_m_s2",
             "accel_reject_m_s2",
             "unaided_vel_std_m_s",
+            "accel_lp_tau_s",
+            "gravity_recovery_s",
+            "tilt_reset_std_rad",
         ):
             if not _pos(getattr(self, name)):
                 raise ValueError(f"{name} must be finite and > 0")
@@ -223,6 +232,7 @@ class RobustHealth:
     zupt_updates: int
     zupt_gated: int
     filter_resets: int
+    tilt_resets: int  # re-levelings after gravity_recovery_s of gated tilt updates
     last_reset_reason: str
     nis_gps_pos: float
     nis_gps_vel: float
@@ -334,7 +344,11 @@ class RobustNavigator(NavigatorCounters):
         self._n_pos_gated = self._n_vel_gated = self._n_gps_resets = self._n_late = 0
         self._n_mag_gated = self._n_mag_dist = 0
         self._n_grav = self._n_grav_rej = self._n_zupt = self._n_zupt_gated = 0
+        self._n_tilt_resets = 0
         self._reset_reason = ""
+        # rotation-compensated low-pass of the bias-corrected specific force (body)
+        self._f_lp: list[float] | None = None
+        self._t_grav_gated_ns: int | None = None  # first of the current run of gated tilt updates
 
     # ------------------------------------------------------------ status
     @property
@@ -371,6 +385,7 @@ class RobustNavigator(NavigatorCounters):
             zupt_updates=self._n_zupt,
             zupt_gated=self._n_zupt_gated,
             filter_resets=self._n_resets,
+            tilt_resets=self._n_tilt_resets,
             last_reset_reason=self._reset_reason,
             nis_gps_pos=nis("gps_pos"),
             nis_gps_vel=nis("gps_vel"),
@@ -458,6 +473,7 @@ class RobustNavigator(NavigatorCounters):
             # Not integrated over an unknown interval: position coasts on the velocity,
             # the covariance grows as for a 1 m/s^2 unknown acceleration.
             self._n_gaps += 1
+            self._f_lp = None
             ekf.flush_covariance()
             for i in range(3):
                 ekf.p[i] += ekf.v[i] * dt
@@ -469,19 +485,43 @@ class RobustNavigator(NavigatorCounters):
             self._rest.clear()
         elif dt > 0.0:
             ekf.predict(w, a, dt)
-            self._aiding(t_ns, a, w)
+            self._aiding(t_ns, a, w, dt)
         if not ekf.is_healthy():
             self._reset_filter("non-finite or exploded state")
             return
         self._fuse_due(t_ns)
 
-    def _aiding(self, t_ns: int, a: tuple, w: tuple) -> None:
+    def _lowpass_accel(self, f: tuple, w: tuple, dt: float) -> list[float]:
+        """First-order low-pass of the specific force with a time constant ``accel_lp_tau_s``
+        in an inertial frame (VQF sec. 3.2: the accelerometer is filtered in the frame of the
+        gyro-only strapdown integration, so rotation does not smear it), kept in the body
+        frame: the filter state is rotated with the bias-corrected rate (``v' = -w x v``)
+        before each step. Translational accelerations of a body that does not keep going
+        average out; gravity stays."""
+        lp = self._f_lp
+        if lp is None:
+            self._f_lp = lp = [f[0], f[1], f[2]]
+            return lp
+        wx, wy, wz = w
+        vx, vy, vz = lp
+        rx = vx - (wy * vz - wz * vy) * dt
+        ry = vy - (wz * vx - wx * vz) * dt
+        rz = vz - (wx * vy - wy * vx) * dt
+        k = min(1.0, dt / self.settings.accel_lp_tau_s)
+        lp[0] = rx + k * (f[0] - rx)
+        lp[1] = ry + k * (f[1] - ry)
+        lp[2] = rz + k * (f[2] - rz)
+        return lp
+
+    def _aiding(self, t_ns: int, a: tuple, w: tuple, dt: float) -> None:
         s = self.settings
         ekf = self.ekf
         bg = ekf.bg
         ba = ekf.ba
         fx, fy, fz = a[0] - ba[0], a[1] - ba[1], a[2] - ba[2]
         fnorm = math.sqrt(fx * fx + fy * fy + fz * fz)
+        flp = self._lowpass_accel((fx, fy, fz), (w[0] - bg[0], w[1] - bg[1], w[2] - bg[2]), dt)
+        flp_norm = math.sqrt(flp[0] * flp[0] + flp[1] * flp[1] + flp[2] * flp[2])
         self._rest.add(t_ns, w[0], w[1], w[2], fnorm)
         st = self._rest.stats()
         at_rest = False
@@ -494,7 +534,7 @@ class RobustNavigator(NavigatorCounters):
                 and astd < s.rest_accel_std_m_s2
                 and wm < s.rest_gyro_max_rad_s
                 and abs(amean - self._g) < s.accel_reject_m_s2
-                and speed < s.rest_max_speed_m_s
+                and (speed < s.rest_max_speed_m_s or (not self._navigating and not s.rest_speed_check_unaided))
             )
         self._at_rest = at_rest
         if at_rest and (t_ns - self._t_last_zupt) * _NS >= s.zupt_interval_s:
@@ -515,8 +555,8 @@ class RobustNavigator(NavigatorCounters):
             self._t_last_nhc = t_ns
             if not ekf.fuse_nonholonomic(s.nonholonomic_std_m_s**2, self._gate_pos[2]).accepted:
                 self._n_nhc_gated += 1
-        # Accelerometer tilt update.
-        self._accel_rejected = abs(fnorm - self._g) > s.accel_reject_m_s2
+        # Accelerometer tilt update (from the low-passed specific force).
+        self._accel_rejected = abs(flp_norm - self._g) > s.accel_reject_m_s2
         if (t_ns - self._t_last_grav) * _NS >= s.gravity_update_interval_s:
             aided = self._navigating and self._heading_source != "none"
             dead = self._is_dead_reckoning(t_ns)
@@ -532,14 +572,37 @@ class RobustNavigator(NavigatorCounters):
                 if self._accel_rejected:
                     self._n_grav_rej += 1
                 else:
-                    r = ekf.fuse_gravity(a, s.gravity_std_m_s2**2, self._gate_grav)
+                    z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2])
+                    r = ekf.fuse_gravity(
+                        z, s.gravity_std_m_s2**2, self._gate_grav,
+                        correct_accel_bias=self._navigating or s.unaided_gravity_corrects_accel_bias,
+                    )  # fmt: skip
                     if r.accepted:
                         self._n_grav += 1
+                        self._t_grav_gated_ns = None
                     else:
                         self._n_grav_rej += 1
+                        self._gravity_recovery(t_ns, flp)
             if not self._navigating and (t_ns - self._t_last_zupt) * _NS >= max(s.zupt_interval_s, 0.05):
                 self._t_last_zupt = t_ns
                 ekf.fuse_pseudo_velocity(s.unaided_vel_std_m_s**2, s.unaided_vel_corrects_attitude)
+
+    def _gravity_recovery(self, t_ns: int, flp: list[float]) -> None:
+        """Gravity updates gated by their NIS while ``|a_lp| ~ g`` (the accelerometer looks
+        like gravity, the filter's tilt disagrees) for ``gravity_recovery_s``: the tilt is
+        wrong and over-confident, not the accelerometer. Re-level from the low-passed
+        specific force and restart the tilt covariance at ``tilt_reset_std_rad``
+        (``health.tilt_resets``), the gravity analogue of the GPS reset policy."""
+        if self._t_grav_gated_ns is None:
+            self._t_grav_gated_ns = t_ns
+            return
+        if (t_ns - self._t_grav_gated_ns) * _NS < self.settings.gravity_recovery_s:
+            return
+        roll, pitch = roll_pitch_from_accel(np.asarray(flp, float))
+        if math.isfinite(roll) and math.isfinite(pitch):
+            self.ekf.reset_tilt(roll, pitch, self.settings.tilt_reset_std_rad**2)
+            self._n_tilt_resets += 1
+        self._t_grav_gated_ns = None
 
     def _fuse_due(self, t_ns: int) -> None:
         ev = self._events
@@ -602,6 +665,8 @@ class RobustNavigator(NavigatorCounters):
             ba = (0.0, 0.0, 0.0)
         bgs = s.ekf.init_gyro_bias_std_rad_s * (10.0 if moving else 1.0)
         self.ekf.reset(q=tuple(q), bg=cal.gyro_bias_rad_s, ba=ba, gyro_bias_std_rad_s=bgs)
+        self._f_lp = [float(mean_a[i]) - ba[i] for i in range(3)]
+        self._t_grav_gated_ns = None
         if self._mag_cal_n > 0:
             m = self._mag_cal_sum / self._mag_cal_n
             self._learn_mag_ref([m])
@@ -623,6 +688,8 @@ class RobustNavigator(NavigatorCounters):
             roll = pitch = 0.0
         bg = self._cal.gyro_bias_rad_s if self._cal is not None else (0.0, 0.0, 0.0)
         self.ekf.reset(q=tuple(euler_to_quat(roll, pitch, 0.0)), bg=bg)
+        self._f_lp = None
+        self._t_grav_gated_ns = None
         self._att_needs_init = False
         self._heading_source = "none"
         self._rest.clear()
