@@ -502,11 +502,19 @@ class RobustNavigator(NavigatorCounters):
         if lp is None:
             self._f_lp = lp = [f[0], f[1], f[2]]
             return lp
-        wx, wy, wz = w
+        # exact rotation of the (inertially fixed) vector by -w dt (Rodrigues), so the
+        # norm is kept at high rates (a first-order step grows it by (w dt)^2 / 2 per step)
+        tx, ty, tz = -w[0] * dt, -w[1] * dt, -w[2] * dt
         vx, vy, vz = lp
-        rx = vx - (wy * vz - wz * vy) * dt
-        ry = vy - (wz * vx - wx * vz) * dt
-        rz = vz - (wx * vy - wy * vx) * dt
+        ang = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if ang > 1e-12:
+            sa, ca = math.sin(ang) / ang, (1.0 - math.cos(ang)) / (ang * ang)
+            cx, cy, cz = ty * vz - tz * vy, tz * vx - tx * vz, tx * vy - ty * vx  # t x v
+            rx = vx + sa * cx + ca * (ty * cz - tz * cy)
+            ry = vy + sa * cy + ca * (tz * cx - tx * cz)
+            rz = vz + sa * cz + ca * (tx * cy - ty * cx)
+        else:
+            rx, ry, rz = vx, vy, vz
         k = min(1.0, dt / self.settings.accel_lp_tau_s)
         lp[0] = rx + k * (f[0] - rx)
         lp[1] = ry + k * (f[1] - ry)
