@@ -348,6 +348,7 @@ class RobustNavigator(NavigatorCounters):
         self._reset_reason = ""
         # rotation-compensated low-pass of the bias-corrected specific force (body)
         self._f_lp: list[float] | None = None
+        self._f_lp_t_s = 0.0  # time since the low-pass (re)started
         self._t_grav_gated_ns: int | None = None  # first of the current run of gated tilt updates
 
     # ------------------------------------------------------------ status
@@ -501,6 +502,7 @@ class RobustNavigator(NavigatorCounters):
         lp = self._f_lp
         if lp is None:
             self._f_lp = lp = [f[0], f[1], f[2]]
+            self._f_lp_t_s = 0.0
             return lp
         # exact rotation of the (inertially fixed) vector by -w dt (Rodrigues), so the
         # norm is kept at high rates (a first-order step grows it by (w dt)^2 / 2 per step)
@@ -515,7 +517,9 @@ class RobustNavigator(NavigatorCounters):
             rz = vz + sa * cz + ca * (tx * cy - ty * cx)
         else:
             rx, ry, rz = vx, vy, vz
-        k = min(1.0, dt / self.settings.accel_lp_tau_s)
+        # start-up as VQF's filterVec: the running mean until tau has elapsed, then the filter
+        self._f_lp_t_s += dt
+        k = min(1.0, dt / min(self.settings.accel_lp_tau_s, self._f_lp_t_s))
         lp[0] = rx + k * (f[0] - rx)
         lp[1] = ry + k * (f[1] - ry)
         lp[2] = rz + k * (f[2] - rz)
@@ -563,8 +567,13 @@ class RobustNavigator(NavigatorCounters):
             self._t_last_nhc = t_ns
             if not ekf.fuse_nonholonomic(s.nonholonomic_std_m_s**2, self._gate_pos[2]).accepted:
                 self._n_nhc_gated += 1
-        # Accelerometer tilt update (from the low-passed specific force).
-        self._accel_rejected = abs(flp_norm - self._g) > s.accel_reject_m_s2
+        # Accelerometer tilt update. Without velocity aiding (waiting_gps) from the
+        # low-passed specific force once the low-pass has settled (run for its time
+        # constant; before, its output is a short mean, no better than the sample);
+        # navigating, per sample (GPS velocity observes the tilt, and a low-pass would
+        # lag a vehicle's manoeuvres).
+        lp_tilt = not self._navigating and self._f_lp_t_s >= s.accel_lp_tau_s
+        self._accel_rejected = abs((flp_norm if lp_tilt else fnorm) - self._g) > s.accel_reject_m_s2
         if (t_ns - self._t_last_grav) * _NS >= s.gravity_update_interval_s:
             aided = self._navigating and self._heading_source != "none"
             dead = self._is_dead_reckoning(t_ns)
@@ -580,7 +589,7 @@ class RobustNavigator(NavigatorCounters):
                 if self._accel_rejected:
                     self._n_grav_rej += 1
                 else:
-                    z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2])
+                    z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]) if lp_tilt else a
                     r = ekf.fuse_gravity(
                         z, s.gravity_std_m_s2**2, self._gate_grav,
                         correct_accel_bias=self._navigating or s.unaided_gravity_corrects_accel_bias,
@@ -673,7 +682,7 @@ class RobustNavigator(NavigatorCounters):
             ba = (0.0, 0.0, 0.0)
         bgs = s.ekf.init_gyro_bias_std_rad_s * (10.0 if moving else 1.0)
         self.ekf.reset(q=tuple(q), bg=cal.gyro_bias_rad_s, ba=ba, gyro_bias_std_rad_s=bgs)
-        self._f_lp = [float(mean_a[i]) - ba[i] for i in range(3)]
+        self._f_lp = None  # restarts (running mean) with the first filtered sample
         self._t_grav_gated_ns = None
         if self._mag_cal_n > 0:
             m = self._mag_cal_sum / self._mag_cal_n
