@@ -592,7 +592,7 @@ class RobustNavigator(NavigatorCounters):
                     z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]) if lp_tilt else a
                     r = ekf.fuse_gravity(
                         z, s.gravity_std_m_s2**2, self._gate_grav,
-                        correct_accel_bias=self._navigating or s.unaided_gravity_corrects_accel_bias,
+                        correct_accel_bias=not lp_tilt or s.unaided_gravity_corrects_accel_bias,
                     )  # fmt: skip
                     if r.accepted:
                         self._n_grav += 1
