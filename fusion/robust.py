@@ -242,7 +242,10 @@ class RobustHealth:
 
 
 class _RestDetector:
-    """Variances of the gyro axes and of |a| over a sliding time window (running sums)."""
+    """Variances of the gyro axes, of |a| and of the accelerometer axes over a sliding time
+    window (running sums). The axes matter: a horizontal translation at constant attitude
+    hardly changes |a| (``|a| ~ g + a_h^2 / 2g``), but it moves the horizontal axes (VQF's
+    rest detection tests the accelerometer vector, not its norm)."""
 
     def __init__(self, window_s: float) -> None:
         self._win_ns = int(window_s * 1e9)
@@ -250,35 +253,36 @@ class _RestDetector:
 
     def clear(self) -> None:
         self._buf: deque = deque()
-        self._s = [0.0] * 4
-        self._s2 = [0.0] * 4
+        self._s = [0.0] * 7
+        self._s2 = [0.0] * 7
 
-    def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float) -> None:
-        x = (gx, gy, gz, an)
+    def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float, a: tuple | None = None) -> None:
+        x = (gx, gy, gz, an) + ((a[0], a[1], a[2]) if a is not None else (0.0, 0.0, 0.0))
         self._buf.append((t_ns, x))
         s, s2 = self._s, self._s2
-        for i in range(4):
+        for i in range(7):
             s[i] += x[i]
             s2[i] += x[i] * x[i]
         lim = t_ns - self._win_ns
         buf = self._buf
         while buf and buf[0][0] < lim:
             _, y = buf.popleft()
-            for i in range(4):
+            for i in range(7):
                 s[i] -= y[i]
                 s2[i] -= y[i] * y[i]
 
     def stats(self) -> tuple[float, float, tuple[float, float, float], float, float] | None:
-        """(max gyro axis std, |a| std, mean gyro, mean |a|, span s) or None if too short."""
+        """(max gyro axis std, max(|a| std, accel axis std), mean gyro, mean |a|, span s)
+        or None if too short."""
         n = len(self._buf)
         if n < 5:
             return None
         s, s2 = self._s, self._s2
-        var = [max(0.0, s2[i] / n - (s[i] / n) ** 2) for i in range(4)]
+        var = [max(0.0, s2[i] / n - (s[i] / n) ** 2) for i in range(7)]
         span = (self._buf[-1][0] - self._buf[0][0]) * _NS
         return (
             math.sqrt(max(var[:3])),
-            math.sqrt(var[3]),
+            math.sqrt(max(var[3:])),
             (s[0] / n, s[1] / n, s[2] / n),
             s[3] / n,
             span,
@@ -534,7 +538,7 @@ class RobustNavigator(NavigatorCounters):
         fnorm = math.sqrt(fx * fx + fy * fy + fz * fz)
         flp = self._lowpass_accel((fx, fy, fz), (w[0] - bg[0], w[1] - bg[1], w[2] - bg[2]), dt)
         flp_norm = math.sqrt(flp[0] * flp[0] + flp[1] * flp[1] + flp[2] * flp[2])
-        self._rest.add(t_ns, w[0], w[1], w[2], fnorm)
+        self._rest.add(t_ns, w[0], w[1], w[2], fnorm, a)
         st = self._rest.stats()
         at_rest = False
         if st is not None and st[4] >= 0.8 * s.rest_window_s:
@@ -548,6 +552,12 @@ class RobustNavigator(NavigatorCounters):
                 and abs(amean - self._g) < s.accel_reject_m_s2
                 and (speed < s.rest_max_speed_m_s or (not self._navigating and not s.rest_speed_check_unaided))
             )
+        if at_rest and not self._at_rest and not self._navigating:
+            # A stop after unaided motion: the filter's velocity is what the weak v = 0
+            # pseudo-measurement left of a real translation, not the integral of tilt and
+            # accelerometer-bias errors that its covariance says. Restart it at zero
+            # (decorrelated) instead of letting the first ZUPT "explain" it as tilt / ba.
+            ekf.reset_velocity((0.0, 0.0, 0.0), (s.zupt_std_m_s**2,) * 3)
         self._at_rest = at_rest
         if at_rest and (t_ns - self._t_last_zupt) * _NS >= s.zupt_interval_s:
             self._t_last_zupt = t_ns

@@ -13,6 +13,7 @@ import pytest
 
 from drivers.samples import GpsFix, GpsFixType
 from fusion.estimate import NavEstimate
+from fusion.frames import euler_to_quat, quat_to_euler
 from fusion.navigator import NavStatus
 from fusion.robust import RobustHealth, RobustNavigator, RobustSettings
 
@@ -449,3 +450,54 @@ def test_settings_validation():
         RobustSettings(zupt_std_m_s=0.0)
     with pytest.raises(ValueError):
         RobustSettings(lever_arm_body_m=(0.0, math.nan, 0.0))
+    for name in ("accel_lp_tau_s", "gravity_recovery_s", "tilt_reset_std_rad"):
+        with pytest.raises(ValueError):
+            RobustSettings(**{name: 0.0})
+
+
+def _static_imu(nav: RobustNavigator, t0_s: float, t1_s: float, fs: float = 100.0) -> None:
+    g = nav.ekf.g
+    for k in range(int(round(t0_s * fs)), int(round(t1_s * fs))):
+        nav.on_imu(int(1e9 + k * 1e9 / fs), np.array([0.0, 0.0, -g]), np.zeros(3))
+
+
+def test_tilt_recovery_after_persistent_gravity_rejection():
+    """A wrong, over-confident tilt (gravity updates gated by their NIS while |a| = g)
+    is re-levelled after gravity_recovery_s and counted in health.tilt_resets."""
+    s = RobustSettings(gps_latency_s=0.0, use_mag=False)
+    nav = RobustNavigator(s)
+    _static_imu(nav, 0.0, 6.0)  # rest calibration, then level at rest (low-pass settled)
+    assert nav.phase == "waiting_gps" and nav.health.tilt_resets == 0
+    ekf = nav.ekf
+    ekf.q = [float(x) for x in euler_to_quat(math.radians(30.0), 0.0, 0.0)]
+    ekf.P[6:8, :] = 0.0
+    ekf.P[:, 6:8] = 0.0
+    ekf.P[6, 6] = ekf.P[7, 7] = 1e-10  # "certain" of the wrong tilt: every update is gated
+    _static_imu(nav, 6.0, 6.0 + s.gravity_recovery_s - 0.5)
+    assert nav.health.tilt_resets == 0  # not before gravity_recovery_s
+    assert nav.health.gravity_rejected > 0
+    _static_imu(nav, 6.0 + s.gravity_recovery_s - 0.5, 20.0)
+    h = nav.health
+    assert h.tilt_resets == 1
+    roll, pitch, _ = quat_to_euler(np.array(nav.attitude_wxyz()))
+    assert abs(math.degrees(roll)) < 1.0 and abs(math.degrees(pitch)) < 1.0
+
+
+def test_unaided_translation_does_not_tilt():
+    """Without GPS a back-and-forth translation (no rotation) must not leave a tilt:
+    the accelerometer is low-passed and does not feed the accelerometer bias (the
+    BROAD slow-translation failure: ba absorbed the translation, the tilt followed)."""
+    s = RobustSettings(gps_latency_s=0.0, use_mag=False)
+    nav = RobustNavigator(s)
+    fs = 100.0
+    _static_imu(nav, 0.0, 6.0, fs)
+    g = nav.ekf.g
+    for k in range(int(6.0 * fs), int(60.0 * fs)):
+        t = k / fs - 6.0
+        ax = 1.5 * math.sin(2 * math.pi * 0.4 * t)  # +-1.5 m/s^2 along x, 0.4 Hz
+        ay = 1.0 * math.sin(2 * math.pi * 0.25 * t + 1.0)
+        nav.on_imu(int(1e9 + k * 1e9 / fs), np.array([ax, ay, -g]), np.zeros(3))
+    _static_imu(nav, 60.0, 70.0, fs)
+    roll, pitch, _ = quat_to_euler(np.array(nav.attitude_wxyz()))
+    assert abs(math.degrees(roll)) < 1.0 and abs(math.degrees(pitch)) < 1.0
+    assert max(abs(b) for b in nav.accel_bias_m_s2[:2]) < 0.05
