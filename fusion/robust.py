@@ -256,8 +256,8 @@ class _RestDetector:
         self._s = [0.0] * 7
         self._s2 = [0.0] * 7
 
-    def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float, a: tuple | None = None) -> None:
-        x = (gx, gy, gz, an) + ((a[0], a[1], a[2]) if a is not None else (0.0, 0.0, 0.0))
+    def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float, a: tuple) -> None:
+        x = (gx, gy, gz, an, a[0], a[1], a[2])
         self._buf.append((t_ns, x))
         s, s2 = self._s, self._s2
         for i in range(7):
@@ -645,7 +645,7 @@ class RobustNavigator(NavigatorCounters):
         s = self.settings
         c = self._calibrator
         c.add(t_ns, a, w)
-        self._rest.add(t_ns, w[0], w[1], w[2], math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]))
+        self._rest.add(t_ns, w[0], w[1], w[2], math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]), a)
         if c.done:
             cal = c.result(None)
             norm_err = abs(float(np.linalg.norm(c.mean_accel_m_s2)) - self._g)
