@@ -22,6 +22,12 @@ without GPS (its attitude filter, read from the navigator); "robust" is
 magnetometer heading updates with disturbance rejection, ZUPT/zero-rate at rest), via
 ``RobustNavigator.attitude_wxyz()``. Both use their default settings except where
 ``--robust-*`` options say otherwise; ``gps_latency_s = 0`` (no GPS: no delayed horizon).
+
+Options: ``--only robust,vqf`` runs a subset of the estimators; ``--jobs 2`` runs trials in
+parallel processes; ``--markdown`` prints, after the JSON lines, a per-trial table
+(total / heading / inclination of every estimator, robust beside VQF), the means, and
+whether robust holds the acceptance bound of docs/robust.md on each trial: total RMSE
+<= ``max(1.5 x VQF, VQF + 1 deg)``, and mean over the trials <= VQF's mean.
 """
 
 from __future__ import annotations
@@ -113,6 +119,86 @@ def robust_settings_broad(args: argparse.Namespace) -> RobustSettings:
     )
 
 
+PROFILES = ("paper", "robust", "vqf")
+
+
+def vqf_bound_deg(vqf_total_deg: float) -> float:
+    """Per-trial acceptance bound of the robust profile (docs/robust.md):
+    ``max(1.5 x VQF, VQF + 1 deg)`` on the total RMSE."""
+    return max(1.5 * vqf_total_deg, vqf_total_deg + 1.0)
+
+
+def evaluate_trial(path: str, profiles: tuple[str, ...] = PROFILES, robust_settings: RobustSettings | None = None) -> dict[str, dict]:
+    """BROAD errors of the requested estimators on one trial file: {profile: result}."""
+    import h5py  # benchmark-only dependency
+
+    with h5py.File(path, "r") as f:
+        fs = float(f.attrs["sampling_rate"])
+        acc_s, gyr_s, mag_s = f["imu_acc"][:], f["imu_gyr"][:], f["imu_mag"][:]
+        q_ref, movement = f["opt_quat"][:], f["movement"][:].astype(bool)
+    t_ns = np.round(np.arange(len(acc_s)) / fs * 1e9).astype(np.int64) + 1_000_000_000
+    acc, gyr, mag = acc_s @ S2B.T, gyr_s @ S2B.T, mag_s @ S2B.T
+    results: dict[str, dict] = {}
+    if "paper" in profiles:
+        t0 = time.perf_counter()
+        results["paper"] = broad_errors(frd_ned_to_sensor_enu(run_paper(t_ns, acc, gyr, mag, PaperSettings())), q_ref, movement)
+        results["paper"]["us_per_sample"] = round((time.perf_counter() - t0) / len(t_ns) * 1e6, 1)
+    if "robust" in profiles:
+        t1 = time.perf_counter()
+        q_rob, nav = run_robust(t_ns, acc, gyr, mag, robust_settings or RobustSettings(gps_latency_s=0.0))
+        results["robust"] = broad_errors(frd_ned_to_sensor_enu(q_rob), q_ref, movement)
+        h = nav.health
+        results["robust"].update(
+            mag_disturbed_count=h.mag_disturbed_count, mag_gated=h.mag_gated,
+            gravity_rejected=h.gravity_rejected, zupt_updates=h.zupt_updates, resets=h.filter_resets,
+            tilt_resets=h.tilt_resets, us_per_sample=round((time.perf_counter() - t1) / len(t_ns) * 1e6, 1),
+        )  # fmt: skip
+    if "vqf" in profiles:
+        from vqf import VQF  # benchmark-only dependency
+
+        v = VQF(1.0 / fs)
+        o = v.updateBatch(np.ascontiguousarray(gyr_s), np.ascontiguousarray(acc_s), np.ascontiguousarray(mag_s))
+        results["vqf"] = broad_errors(o["quat9D"], q_ref, movement)
+    return results
+
+
+def _trial_job(job: tuple) -> tuple[str, dict]:
+    path, profiles, settings = job
+    return os.path.splitext(os.path.basename(path))[0], evaluate_trial(path, profiles, settings)
+
+
+def markdown_table(per_trial: list[tuple[str, dict]]) -> str:
+    """Per-trial table (total / heading / inclination RMSE in deg per estimator), the means,
+    and the robust-vs-VQF acceptance check where both are present."""
+    profs = [p for p in PROFILES if any(p in r for _, r in per_trial)]
+    check = "robust" in profs and "vqf" in profs
+    head = ["trial"] + [f"{p} tot / head / incl" for p in profs] + (["bound", "ok"] if check else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    fails = []
+    for trial, r in per_trial:
+        row = [trial]
+        for p in profs:
+            x = r.get(p)
+            row.append("-" if x is None else f"{x['total_deg']:.2f} / {x['heading_deg']:.2f} / {x['inclination_deg']:.2f}")
+        if check:
+            b = vqf_bound_deg(r["vqf"]["total_deg"])
+            ok = r["robust"]["total_deg"] <= b
+            fails += [] if ok else [trial]
+            row += [f"{b:.2f}", "yes" if ok else "**no**"]
+        lines.append("| " + " | ".join(row) + " |")
+    means = {p: float(np.mean([r[p]["total_deg"] for _, r in per_trial if p in r])) for p in profs}
+    row = [f"**mean of {len(per_trial)}**"] + [f"{means[p]:.2f} (total)" for p in profs]
+    if check:
+        row += [f"{means['vqf']:.2f}", "yes" if means["robust"] <= means["vqf"] else "**no**"]
+    lines.append("| " + " | ".join(row) + " |")
+    if check:
+        verdict = "PASS" if not fails and means["robust"] <= means["vqf"] else "FAIL"
+        lines.append("")
+        lines.append(f"robust vs VQF: {verdict} (mean {means['robust']:.3f} vs {means['vqf']:.3f} deg; "
+                     f"trials over the bound: {', '.join(fails) if fails else 'none'})")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("files", nargs="+")
@@ -120,40 +206,41 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robust-gravity-std", type=float, default=RobustSettings().gravity_std_m_s2)
     ap.add_argument("--robust-mag-interval", type=float, default=RobustSettings().mag_update_interval_s)
     ap.add_argument("--no-vqf", action="store_true")
+    ap.add_argument("--only", default=None, help="comma-separated subset of paper,robust,vqf")
+    ap.add_argument("--jobs", type=int, default=1, help="trials in parallel processes (<= 2 on a shared machine)")
+    ap.add_argument("--markdown", action="store_true", help="per-trial table, means and the VQF bound check")
     args = ap.parse_args(argv)
-    import h5py  # benchmark-only dependency
+    profiles = tuple(PROFILES if args.only is None else [p.strip() for p in args.only.split(",") if p.strip()])
+    bad = [p for p in profiles if p not in PROFILES]
+    if bad:
+        ap.error(f"--only: unknown estimator(s) {bad}; choose from {PROFILES}")
+    if args.no_vqf:
+        profiles = tuple(p for p in profiles if p != "vqf")
+    jobs = [(path, profiles, robust_settings_broad(args)) for path in args.files]
+    per_trial: list[tuple[str, dict]] = []
+    if args.jobs > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
 
-    for path in args.files:
-        with h5py.File(path, "r") as f:
-            fs = float(f.attrs["sampling_rate"])
-            acc_s, gyr_s, mag_s = f["imu_acc"][:], f["imu_gyr"][:], f["imu_mag"][:]
-            q_ref, movement = f["opt_quat"][:], f["movement"][:].astype(bool)
-        trial = os.path.splitext(os.path.basename(path))[0]
-        t_ns = np.round(np.arange(len(acc_s)) / fs * 1e9).astype(np.int64) + 1_000_000_000
-        acc, gyr, mag = acc_s @ S2B.T, gyr_s @ S2B.T, mag_s @ S2B.T
-        results = {}
-        t0 = time.perf_counter()
-        results["paper"] = broad_errors(frd_ned_to_sensor_enu(run_paper(t_ns, acc, gyr, mag, PaperSettings())), q_ref, movement)
-        t1 = time.perf_counter()
-        q_rob, nav = run_robust(t_ns, acc, gyr, mag, robust_settings_broad(args))
-        results["robust"] = broad_errors(frd_ned_to_sensor_enu(q_rob), q_ref, movement)
-        h = nav.health
-        results["robust"].update(
-            mag_disturbed_count=h.mag_disturbed_count, mag_gated=h.mag_gated,
-            gravity_rejected=h.gravity_rejected, zupt_updates=h.zupt_updates, resets=h.filter_resets,
-            us_per_sample=round((time.perf_counter() - t1) / len(t_ns) * 1e6, 1),
-        )  # fmt: skip
-        results["paper"]["us_per_sample"] = round((t1 - t0) / len(t_ns) * 1e6, 1)
-        if not args.no_vqf:
-            from vqf import VQF  # benchmark-only dependency
-
-            v = VQF(1.0 / fs)
-            o = v.updateBatch(np.ascontiguousarray(gyr_s), np.ascontiguousarray(acc_s), np.ascontiguousarray(mag_s))
-            results["vqf"] = broad_errors(o["quat9D"], q_ref, movement)
-        for name, r in results.items():
-            print(json.dumps({"trial": trial, "profile": name, **{k: (round(x, 3) if isinstance(x, float) else x) for k, x in r.items()}}))
-        sys.stdout.flush()
+        with ProcessPoolExecutor(min(args.jobs, len(jobs))) as ex:
+            it = ex.map(_trial_job, jobs)
+            for trial, results in it:
+                per_trial.append((trial, results))
+                _print_json(trial, results)
+    else:
+        for job in jobs:
+            trial, results = _trial_job(job)
+            per_trial.append((trial, results))
+            _print_json(trial, results)
+    if args.markdown:
+        print()
+        print(markdown_table(per_trial))
     return 0
+
+
+def _print_json(trial: str, results: dict) -> None:
+    for name, r in results.items():
+        print(json.dumps({"trial": trial, "profile": name, **{k: (round(x, 3) if isinstance(x, float) else x) for k, x in r.items()}}))
+    sys.stdout.flush()
 
 
 if __name__ == "__main__":
