@@ -142,7 +142,7 @@ class RobustSettings:
     # --- attitude without velocity aiding (VQF-style, see docs/robust.md)
     accel_lp_tau_s: float = 3.0  # gravity update from the rotation-compensated low-pass accel (VQF tauAcc)
     unaided_gravity_corrects_accel_bias: bool = False  # no GPS: tilt is not "explained" as ba
-    rest_speed_check_unaided: bool = False  # no GPS: the filter's speed is unobservable, not a rest test
+    rest_speed_check_unaided: bool = False  # False: no GPS, the accel axes' std replaces the speed test
     gravity_recovery_s: float = 5.0  # gravity gated this long with |a_lp| ~ g: re-level (tilt reset)
     tilt_reset_std_rad: float = 0.1  # tilt std after such a re-level
 
@@ -271,9 +271,9 @@ class _RestDetector:
                 s[i] -= y[i]
                 s2[i] -= y[i] * y[i]
 
-    def stats(self) -> tuple[float, float, tuple[float, float, float], float, float] | None:
-        """(max gyro axis std, max(|a| std, accel axis std), mean gyro, mean |a|, span s)
-        or None if too short."""
+    def stats(self) -> tuple[float, float, float, tuple[float, float, float], float, float] | None:
+        """(max gyro axis std, |a| std, max accel axis std, mean gyro, mean |a|, span s) or
+        None if too short."""
         n = len(self._buf)
         if n < 5:
             return None
@@ -282,7 +282,8 @@ class _RestDetector:
         span = (self._buf[-1][0] - self._buf[0][0]) * _NS
         return (
             math.sqrt(max(var[:3])),
-            math.sqrt(max(var[3:])),
+            math.sqrt(var[3]),
+            math.sqrt(max(var[4:])),
             (s[0] / n, s[1] / n, s[2] / n),
             s[3] / n,
             span,
@@ -541,8 +542,13 @@ class RobustNavigator(NavigatorCounters):
         self._rest.add(t_ns, w[0], w[1], w[2], fnorm, a)
         st = self._rest.stats()
         at_rest = False
-        if st is not None and st[4] >= 0.8 * s.rest_window_s:
-            gstd, astd, gmean, amean, _ = st
+        if st is not None and st[5] >= 0.8 * s.rest_window_s:
+            gstd, astd, astd_axes, gmean, amean, _ = st
+            unaided = not self._navigating
+            if unaided and not s.rest_speed_check_unaided:
+                # without GPS the filter's speed is unobservable: the accelerometer axes
+                # stand in for the speed test (a translation at constant attitude)
+                astd = max(astd, astd_axes)
             wm = math.sqrt(sum((gmean[i] - bg[i]) ** 2 for i in range(3)))
             speed = math.sqrt(ekf.v[0] ** 2 + ekf.v[1] ** 2 + ekf.v[2] ** 2)
             at_rest = (
@@ -550,7 +556,7 @@ class RobustNavigator(NavigatorCounters):
                 and astd < s.rest_accel_std_m_s2
                 and wm < s.rest_gyro_max_rad_s
                 and abs(amean - self._g) < s.accel_reject_m_s2
-                and (speed < s.rest_max_speed_m_s or (not self._navigating and not s.rest_speed_check_unaided))
+                and (speed < s.rest_max_speed_m_s or (unaided and not s.rest_speed_check_unaided))
             )
         if at_rest and not self._at_rest and not self._navigating:
             # A stop after unaided motion: the filter's velocity is what the weak v = 0
