@@ -155,6 +155,20 @@ def accuracy_rows(quick: bool) -> tuple[list[dict], dict]:
             if v:
                 rows.append(_row(f"BROAD attitude total RMSE {prof} (mean of {len(v)} trials)",
                                  round(statistics.fmean(v), 3), "deg", cmd=shown))
+        # acceptance of the robust profile without GPS (docs/robust.md): per trial
+        # total <= max(1.5 x VQF, VQF + 1 deg), and the mean <= VQF's mean
+        from benchmarks.attitude_broad import vqf_bound_deg
+
+        by = {(x["trial"], x["profile"]): x for x in recs}
+        pairs = [(t, by[(t, "robust")]["total_deg"], by[(t, "vqf")]["total_deg"])
+                 for (t, prof) in by if prof == "robust" and (t, "vqf") in by]
+        for t, rob, vq in pairs:
+            rows.append(_row(f"BROAD {t} total RMSE robust (VQF {vq:.2f})", rob, "deg",
+                             f"<= {vqf_bound_deg(vq):.2f}", rob <= vqf_bound_deg(vq), cmd=shown))
+        if pairs and not quick:  # the mean criterion is over every trial
+            mr, mv = statistics.fmean(p[1] for p in pairs), statistics.fmean(p[2] for p in pairs)
+            rows.append(_row(f"BROAD robust mean total RMSE vs VQF ({len(pairs)} trials)", round(mr, 3), "deg",
+                             f"<= VQF mean {mv:.3f}", mr <= mv, cmd=shown))
         if p.returncode != 0:
             rows.append(_row("BROAD attitude", None, "", cmd=shown, note="failed: " + p.stderr.strip()[-200:]))
     else:
