@@ -9,6 +9,18 @@ dead reckoning / at rest (rejected when ||a| - g| is large) -> due measurement e
 (magnetometer heading, GPS position and velocity) -> health check (non-finite or
 exploded state: reset).
 
+Attitude without GPS (``waiting_gps``; docs/robust.md "Attitude without GPS"), after VQF
+(Laidig & Seel, Information Fusion 2023): the tilt update uses the specific force
+low-passed with ``accel_lp_tau_s`` (VQF tauAcc = 3 s) in an inertial frame (VQF sec. 3.2;
+kept in the body frame, rotated exactly with the gyro), once the low-pass has run for its
+time constant, and it does not correct the accelerometer bias (without velocity aiding
+a horizontal bias and a tilt are the same observation). Rest needs the accelerometer
+axes steady too (the speed test is meaningless without GPS), and a rest that begins
+restarts the velocity at zero. Recovery: gravity updates gated by their NIS while the
+low-passed |a| is ~g for ``gravity_recovery_s`` re-level the tilt with an inflated
+covariance (``health.tilt_resets``), the analogue of the GPS reset policy below.
+Navigating, the per-sample tilt update of before is kept.
+
 Delayed fusion horizon (PX4 style, simplest form): IMU samples are buffered and the EKF
 runs ``fusion_delay_s`` (default = ``gps_latency_s``) behind the newest sample. A GPS
 fix arriving at ``t_mono_ns`` was measured at ``t_mono_ns - gps_latency_s`` and is fused
