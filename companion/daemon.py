@@ -516,6 +516,7 @@ class Daemon:
                         mag_disturbed=bool(getattr(nav_health, "mag_disturbed", False)),
                         logging_ok=rec is None or not rec.failed,
                         filter_resets=nav.status.resets,
+                        tilt_resets=int(getattr(nav_health, "tilt_resets", 0)),
                         wall_ns=time.time_ns(),  # (only to notice a wall-clock step)
                     ):
                         self._report_event(event, now, bridge, rec)

@@ -20,7 +20,7 @@ class HealthMonitor:
     """Tracks when each source last delivered and turns changes into event keys
     (``mavlink_bridge.link.HEALTH_TEXTS``): ``imu_lost``/``imu_regained``,
     ``gps_lost``/``gps_regained``, ``magnetic_disturbance``, ``logging_stopped``,
-    ``filter_reset``, ``clock_stepped``."""
+    ``filter_reset``, ``tilt_reset``, ``clock_stepped``."""
 
     def __init__(self, imu_stale_s: float, gps_stale_s: float, t_start_ns: int,
                  clock_step_s: float = CLOCK_STEP_S):
@@ -30,6 +30,7 @@ class HealthMonitor:
         self._t_gps: int | None = None
         self._t_start = t_start_ns
         self._filter_resets = 0
+        self._tilt_resets = 0
         self._clock_step_ns = int(clock_step_s * NS_PER_S)
         self._wall_offset_ns: int | None = None  # wall - monotonic at the previous check
         self.clock_steps = 0
@@ -48,7 +49,7 @@ class HealthMonitor:
         self._t_gps = t_recv_ns
 
     def check(self, now_ns: int, *, mag_disturbed: bool = False, logging_ok: bool = True,
-              filter_resets: int = 0, wall_ns: int | None = None) -> list[str]:
+              filter_resets: int = 0, tilt_resets: int = 0, wall_ns: int | None = None) -> list[str]:
         """Events raised since the last check, in a stable order. A source that never
         delivered is reported lost once its staleness limit has passed since start.
         ``wall_ns``: the wall clock (``time.time_ns()``) read together with ``now_ns``
@@ -74,6 +75,9 @@ class HealthMonitor:
         if filter_resets > self._filter_resets:  # the navigator reset itself (non-finite state)
             out.append("filter_reset")
         self._filter_resets = filter_resets
+        if tilt_resets > self._tilt_resets:  # robust: re-levelled after persistent gravity gating
+            out.append("tilt_reset")
+        self._tilt_resets = tilt_resets
         self.logging_ok = logging_ok
         if wall_ns is not None:
             offset = int(wall_ns) - int(now_ns)

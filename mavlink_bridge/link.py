@@ -615,6 +615,7 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "imu_lost": ("IMU lost: attitude not published", MavSeverity.CRITICAL),
     "imu_regained": ("IMU regained", MavSeverity.INFO),
     "filter_reset": ("navigation filter reset", MavSeverity.WARNING),
+    "tilt_reset": ("attitude re-levelled (tilt reset)", MavSeverity.WARNING),
     "clock_stepped": ("system clock stepped; timing is monotonic", MavSeverity.WARNING),
 }
 

@@ -39,3 +39,15 @@ def test_a_filter_reset_is_an_event_once_per_reset():
     assert h.check(S // 10, filter_resets=0) == []
     assert h.check(2 * S // 10, filter_resets=1) == ["filter_reset"]
     assert h.check(3 * S // 10, filter_resets=1) == []
+
+
+def test_a_tilt_reset_is_an_event_once_per_reset():
+    from mavlink_bridge.link import HEALTH_TEXTS
+
+    h = HealthMonitor(imu_stale_s=0.5, gps_stale_s=1.0, t_start_ns=0)
+    h.on_imu(0)
+    h.on_position_fix(0)
+    assert h.check(S // 10, tilt_resets=0) == []
+    assert h.check(2 * S // 10, tilt_resets=1) == ["tilt_reset"]
+    assert h.check(3 * S // 10, tilt_resets=1) == []
+    assert "tilt_reset" in HEALTH_TEXTS
