@@ -612,10 +612,13 @@ class RobustNavigator(NavigatorCounters):
                 or (s.gravity_when_aided and not dead)
                 or (s.gravity_in_dead_reckoning and dead)
             )
-            if use:
+            if not use:
+                self._t_grav_gated_ns = None  # a run of gated updates must be continuous
+            else:
                 self._t_last_grav = t_ns
                 if self._accel_rejected:
                     self._n_grav_rej += 1
+                    self._t_grav_gated_ns = None  # accelerating: the gate is not to blame
                 else:
                     z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]) if lp_tilt else a
                     r = ekf.fuse_gravity(
@@ -638,6 +641,10 @@ class RobustNavigator(NavigatorCounters):
         wrong and over-confident, not the accelerometer. Re-level from the low-passed
         specific force and restart the tilt covariance at ``tilt_reset_std_rad``
         (``health.tilt_resets``), the gravity analogue of the GPS reset policy."""
+        f2 = flp[0] * flp[0] + flp[1] * flp[1] + flp[2] * flp[2]
+        if abs(math.sqrt(f2) - self._g) > self.settings.accel_reject_m_s2:
+            self._t_grav_gated_ns = None  # the low-passed |a| is not gravity: no re-level
+            return
         if self._t_grav_gated_ns is None:
             self._t_grav_gated_ns = t_ns
             return
