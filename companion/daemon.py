@@ -102,11 +102,12 @@ def quat_angle_deg(q1, q2) -> float:
 
 def nav_event_counters(nav_health) -> dict[str, int]:
     """The navigator counters that are health events (``HealthMonitor.check``): yaw resets
-    by source (the robust profile's; the paper profile has none)."""
+    by source and tilt re-levels (the robust profile's; the paper profile has none)."""
     if nav_health is None:
         return {}
     return {"yaw_reset_gps": int(getattr(nav_health, "yaw_resets_gps", 0)),
-            "yaw_reset_mag": int(getattr(nav_health, "yaw_resets_mag", 0))}
+            "yaw_reset_mag": int(getattr(nav_health, "yaw_resets_mag", 0)),
+            "tilt_reset": int(getattr(nav_health, "tilt_resets", 0))}
 
 
 def horizontal_error_m(lat_deg, lon_deg, lat_ref_deg, lon_ref_deg) -> float:

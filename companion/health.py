@@ -20,7 +20,7 @@ class HealthMonitor:
     """Tracks when each source last delivered and turns changes into event keys
     (``mavlink_bridge.link.HEALTH_TEXTS``): ``imu_lost``/``imu_regained``,
     ``gps_lost``/``gps_regained``, ``magnetic_disturbance``, ``logging_stopped``,
-    ``filter_reset``, ``yaw_reset_gps``/``yaw_reset_mag``, ``mag_inconsistent``,
+    ``filter_reset``, ``yaw_reset_gps``/``yaw_reset_mag``, ``tilt_reset``, ``mag_inconsistent``,
     ``clock_stepped``."""
 
     def __init__(self, imu_stale_s: float, gps_stale_s: float, t_start_ns: int,

@@ -9,6 +9,18 @@ dead reckoning / at rest (rejected when ||a| - g| is large) -> due measurement e
 (magnetometer heading, GPS position and velocity) -> health check (non-finite or
 exploded state: reset).
 
+Attitude without GPS (``waiting_gps``; docs/robust.md "Attitude without GPS"), after VQF
+(Laidig & Seel, Information Fusion 2023): the tilt update uses the specific force
+low-passed with ``accel_lp_tau_s`` (VQF tauAcc = 3 s) in an inertial frame (VQF sec. 3.2;
+kept in the body frame, rotated exactly with the gyro), once the low-pass has run for its
+time constant, and it does not correct the accelerometer bias (without velocity aiding
+a horizontal bias and a tilt are the same observation). Rest needs the accelerometer
+axes steady too (the speed test is meaningless without GPS), and a rest that begins
+restarts the velocity at zero. Recovery: gravity updates gated by their NIS while the
+low-passed |a| is ~g for ``gravity_recovery_s`` re-level the tilt with an inflated
+covariance (``health.tilt_resets``), the analogue of the GPS reset policy below.
+Navigating, the per-sample tilt update of before is kept.
+
 Delayed fusion horizon (PX4 style, simplest form): IMU samples are buffered and the EKF
 runs ``fusion_delay_s`` (default = ``gps_latency_s``) behind the newest sample. A GPS
 fix arriving at ``t_mono_ns`` was measured at ``t_mono_ns - gps_latency_s`` and is fused
@@ -174,6 +186,12 @@ class RobustSettings:
     nonholonomic_angle_std_rad: float = 0.01  # velocity direction vs the vehicle axes (slip, squat): NHC var + (|v| x this)^2
     unaided_vel_std_m_s: float = 1.0  # waiting_gps pseudo-measurement sigma
     unaided_vel_corrects_attitude: bool = True  # the v = 0 pseudo-measurement also levels
+    # --- attitude without velocity aiding (VQF-style, see docs/robust.md)
+    accel_lp_tau_s: float = 3.0  # gravity update from the rotation-compensated low-pass accel (VQF tauAcc)
+    unaided_gravity_corrects_accel_bias: bool = False  # no GPS: tilt is not "explained" as ba
+    rest_speed_check_unaided: bool = False  # False: no GPS, the accel axes' std replaces the speed test
+    gravity_recovery_s: float = 5.0  # gravity gated this long with |a_lp| ~ g: re-level (tilt reset)
+    tilt_reset_std_rad: float = 0.1  # tilt std after such a re-level
 
     def __post_init__(self) -> None:
         for name in (
@@ -216,6 +234,9 @@ class RobustSettings:
             "gravity_std_m_s2",
             "accel_reject_m_s2",
             "unaided_vel_std_m_s",
+            "accel_lp_tau_s",
+            "gravity_recovery_s",
+            "tilt_reset_std_rad",
         ):
             if not _pos(getattr(self, name)):
                 raise ValueError(f"{name} must be finite and > 0")
@@ -273,6 +294,7 @@ class RobustHealth:
     zupt_updates: int
     zupt_gated: int
     filter_resets: int
+    tilt_resets: int  # re-levelings after gravity_recovery_s of gated tilt updates
     last_reset_reason: str
     attitude_restarts: int  # attitude re-initialised (after an IMU gap)
     yaw_resets_gps: int  # yaw set again from GPS (yaw estimator or course) ending a recovery
@@ -292,7 +314,10 @@ class RobustHealth:
 
 
 class _RestDetector:
-    """Variances of the gyro axes and of |a| over a sliding time window (running sums)."""
+    """Variances of the gyro axes, of |a| and of the accelerometer axes over a sliding time
+    window (running sums). The axes matter: a horizontal translation at constant attitude
+    hardly changes |a| (``|a| ~ g + a_h^2 / 2g``), but it moves the horizontal axes (VQF's
+    rest detection tests the accelerometer vector, not its norm)."""
 
     def __init__(self, window_s: float) -> None:
         self._win_ns = int(window_s * 1e9)
@@ -300,35 +325,37 @@ class _RestDetector:
 
     def clear(self) -> None:
         self._buf: deque = deque()
-        self._s = [0.0] * 4
-        self._s2 = [0.0] * 4
+        self._s = [0.0] * 7
+        self._s2 = [0.0] * 7
 
-    def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float) -> None:
-        x = (gx, gy, gz, an)
+    def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float, a: tuple) -> None:
+        x = (gx, gy, gz, an, a[0], a[1], a[2])
         self._buf.append((t_ns, x))
         s, s2 = self._s, self._s2
-        for i in range(4):
+        for i in range(7):
             s[i] += x[i]
             s2[i] += x[i] * x[i]
         lim = t_ns - self._win_ns
         buf = self._buf
         while buf and buf[0][0] < lim:
             _, y = buf.popleft()
-            for i in range(4):
+            for i in range(7):
                 s[i] -= y[i]
                 s2[i] -= y[i] * y[i]
 
-    def stats(self) -> tuple[float, float, tuple[float, float, float], float, float] | None:
-        """(max gyro axis std, |a| std, mean gyro, mean |a|, span s) or None if too short."""
+    def stats(self) -> tuple[float, float, float, tuple[float, float, float], float, float] | None:
+        """(max gyro axis std, |a| std, max accel axis std, mean gyro, mean |a|, span s) or
+        None if too short."""
         n = len(self._buf)
         if n < 5:
             return None
         s, s2 = self._s, self._s2
-        var = [max(0.0, s2[i] / n - (s[i] / n) ** 2) for i in range(4)]
+        var = [max(0.0, s2[i] / n - (s[i] / n) ** 2) for i in range(7)]
         span = (self._buf[-1][0] - self._buf[0][0]) * _NS
         return (
             math.sqrt(max(var[:3])),
             math.sqrt(var[3]),
+            math.sqrt(max(var[4:])),
             (s[0] / n, s[1] / n, s[2] / n),
             s[3] / n,
             span,
@@ -402,6 +429,7 @@ class RobustNavigator(NavigatorCounters):
         self._n_pos_gated = self._n_vel_gated = self._n_gps_resets = self._n_late = 0
         self._n_mag_gated = self._n_mag_dist = 0
         self._n_grav = self._n_grav_rej = self._n_zupt = self._n_zupt_gated = 0
+        self._n_tilt_resets = 0
         self._reset_reason = ""
         self._n_att_restarts = self._n_yaw_resets_gps = self._n_yaw_resets_mag = 0
         self._yaw_reset_reason = ""  # non-empty: the yaw is being recovered (why)
@@ -418,6 +446,10 @@ class RobustNavigator(NavigatorCounters):
         self._n_vel_resets = 0
         self._gps_vel_hist: deque = deque()  # (t_ns, vn, ve) of the newest fixes
         self._gps_acc_m_s2: float | None = None  # see _track_gps_accel
+        # rotation-compensated low-pass of the bias-corrected specific force (body)
+        self._f_lp: list[float] | None = None
+        self._f_lp_t_s = 0.0  # time since the low-pass (re)started
+        self._t_grav_gated_ns: int | None = None  # first of the current run of gated tilt updates
 
     # ------------------------------------------------------------ status
     @property
@@ -454,6 +486,7 @@ class RobustNavigator(NavigatorCounters):
             zupt_updates=self._n_zupt,
             zupt_gated=self._n_zupt_gated,
             filter_resets=self._n_resets,
+            tilt_resets=self._n_tilt_resets,
             last_reset_reason=self._reset_reason,
             attitude_restarts=self._n_att_restarts,
             yaw_resets_gps=self._n_yaw_resets_gps,
@@ -572,6 +605,7 @@ class RobustNavigator(NavigatorCounters):
             # Not integrated over an unknown interval: position coasts on the velocity,
             # the covariance grows as for a 1 m/s^2 unknown acceleration.
             self._n_gaps += 1
+            self._f_lp = None
             ekf.flush_covariance()
             for i in range(3):
                 ekf.p[i] += ekf.v[i] * dt
@@ -589,24 +623,64 @@ class RobustNavigator(NavigatorCounters):
                     dt, ((w[0] - bg[0]) * dt, (w[1] - bg[1]) * dt, (w[2] - bg[2]) * dt),
                     ((a[0] - ba[0]) * dt, (a[1] - ba[1]) * dt, (a[2] - ba[2]) * dt),
                 )
-            self._aiding(t_ns, a, w)
+            self._aiding(t_ns, a, w, dt)
         if not ekf.is_healthy():
             self._reset_filter("non-finite or exploded state")
             return
         self._fuse_due(t_ns)
 
-    def _aiding(self, t_ns: int, a: tuple, w: tuple) -> None:
+    def _lowpass_accel(self, f: tuple, w: tuple, dt: float) -> list[float]:
+        """First-order low-pass of the specific force with a time constant ``accel_lp_tau_s``
+        in an inertial frame (VQF sec. 3.2: the accelerometer is filtered in the frame of the
+        gyro-only strapdown integration, so rotation does not smear it), kept in the body
+        frame: the filter state is rotated with the bias-corrected rate (``v' = -w x v``)
+        before each step. Translational accelerations of a body that does not keep going
+        average out; gravity stays."""
+        lp = self._f_lp
+        if lp is None:
+            self._f_lp = lp = [f[0], f[1], f[2]]
+            self._f_lp_t_s = 0.0
+            return lp
+        # exact rotation of the (inertially fixed) vector by -w dt (Rodrigues), so the
+        # norm is kept at high rates (a first-order step grows it by (w dt)^2 / 2 per step)
+        tx, ty, tz = -w[0] * dt, -w[1] * dt, -w[2] * dt
+        vx, vy, vz = lp
+        ang = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if ang > 1e-12:
+            sa, ca = math.sin(ang) / ang, (1.0 - math.cos(ang)) / (ang * ang)
+            cx, cy, cz = ty * vz - tz * vy, tz * vx - tx * vz, tx * vy - ty * vx  # t x v
+            rx = vx + sa * cx + ca * (ty * cz - tz * cy)
+            ry = vy + sa * cy + ca * (tz * cx - tx * cz)
+            rz = vz + sa * cz + ca * (tx * cy - ty * cx)
+        else:
+            rx, ry, rz = vx, vy, vz
+        # start-up as VQF's filterVec: the running mean until tau has elapsed, then the filter
+        self._f_lp_t_s += dt
+        k = min(1.0, dt / min(self.settings.accel_lp_tau_s, self._f_lp_t_s))
+        lp[0] = rx + k * (f[0] - rx)
+        lp[1] = ry + k * (f[1] - ry)
+        lp[2] = rz + k * (f[2] - rz)
+        return lp
+
+    def _aiding(self, t_ns: int, a: tuple, w: tuple, dt: float) -> None:
         s = self.settings
         ekf = self.ekf
         bg = ekf.bg
         ba = ekf.ba
         fx, fy, fz = a[0] - ba[0], a[1] - ba[1], a[2] - ba[2]
         fnorm = math.sqrt(fx * fx + fy * fy + fz * fz)
-        self._rest.add(t_ns, w[0], w[1], w[2], fnorm)
+        flp = self._lowpass_accel((fx, fy, fz), (w[0] - bg[0], w[1] - bg[1], w[2] - bg[2]), dt)
+        flp_norm = math.sqrt(flp[0] * flp[0] + flp[1] * flp[1] + flp[2] * flp[2])
+        self._rest.add(t_ns, w[0], w[1], w[2], fnorm, a)
         st = self._rest.stats()
         at_rest = False
-        if st is not None and st[4] >= 0.8 * s.rest_window_s:
-            gstd, astd, gmean, amean, _ = st
+        if st is not None and st[5] >= 0.8 * s.rest_window_s:
+            gstd, astd, astd_axes, gmean, amean, _ = st
+            unaided = not self._navigating
+            if unaided and not s.rest_speed_check_unaided:
+                # without GPS the filter's speed is unobservable: the accelerometer axes
+                # stand in for the speed test (a translation at constant attitude)
+                astd = max(astd, astd_axes)
             wm = math.sqrt(sum((gmean[i] - bg[i]) ** 2 for i in range(3)))
             speed = math.sqrt(ekf.v[0] ** 2 + ekf.v[1] ** 2 + ekf.v[2] ** 2)
             at_rest = (
@@ -614,8 +688,14 @@ class RobustNavigator(NavigatorCounters):
                 and astd < s.rest_accel_std_m_s2
                 and wm < s.rest_gyro_max_rad_s
                 and abs(amean - self._g) < s.accel_reject_m_s2
-                and speed < s.rest_max_speed_m_s
+                and (speed < s.rest_max_speed_m_s or (unaided and not s.rest_speed_check_unaided))
             )
+        if at_rest and not self._at_rest and not self._navigating:
+            # A stop after unaided motion: the filter's velocity is what the weak v = 0
+            # pseudo-measurement left of a real translation, not the integral of tilt and
+            # accelerometer-bias errors that its covariance says. Restart it at zero
+            # (decorrelated) instead of letting the first ZUPT "explain" it as tilt / ba.
+            ekf.reset_velocity((0.0, 0.0, 0.0), (s.zupt_std_m_s**2,) * 3)
         self._at_rest = at_rest
         if at_rest and (t_ns - self._t_last_zupt) * _NS >= s.zupt_interval_s:
             self._t_last_zupt = t_ns
@@ -635,8 +715,13 @@ class RobustNavigator(NavigatorCounters):
             self._t_last_nhc = t_ns
             if not ekf.fuse_nonholonomic(s.nonholonomic_std_m_s**2, self._gate_pos[2]).accepted:
                 self._n_nhc_gated += 1
-        # Accelerometer tilt update.
-        self._accel_rejected = abs(fnorm - self._g) > s.accel_reject_m_s2
+        # Accelerometer tilt update. Without velocity aiding (waiting_gps) from the
+        # low-passed specific force once the low-pass has settled (run for its time
+        # constant; before, its output is a short mean, no better than the sample);
+        # navigating, per sample (GPS velocity observes the tilt, and a low-pass would
+        # lag a vehicle's manoeuvres).
+        lp_tilt = not self._navigating and self._f_lp_t_s >= s.accel_lp_tau_s
+        self._accel_rejected = abs((flp_norm if lp_tilt else fnorm) - self._g) > s.accel_reject_m_s2
         if (t_ns - self._t_last_grav) * _NS >= s.gravity_update_interval_s:
             aided = self._navigating and self._heading_source != "none"
             dead = self._is_dead_reckoning(t_ns)
@@ -647,19 +732,49 @@ class RobustNavigator(NavigatorCounters):
                 or (s.gravity_when_aided and not dead)
                 or (s.gravity_in_dead_reckoning and dead)
             )
-            if use:
+            if not use:
+                self._t_grav_gated_ns = None  # a run of gated updates must be continuous
+            else:
                 self._t_last_grav = t_ns
                 if self._accel_rejected:
                     self._n_grav_rej += 1
+                    self._t_grav_gated_ns = None  # accelerating: the gate is not to blame
                 else:
-                    r = ekf.fuse_gravity(a, s.gravity_std_m_s2**2, self._gate_grav)
+                    z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]) if lp_tilt else a
+                    r = ekf.fuse_gravity(
+                        z, s.gravity_std_m_s2**2, self._gate_grav,
+                        correct_accel_bias=not lp_tilt or s.unaided_gravity_corrects_accel_bias,
+                    )  # fmt: skip
                     if r.accepted:
                         self._n_grav += 1
+                        self._t_grav_gated_ns = None
                     else:
                         self._n_grav_rej += 1
+                        self._gravity_recovery(t_ns, flp)
             if not self._navigating and (t_ns - self._t_last_zupt) * _NS >= max(s.zupt_interval_s, 0.05):
                 self._t_last_zupt = t_ns
                 ekf.fuse_pseudo_velocity(s.unaided_vel_std_m_s**2, s.unaided_vel_corrects_attitude)
+
+    def _gravity_recovery(self, t_ns: int, flp: list[float]) -> None:
+        """Gravity updates gated by their NIS while ``|a_lp| ~ g`` (the accelerometer looks
+        like gravity, the filter's tilt disagrees) for ``gravity_recovery_s``: the tilt is
+        wrong and over-confident, not the accelerometer. Re-level from the low-passed
+        specific force and restart the tilt covariance at ``tilt_reset_std_rad``
+        (``health.tilt_resets``), the gravity analogue of the GPS reset policy."""
+        f2 = flp[0] * flp[0] + flp[1] * flp[1] + flp[2] * flp[2]
+        if abs(math.sqrt(f2) - self._g) > self.settings.accel_reject_m_s2:
+            self._t_grav_gated_ns = None  # the low-passed |a| is not gravity: no re-level
+            return
+        if self._t_grav_gated_ns is None:
+            self._t_grav_gated_ns = t_ns
+            return
+        if (t_ns - self._t_grav_gated_ns) * _NS < self.settings.gravity_recovery_s:
+            return
+        roll, pitch = roll_pitch_from_accel(np.asarray(flp, float))
+        if math.isfinite(roll) and math.isfinite(pitch):
+            self.ekf.reset_tilt(roll, pitch, self.settings.tilt_reset_std_rad**2)
+            self._n_tilt_resets += 1
+        self._t_grav_gated_ns = None
 
     def _fuse_due(self, t_ns: int) -> None:
         ev = self._events
@@ -675,7 +790,7 @@ class RobustNavigator(NavigatorCounters):
         s = self.settings
         c = self._calibrator
         c.add(t_ns, a, w)
-        self._rest.add(t_ns, w[0], w[1], w[2], math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]))
+        self._rest.add(t_ns, w[0], w[1], w[2], math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]), a)
         if c.done:
             cal = c.result(None)
             norm_err = abs(float(np.linalg.norm(c.mean_accel_m_s2)) - self._g)
@@ -722,6 +837,8 @@ class RobustNavigator(NavigatorCounters):
             ba = (0.0, 0.0, 0.0)
         bgs = s.ekf.init_gyro_bias_std_rad_s * (10.0 if moving else 1.0)
         self.ekf.reset(q=tuple(q), bg=cal.gyro_bias_rad_s, ba=ba, gyro_bias_std_rad_s=bgs)
+        self._f_lp = None  # restarts (running mean) with the first filtered sample
+        self._t_grav_gated_ns = None
         if self._mag_cal_n > 0:
             m = self._mag_cal_sum / self._mag_cal_n
             self._learn_mag_ref([m])
@@ -744,6 +861,8 @@ class RobustNavigator(NavigatorCounters):
         bg = self._cal.gyro_bias_rad_s if self._cal is not None else (0.0, 0.0, 0.0)
         self.ekf.reset(q=tuple(euler_to_quat(roll, pitch, 0.0)), bg=bg)
         self._gsf_restart()
+        self._f_lp = None
+        self._t_grav_gated_ns = None
         self._att_needs_init = False
         self._heading_source = "none"
         self._rest.clear()
@@ -774,6 +893,8 @@ class RobustNavigator(NavigatorCounters):
         tilt_var = s.ekf.init_tilt_std_rad**2
         ekf.P[ITH, ITH] = ekf.P[ITH + 1, ITH + 1] = tilt_var
         ekf.P[ITH + 2, ITH + 2] = s.ekf.init_yaw_std_rad**2
+        self._f_lp = None  # the tilt low-pass restarts too (it missed the gap)
+        self._t_grav_gated_ns = None
         self._n_att_restarts += 1
         self._heading_lost(reason)
         self._gsf_restart()  # its attitude bank missed the gap as well

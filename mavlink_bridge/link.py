@@ -698,6 +698,7 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "yaw_reset_gps": ("yaw reset from GPS", MavSeverity.WARNING),
     "yaw_reset_mag": ("yaw reset from magnetometer", MavSeverity.WARNING),
     "mag_inconsistent": ("magnetometer heading disagrees with GPS: not used", MavSeverity.WARNING),
+    "tilt_reset": ("attitude re-levelled (tilt reset)", MavSeverity.WARNING),
     "clock_stepped": ("system clock stepped; timing is monotonic", MavSeverity.WARNING),
 }
 

@@ -50,3 +50,15 @@ def test_no_imu_configured_is_never_lost():
     events = h.check(1_500_000_000) + h.check(10_000_000_000) + h.check(60_000_000_000)
     assert "imu_lost" not in events and events == ["gps_lost"]
     assert h.summary().startswith("imu=none gps=LOST")
+
+
+def test_a_tilt_reset_is_an_event_once_per_reset():
+    from mavlink_bridge.link import HEALTH_TEXTS
+
+    h = HealthMonitor(imu_stale_s=0.5, gps_stale_s=1.0, t_start_ns=0)
+    h.on_imu(0)
+    h.on_position_fix(0)
+    assert h.check(S // 10, counters={"tilt_reset": 0}) == []
+    assert h.check(2 * S // 10, counters={"tilt_reset": 1}) == ["tilt_reset"]
+    assert h.check(3 * S // 10, counters={"tilt_reset": 1}) == []
+    assert "tilt_reset" in HEALTH_TEXTS
