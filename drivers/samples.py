@@ -3,7 +3,7 @@
 Sensor frame ("chip axes"): the MPU-9150 accelerometer/gyro axes as printed on the
 package. Magnetometer samples are already remapped onto those axes (AK8975 x<-y, y<-x,
 z<- -z), so all three sensors share one frame. The mounting rotation into the vehicle
-body frame (FRD) is applied by the daemon, not by the drivers (see ``fusion.frames``).
+body frame (FRD) is applied by the daemon, not by the drivers (see ``drivers.frames_vocab``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@
 - Navigation frame: local NED (x north, y east, z down).
 - Sensor frame: the MPU-9150 chip axes. A chip mounted flat, component side up, with its
   x axis pointing forward has y pointing left and z up, so the default mounting rotation
-  (sensor -> body) is diag(1, -1, -1).
+  (sensor -> body) is diag(1, -1, -1). The mountings are defined in
+  ``drivers.frames_vocab`` (shared with the drivers) and re-exported here.
 - Quaternions: Hamilton, scalar first [w, x, y, z]; ``q`` rotates body vectors into NED
   (``v_ned = R(q) @ v_body``). Euler angles: aerospace ZYX (yaw psi, pitch theta, roll phi).
 """
@@ -15,20 +16,9 @@ import math
 
 import numpy as np
 
-# Sensor (chip) axes -> body FRD, for named mountings (x forward in every case).
-MOUNTINGS: dict[str, np.ndarray] = {
-    "chip_up_x_forward": np.diag([1.0, -1.0, -1.0]),  # component side up (default)
-    "chip_down_x_forward": np.diag([1.0, 1.0, 1.0]),  # component side down: chip axes = FRD
-}
-DEFAULT_MOUNTING = "chip_up_x_forward"
-
-
-def mounting_matrix(name: str) -> np.ndarray:
-    """Rotation matrix taking sensor-frame vectors to body FRD for a named mounting."""
-    try:
-        return MOUNTINGS[name].copy()
-    except KeyError:
-        raise ValueError(f"unknown mounting {name!r}; known: {sorted(MOUNTINGS)}") from None
+# The mountings (sensor axes -> body FRD) are shared vocabulary, defined in drivers (which
+# must not import fusion) and re-exported here.
+from drivers.frames_vocab import DEFAULT_MOUNTING, MOUNTINGS, mounting_matrix  # noqa: F401
 
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
