@@ -44,8 +44,9 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from drivers import mpu9150_regs as R
+from drivers.frames_vocab import DEFAULT_MOUNTING, mounting_matrix
+from drivers.sim.rotations import inverse_rotation_table, quat_rotate
 from drivers.sim.trajectory import Trajectory
-from fusion.frames import DEFAULT_MOUNTING, mounting_matrix, quat_to_rotmat
 
 STANDARD_GRAVITY_M_S2 = 9.80665
 DEG_TO_RAD = math.pi / 180.0
@@ -186,25 +187,10 @@ def _fifo_words(fifo_en: int) -> list[int]:
 _FIFO_WORDS = [_fifo_words(en) for en in range(256)]  # per FIFO_EN value
 
 
-def _quat_d_to_f_body() -> np.ndarray:
-    """(48, 3) D with R(q)^T d = p @ D, p = the 48 products q_a q_b d_i flattened in
-    (a, b, i) order, R(q) as fusion.frames.quat_to_rotmat: the specific force in body
-    axes from d = a_ned - g_ned with one matrix product."""
-    c = np.zeros((4, 4, 3, 3))  # R[i, j] = sum_ab c[a, b, i, j] q_a q_b
-    w, x, y, z = range(4)
-    for (a, b), i, j, k in (
-        ((w, w), 0, 0, 1), ((x, x), 0, 0, 1), ((y, y), 0, 0, -1), ((z, z), 0, 0, -1),
-        ((x, y), 0, 1, 2), ((w, z), 0, 1, -2), ((x, z), 0, 2, 2), ((w, y), 0, 2, 2),
-        ((x, y), 1, 0, 2), ((w, z), 1, 0, 2), ((w, w), 1, 1, 1), ((x, x), 1, 1, -1),
-        ((y, y), 1, 1, 1), ((z, z), 1, 1, -1), ((y, z), 1, 2, 2), ((w, x), 1, 2, -2),
-        ((x, z), 2, 0, 2), ((w, y), 2, 0, -2), ((y, z), 2, 1, 2), ((w, x), 2, 1, 2),
-        ((w, w), 2, 2, 1), ((x, x), 2, 2, -1), ((y, y), 2, 2, -1), ((z, z), 2, 2, 1),
-    ):
-        c[a, b, i, j] += k
-    return c.reshape(48, 3)  # (R^T d)_j = sum_abi q_a q_b d_i c[a, b, i, j]
-
-
-_QUAT_D_TO_F_BODY = _quat_d_to_f_body()
+# (48, 3) D with R(q)^T d = p @ D, p = the 48 products q_a q_b d_i flattened in (a, b, i)
+# order: the specific force in body axes from d = a_ned - g_ned with one matrix product
+# (derived from the simulator's own rotation formula, drivers.sim.rotations).
+_QUAT_D_TO_F_BODY = inverse_rotation_table()
 
 
 class I2cDevice(Protocol):
@@ -561,7 +547,7 @@ class Ak8975Model:
     def field_sensor_ut(self, t_ns: int) -> np.ndarray:
         """True field in accel/gyro sensor axes at ``t_ns`` (no errors)."""
         st = self.trajectory.state((t_ns - self.t0_ns) / NS_PER_S)
-        m_body = quat_to_rotmat(st.quat_wxyz).T @ self.field_ned_ut
+        m_body = quat_rotate(st.quat_wxyz, self.field_ned_ut, inverse=True)
         return self._body_to_sensor @ m_body
 
     def advance(self, now_ns: int) -> None:

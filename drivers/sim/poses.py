@@ -30,51 +30,16 @@ from typing import Sequence
 
 import numpy as np
 
+from drivers.frames_vocab import DEFAULT_MOUNTING
 from drivers.sim.mpu9150_model import ErrorModel, resolve_mounting
+from drivers.sim.rotations import elementary_rotmat, quat_compose, quat_from_axis_angle, rotmat_to_quat
 from drivers.sim.trajectory import TruthState
-from fusion.frames import DEFAULT_MOUNTING, quat_multiply
 
 # Tumble rates (rad/s): a person turning the unit slowly; incommensurate periods of
 # 19 s, 29 s and 13 s, so the body passes through every orientation within ~40 s.
 TUMBLE_RATES_RAD_S = (2 * math.pi / 19.0, 2 * math.pi / 29.0, 2 * math.pi / 13.0)
 SHAKE_AMPLITUDE_RAD = math.radians(6.0)
 SHAKE_FREQ_HZ = 1.5
-
-
-def _axis_quat(axis: Sequence[float], angle_rad: float) -> np.ndarray:
-    a = np.asarray(axis, float)
-    a = a / np.linalg.norm(a)
-    return np.concatenate(([math.cos(angle_rad / 2)], a * math.sin(angle_rad / 2)))
-
-
-def _rot(axis: int, angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    if axis == 0:
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-    if axis == 1:
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (scalar first, w >= 0) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, float)
-    tr = float(np.trace(R))
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q)
-    q = q / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
 
 
 def quat_for_sensor_up(
@@ -101,7 +66,7 @@ def quat_for_sensor_up(
         k = axis / s
         K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
         R = np.eye(3) + s * K + (1 - c) * (K @ K)
-    return rotmat_to_quat(_rot(2, yaw_rad) @ R)
+    return rotmat_to_quat(elementary_rotmat(2, yaw_rad) @ R)
 
 
 class PoseTrajectory:
@@ -157,15 +122,16 @@ class PoseTrajectory:
             _, q0, t0, amp, w = mode
             tau = t - t0
             axis = np.array([1.0, 1.0, 0.3]) / math.sqrt(2.09)
-            q = quat_multiply(q0, _axis_quat(axis, amp * math.sin(w * tau)))
+            q = quat_compose(q0, quat_from_axis_angle(axis, amp * math.sin(w * tau)))
             rate = axis * amp * w * math.cos(w * tau)
         else:  # tumble: q = q0 (x) qz(a tau) (x) qy(b tau) (x) qx(c tau)
             _, q0, t0, (a, b, c) = mode
             tau = t - t0
             al, be, ga = a * tau, b * tau, c * tau
-            q = quat_multiply(quat_multiply(quat_multiply(q0, _axis_quat((0, 0, 1), al)),
-                                            _axis_quat((0, 1, 0), be)), _axis_quat((1, 0, 0), ga))
-            rx, ry = _rot(0, ga), _rot(1, be)
+            q = q0
+            for axis, angle in (((0, 0, 1), al), ((0, 1, 0), be), ((1, 0, 0), ga)):
+                q = quat_compose(q, quat_from_axis_angle(axis, angle))
+            rx, ry = elementary_rotmat(0, ga), elementary_rotmat(1, be)
             rate = rx.T @ ry.T @ np.array([0.0, 0.0, a]) + rx.T @ np.array([0.0, b, 0.0]) + np.array([c, 0.0, 0.0])
         z = np.zeros(3)
         return TruthState(t_s=t, pos_ned_m=z, vel_ned_m_s=z.copy(), acc_ned_m_s2=z.copy(),

@@ -28,7 +28,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from fusion.frames import euler_to_quat
+from drivers.sim.rotations import AXIS_Z, quat_from_axis_angle
 
 REST_S = 8.0  # initial stand-still, level, for bias calibration
 
@@ -368,7 +368,7 @@ def _level_state(t_s: float, n: float, e: float, d: float, psi: float, v: float,
         pos_ned_m=np.array([n, e, d]),
         vel_ned_m_s=np.array([v * c, v * s, vd]),
         acc_ned_m_s2=np.array([a_t * c - a_n * s, a_t * s + a_n * c, ad]),
-        quat_wxyz=euler_to_quat(0.0, 0.0, psi),
+        quat_wxyz=quat_from_axis_angle(AXIS_Z, psi),  # level: yaw only
         rate_body_rad_s=np.array([0.0, 0.0, v * kappa]),
     )
 
@@ -386,7 +386,7 @@ def _level_states(t_s: np.ndarray, n, e, v, a_t, kappa, cos_psi, sin_psi, cos_ha
     out[:, 7] = a_t * sin_psi + a_n * cos_psi
     if bob is not None:
         out[:, (2, 5, 8)] = bob  # down position, velocity, acceleration
-    out[:, 9] = cos_half  # euler_to_quat(0, 0, psi)
+    out[:, 9] = cos_half  # quat_from_axis_angle(AXIS_Z, psi)
     out[:, 12] = sin_half
     out[:, 15] = v * kappa
     return TruthStates(t_s, out[:, 0:3], out[:, 3:6], out[:, 6:9], out[:, 9:13], out[:, 13:16])

@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from drivers.sim.gps_receiver import SimGpsReceiver
+from drivers.sim.rotations import euler_from_quat
 from drivers.sim.mpu9150_model import (
     DEFAULT_MAG_FIELD_NED_UT,
     ErrorModel,
@@ -25,7 +26,7 @@ from drivers.sim.mpu9150_model import (
     build_mpu9150_bus,
 )
 from drivers.sim.trajectory import DEFAULT_SCENARIO, Trajectory, make_trajectory
-from fusion.frames import DEFAULT_MOUNTING, quat_to_euler
+from drivers.frames_vocab import DEFAULT_MOUNTING
 
 DEFAULT_ORIGIN = (37.5665, 126.9780, 30.0)  # Seoul City Hall, alt MSL m
 NS_PER_S = 1_000_000_000
@@ -143,7 +144,7 @@ class SimVehicle:
         t_s = (t_mono_ns - self.t0_ns) / NS_PER_S
         st = self.trajectory.state(t_s)
         lat, lon, alt = self.gps.truth_geodetic(t_mono_ns)
-        roll, pitch, yaw = quat_to_euler(st.quat_wxyz)
+        roll, pitch, yaw = euler_from_quat(st.quat_wxyz)
         return TruthSample(
             t_mono_ns=int(t_mono_ns),
             t_s=t_s,
