@@ -37,11 +37,11 @@ import math
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 
+import pymap3d
 from pyubx2 import SET, UBXMessage
 
 from drivers.gps_time import GPS_UTC_LEAP_S, gps_week_ms_to_utc
 from drivers.samples import GpsFix, GpsFixType
-from fusion.geodesy import ecef_to_geodetic
 
 # u-blox gpsFix/fixType -> MAVLink fix type (before flags are applied)
 UBX_FIX_TYPE: dict[int, GpsFixType] = {
@@ -275,7 +275,8 @@ class UbxFixAssembler:
         elif sol is not None:
             xyz = [_g(sol, k) for k in ("ecefX", "ecefY", "ecefZ")]
             if all(v is not None for v in xyz) and any(xyz):
-                lat, lon, _h = ecef_to_geodetic(*(v / 100.0 for v in xyz))
+                # WGS-84 by pymap3d (drivers import nothing from fusion)
+                lat, lon, _h = (float(v) for v in pymap3d.ecef2geodetic(*(v / 100.0 for v in xyz)))
         if gps_fix == 0 or lat is None or lon is None or (lat == 0 and lon == 0):
             lat = lon = alt = sep = None  # no fix: the receiver outputs zeros
             ft = min(ft, GpsFixType.NO_FIX)

@@ -15,7 +15,9 @@ truth + white noise 0.07 m/s per axis; speed and course are derived from it.
 Heights: the origin altitude is MSL; the geoid separation (height of the geoid above
 the ellipsoid, GGA field 11) is a constant ``geoid_sep_m`` (default 25 m, about right for
 Seoul), so ellipsoidal h = MSL + separation and GGA altitude = h - separation.
-Geodetic conversion of the NED truth is exact WGS-84 (``fusion.geodesy``, tested against pymap3d).
+Geodetic conversion of the NED truth is exact WGS-84 through ECEF, by pymap3d
+(``ned2geodetic``): an implementation independent of the estimator's ``fusion.geodesy``,
+so a bug in the latter cannot cancel out against the truth (docs/architecture.md).
 Latitude/longitude are written with 7 decimal places of minutes (pynmeagps high-precision
 mode, ~0.2 mm), altitude with 3 decimals.
 
@@ -45,9 +47,9 @@ from datetime import time as dtime
 from typing import Callable
 
 import numpy as np
+import pymap3d
 from pynmeagps import GET, NMEAMessage
 
-from fusion.geodesy import ned_to_geodetic
 from drivers.sim.trajectory import Trajectory
 
 NS_PER_S = 1_000_000_000
@@ -73,6 +75,15 @@ VDOP_OVER_HDOP = 1.5
 NO_FIX_DOP = 99.99
 EPOCH_UTC = datetime(1970, 1, 1, tzinfo=timezone.utc)
 DEFAULT_BAUD = 9600  # the NMEA 0183 rate: the simulated receiver's rate when the reader detects it
+
+
+def ned_to_geodetic(
+    n_m: float, e_m: float, d_m: float, lat0_deg: float, lon0_deg: float, h0_m: float
+) -> tuple[float, float, float]:
+    """(lat deg, lon deg, ellipsoidal h m) of a NED offset from (lat0, lon0, h0), WGS-84,
+    by pymap3d."""
+    lat, lon, h = pymap3d.ned2geodetic(n_m, e_m, d_m, lat0_deg, lon0_deg, h0_m)
+    return float(lat), float(lon), float(h)
 
 
 def matching_baud(reader_baud: int) -> int | None:
