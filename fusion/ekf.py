@@ -315,14 +315,28 @@ class ErrorStateEkf:
     def yaw_rad(self) -> float:
         return quat_yaw(self.q)
 
-    def std(self, i0: int) -> tuple[float, float, float]:
-        P = self.P
+    def std(self, i0: int, P: np.ndarray | None = None) -> tuple[float, float, float]:
+        P = self.P if P is None else P
         return tuple(math.sqrt(max(0.0, float(P[i, i]))) for i in range(i0, i0 + 3))  # type: ignore[return-value]
 
-    def yaw_std_rad(self) -> float:
+    def yaw_std_rad(self, P: np.ndarray | None = None) -> float:
         h = np.array(quat_yaw_sensitivity(self.q))
-        P = self.P[ITH : ITH + 3, ITH : ITH + 3]
+        P = (self.P if P is None else P)[ITH : ITH + 3, ITH : ITH + 3]
         return math.sqrt(max(0.0, float(h @ P @ h)))
+
+    def covariance_now(self) -> np.ndarray:
+        """P with the pending (batched) propagation applied, without applying it: a pure
+        query, so that reading the covariance (``estimate()``) never changes where the
+        batches end, and with them the filter's numbers. ``self.P`` itself when nothing is
+        pending (``cov_predict_every_n = 1``, the default)."""
+        if self._acc_n == 0 or self._acc_dt <= 0.0:
+            return self.P
+        saved = (self.P, self._acc_n, self._acc_dt, list(self._acc_f))
+        self.flush_covariance()
+        now = self.P
+        self.P, self._acc_n, self._acc_dt = saved[0], saved[1], saved[2]
+        self._acc_f[:] = saved[3]
+        return now
 
     def is_healthy(self) -> bool:
         """False when the state is non-finite or exploded (the caller resets)."""

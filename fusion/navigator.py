@@ -493,8 +493,7 @@ class PaperNavigator(NavigatorCounters):
         vals = (self._kf.lat_deg, self._kf.lon_deg, self._kf.alt_m, *self._vel.v_ned_m_s, *q,
                 roll, pitch, yaw, *self._rate, *pos_std, sh, sv)
         if not all(math.isfinite(v) for v in vals):
-            self._reset()
-            return None
+            return None  # a pure query: the step's _check_finite resets a non-finite state
         return NavEstimate(
             t_mono_ns=int(t),
             lat_deg=self._kf.lat_deg,

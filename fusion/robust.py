@@ -1233,14 +1233,12 @@ class RobustNavigator(NavigatorCounters):
         P = self.ekf.P
         self._p_at_fix = [float(P[0, 0]), float(P[1, 1]), float(P[2, 2])]
 
-    def _honest_std(self, v: list, q: list) -> tuple[tuple, tuple]:
+    def _honest_std(self, v: list, q: list, P: np.ndarray) -> tuple[tuple, tuple]:
         """Reported position and velocity 1-sigma (NED): the filter's sqrt(diag P), but
         never below the receiver's own accuracy at the last fused fix plus what P has
         grown since (dead reckoning), plus the latency uncertainty times |v| (position)
         and |a| (velocity). docs/robust.md "Honest accuracy"."""
         s = self.settings
-        ekf = self.ekf
-        P = ekf.P
         sl = s.gps_latency_std_s
         a = self._accel_ned_now(q)
         pos, vel = [], []
@@ -1317,29 +1315,32 @@ class RobustNavigator(NavigatorCounters):
         return (q[0], q[1], q[2], q[3])
 
     def estimate(self) -> NavEstimate | None:
-        """The current estimate, or None until calibrated and a first position fix is in."""
+        """The current estimate, or None until calibrated and a first position fix is in.
+        A pure query: it changes no state (resets and covariance batches happen in the
+        step), so when the MAVLink schedule asks cannot change the filter's numbers."""
         if self.phase != "navigating" or self._att_needs_init or self._origin is None:
             return None
         s = self.settings
         ekf = self.ekf
         t = self._t_in_ns if self._t_in_ns is not None else 0
         p, v, q, rate = self._predict_output()
-        ekf.flush_covariance()
+        P = ekf.covariance_now()  # a query: estimate() changes nothing (issue 12)
         o = self._origin
         lat, lon, h = ned_to_geodetic(p[0], p[1], p[2], o[0], o[1], o[2])
         roll, pitch, yaw = quat_to_euler(np.array(q))
         yaw = wrap_pi(yaw)
-        pos_std, vel_std = self._honest_std(v, q)
+        pos_std, vel_std = self._honest_std(v, q, P)
         age_s = math.inf if self._t_fused_ns is None else (t - self._t_fused_ns) * _NS
         fix_type, dead = dead_reckoning_fix_type(
             self._pos_fix_type, age_s, s.gps_timeout_s, s.dead_reckoning_2d_s
         )
         meta = self._fix_meta
-        yaw_std = ekf.yaw_std_rad()
-        tilt_std = max(ekf.std(ITH)[:2])
+        yaw_std = ekf.yaw_std_rad(P)
+        tilt_std = max(ekf.std(ITH, P)[:2])
         vals = (lat, lon, h, *v, *q, roll, pitch, yaw, *rate, *pos_std, *vel_std, yaw_std)
         if not all(math.isfinite(x) for x in vals):
-            self._reset_filter("non-finite estimate")
+            # no estimate; the step resets a state that is not finite (is_healthy), so
+            # when the reset happens does not depend on who asks and when
             return None
         return NavEstimate(
             t_mono_ns=int(t),

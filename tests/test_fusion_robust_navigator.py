@@ -501,3 +501,28 @@ def test_unaided_translation_does_not_tilt():
     roll, pitch, _ = quat_to_euler(np.array(nav.attitude_wxyz()))
     assert abs(math.degrees(roll)) < 1.0 and abs(math.degrees(pitch)) < 1.0
     assert max(abs(b) for b in nav.accel_bias_m_s2[:2]) < 0.05
+
+
+def test_estimate_is_a_pure_query():
+    """issue 12: estimate() changes no state, so how often the MAVLink schedule asks for it
+    cannot change the filter's numbers (batched covariance included)."""
+    from fusion.ekf import EkfSettings
+
+    def drive(ask_every):
+        nav = RobustNavigator(RobustSettings(ekf=EkfSettings(cov_predict_every_n=5), calibration_s=1.0,
+                                             gps_latency_s=0.0))
+        t = 1_000_000_000
+        for k in range(600):
+            nav.on_imu(t, np.array([0.0, 0.0, -9.80665]), np.array([0.001, -0.002, 0.0005]))
+            if k % 10 == 0:
+                nav.on_gps(GpsFix(t_mono_ns=t, fix_type=GpsFixType.FIX_3D, lat_deg=37.5, lon_deg=127.0,
+                                  alt_msl_m=30.0, h_acc_m=1.0, v_acc_m=2.0, speed_m_s=0.0, course_deg=0.0,
+                                  satellites=10, time_utc=None))
+            if ask_every and k % ask_every == 0:
+                nav.estimate()
+            t += 10_000_000
+        return nav.ekf.P.copy(), list(nav.ekf.q), list(nav.ekf.p), nav.estimate()
+
+    quiet, busy = drive(0), drive(3)
+    assert np.array_equal(quiet[0], busy[0]) and quiet[1] == busy[1] and quiet[2] == busy[2]
+    assert quiet[3] == busy[3]
