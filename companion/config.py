@@ -80,6 +80,9 @@ class MavlinkConfig:
     require_signed: bool = False  # reject unsigned incoming frames (needs signing_key)
     signing_state: str = "/var/lib/gps-ins-companion/signing-timestamp.json"
     gps_id: int = 0  # zero-based GPS slot on the autopilot (ArduPilot drops a mismatch)
+    # px4 profile: GLOBAL_POSITION_SENSOR's id, PX4's aux global position source (set
+    # EKF2_AGP0_ID to the same value; 0 disables it in PX4, and here: not sent)
+    px4_aux_global_position_id: int = 1
     attitude_rate_hz: float = 10.0
     gps_input_rate_hz: float = 10.0  # ArduPilot calls a GPS unhealthy beyond ~215 ms between updates
     heartbeat_rate_hz: float = 1.0
@@ -145,6 +148,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "health.imu_stale_s": (0.05, 10.0),
     "health.gps_stale_s": (0.2, 60.0),
     "mavlink.gps_id": (0, 9),
+    "mavlink.px4_aux_global_position_id": (0, 255),
     "mavlink.attitude_rate_hz": (0.1, 100.0),
     "mavlink.gps_input_rate_hz": (1.0, 20.0),
     "mavlink.heartbeat_rate_hz": (0.1, 10.0),

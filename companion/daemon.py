@@ -254,6 +254,7 @@ class Daemon:
         self.calibration, self.calibration_error = load_calibration(cfg.fusion.calibration_file)
         self._maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), self.calibration)
         self.summary = RunSummary()
+        self.position_message = "GPS_INPUT"  # the profile's position message (status line)
         if notifier is None:
             from companion.sdnotify import Notifier
 
@@ -320,6 +321,7 @@ class Daemon:
             system_id=m.system_id,
             vehicle_type=m.vehicle_type,
             signing=signing,
+            aux_global_position_id=m.px4_aux_global_position_id,
         )
 
     def _make_recorder(self):
@@ -371,6 +373,7 @@ class Daemon:
         gps = self._make_gps()
         nav = make_navigator(self.cfg)
         bridge = self._make_bridge()
+        self.position_message = bridge.position_message  # the status line counts it
         rec = self._make_recorder()
         if rec is not None:
             rec.write_metadata(CONFIG_METADATA, {
@@ -401,9 +404,12 @@ class Daemon:
         hcfg = self.cfg.health
         health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start)
         next_health = t_start
+        health.calibration_missing = self.calibration is None
+        bridge.system_status = health.mav_state(t_start, nav.status.phase, False)
         if self.calibration is None:
             log.warning("calibration missing: %s", self.calibration_error)
             bridge.health_event("calibration_missing", t_start)
+            health.announced("calibration_missing", t_start)
             if rec is not None:
                 rec.write_log("warning", f"calibration missing: {self.calibration_error}", t_start)
         last_est: list = [None]  # the latest estimate computed (for the status line)
@@ -430,8 +436,10 @@ class Daemon:
             from_nav = health.imu_ok or last_fix[0] is None
             if from_nav:
                 est = nav.estimate()
+                health.on_estimate(est)
             else:  # IMU lost: the navigator stands still; pass the GPS through, no attitude
-                est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta)
+                est = estimate_from_fix(last_fix[0], self.clock_ns(), fix_meta,
+                                        stale_s=hcfg.gps_stale_s)
             last_est[0] = est
             computed.append((est, self.clock_ns(), from_nav))
             return est
@@ -532,6 +540,7 @@ class Daemon:
                         counters=nav_event_counters(nav_health),
                     ):
                         self._report_event(event, now, bridge, rec)
+                    self._health_to_mavlink(now, nav, health, bridge, rec)
 
                 while self._nav_faults:
                     self._apply_nav_fault(self._nav_faults.popleft(), nav, rec, now)
@@ -641,6 +650,21 @@ class Daemon:
         if event == "logging_stopped" and rec is not None:
             log.error("logging stopped: %s; navigation and MAVLink go on", rec.failure_reason)
 
+    @staticmethod
+    def _health_to_mavlink(now_ns: int, nav, health, bridge, rec) -> None:
+        """After each health check: HEARTBEAT system_status and SYS_STATUS health from the
+        monitor, and the conditions that last announced again every REANNOUNCE_S
+        (``companion.health``), past the STATUSTEXT de-duplication."""
+        from mavlink_bridge.link import HEALTH_TEXTS
+
+        phase = nav.status.phase
+        bridge.system_status = health.mav_state(now_ns, phase, phase == "navigating")
+        bridge.sensors_health = health.sensor_health()
+        for event in health.reannounce(now_ns):
+            bridge.health_event(event, now_ns, repeat=True)
+            if rec is not None:
+                rec.write_log("warning", f"{HEALTH_TEXTS[event][0]} (still)", now_ns)
+
     def _truth_record(self, truth, now_ns: int, time_boot_ms: int) -> dict:
         week, week_ms = utc_to_gps_week_ms(self.sim.utc_at(now_ns))
         return {
@@ -659,7 +683,8 @@ class Daemon:
         }
 
     def _status_line(self, now, t_start, est, nav, s, last_sent, truth_err) -> str:
-        rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
+        pos_msg = self.position_message
+        rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in (pos_msg, "ATTITUDE", "HEARTBEAT")}
         parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}", self.health.summary()]
         if est is not None:
             fix = GpsFixType(est.fix_type).name if est.fix_type in GpsFixType._value2member_map_ else est.fix_type
@@ -667,7 +692,7 @@ class Daemon:
             parts.append(f"sats={est.satellites if est.satellites is not None else '-'}")
         else:
             parts.append("fix=-")
-        parts.append(f"GPS_INPUT={rate['GPS_INPUT']}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
+        parts.append(f"{pos_msg}={rate[pos_msg]}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
         if est is not None:
             parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/{math.degrees(est.yaw_rad):+6.1f}deg")
             if truth_err is not None:

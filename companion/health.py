@@ -8,12 +8,36 @@ must change nothing but is worth saying. ``check(now_ns, wall_ns=...)`` compares
 ``wall - monotonic`` with its value at the previous check; a change of more than
 ``clock_step_s`` (default 1 s; NTP slews at most 0.5 ms/s, so a slew never trips it) is
 the event ``clock_stepped``, with the size in ``last_clock_step_s``.
+
+What the ground station is told besides the events (``mav_state``, ``sensor_health``,
+``reannounce``):
+
+* HEARTBEAT ``system_status``: CRITICAL while the IMU is lost, and after a filter reset
+  for at least ``RESET_CRITICAL_S`` and until the next good estimate (attitude valid);
+  STANDBY while booting, calibrating or waiting for the GPS (no navigation yet); ACTIVE
+  while navigating.
+* SYS_STATUS health bits (``mavlink_bridge.messages.sensor_health_bits``): gyro/accel with
+  the IMU, mag with the IMU and not disturbed nor inconsistent, GPS with position fixes.
+* Conditions that last (calibration missing, IMU lost, GPS lost, logging stopped,
+  magnetic disturbance, magnetometer inconsistent) are announced again every
+  ``REANNOUNCE_S`` while they last, so a ground station that connects later sees them.
 """
 
 from __future__ import annotations
 
 NS_PER_S = 1_000_000_000
 CLOCK_STEP_S = 1.0  # (wall - monotonic) changing by more than this between checks: a step
+REANNOUNCE_S = 30.0  # a persistent condition's STATUSTEXT again after this, while it lasts
+RESET_CRITICAL_S = 3.0  # HEARTBEAT CRITICAL at least this long after a filter reset
+
+# MAV_STATE values (common.xml; mavlink_bridge.messages.MavState): no bridge import here
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
+NOT_YET_NAVIGATING_PHASES = frozenset({"calibrating", "waiting_gps"})
+# the conditions that last, by event key (re-announced while they hold)
+PERSISTENT_EVENTS = ("calibration_missing", "imu_lost", "gps_lost", "logging_stopped",
+                     "magnetic_disturbance", "mag_inconsistent")
 
 
 class HealthMonitor:
@@ -40,7 +64,66 @@ class HealthMonitor:
         self.mag_disturbed = False
         self.mag_inconsistent = False  # the magnetometer's heading disagrees with GPS's
         self.logging_ok = True
+        self.calibration_missing = False  # the daemon sets it (no installation calibration)
         self.events: dict[str, int] = {}  # event key -> times raised
+        self._announced: dict[str, int] = {}  # persistent event key -> last announced (ns)
+        self._reset_ns: int | None = None  # last filter reset, while not yet recovered
+        self._good_since_reset = True
+
+    def announced(self, event: str, now_ns: int) -> None:
+        """``event`` was just sent (raised by ``check`` or by the daemon itself, e.g.
+        ``calibration_missing`` at start): its next re-announcement is REANNOUNCE_S on."""
+        self._announced[event] = now_ns
+
+    def on_estimate(self, est) -> None:
+        """The navigator's output (None: none yet). A good one (attitude valid) ends the
+        CRITICAL state of a filter reset once RESET_CRITICAL_S have passed."""
+        if est is not None and getattr(est, "attitude_valid", False):
+            self._good_since_reset = True
+
+    def active_conditions(self) -> list[str]:
+        """The persistent conditions (event keys) that hold now."""
+        holds = {
+            "calibration_missing": self.calibration_missing,
+            "imu_lost": not self.imu_ok and bool(self.events.get("imu_lost")),
+            "gps_lost": not self.gps_ok and bool(self.events.get("gps_lost")),
+            "logging_stopped": not self.logging_ok,
+            "magnetic_disturbance": self.mag_disturbed,
+            "mag_inconsistent": self.mag_inconsistent,
+        }
+        return [k for k in PERSISTENT_EVENTS if holds[k]]
+
+    def reannounce(self, now_ns: int, period_s: float = REANNOUNCE_S) -> list[str]:
+        """Persistent conditions whose last announcement is ``period_s`` old: to be sent
+        again now (and marked announced)."""
+        out = []
+        period_ns = int(period_s * NS_PER_S)
+        for key in self.active_conditions():
+            last = self._announced.get(key)
+            if last is None or now_ns - last >= period_ns:
+                out.append(key)
+                self._announced[key] = now_ns
+        return out
+
+    def mav_state(self, now_ns: int, phase: str, navigating: bool) -> int:
+        """HEARTBEAT system_status (module doc). ``phase``: the navigator's; ``navigating``:
+        an estimate is being produced."""
+        if not self.imu_ok and self.events.get("imu_lost"):
+            return MAV_STATE_CRITICAL
+        if self._reset_ns is not None:
+            if now_ns - self._reset_ns < RESET_CRITICAL_S * NS_PER_S or not self._good_since_reset:
+                return MAV_STATE_CRITICAL
+            self._reset_ns = None
+        if phase in NOT_YET_NAVIGATING_PHASES or not navigating:
+            return MAV_STATE_STANDBY
+        return MAV_STATE_ACTIVE
+
+    def sensor_health(self) -> int:
+        """SYS_STATUS health bits (``mavlink_bridge.messages.sensor_health_bits``)."""
+        from mavlink_bridge.messages import sensor_health_bits
+
+        return sensor_health_bits(imu_ok=self.imu_ok, gps_ok=self.gps_ok,
+                                  mag_ok=not (self.mag_disturbed or self.mag_inconsistent))
 
     def on_imu(self, t_recv_ns: int) -> None:
         self._t_imu = t_recv_ns
@@ -96,6 +179,11 @@ class HealthMonitor:
             self._wall_offset_ns = offset
         for e in out:
             self.events[e] = self.events.get(e, 0) + 1
+            if e in PERSISTENT_EVENTS:
+                self._announced[e] = now_ns
+            if e == "filter_reset":
+                self._reset_ns = now_ns
+                self._good_since_reset = False
         return out
 
     def summary(self) -> str:

@@ -81,6 +81,18 @@ class FixMeta:
             return None
         return f.time_utc + timedelta(microseconds=(t_mono_ns - f.t_mono_ns) / 1000.0)
 
+    def quality_at(self, t_mono_ns: int, stale_s: float) -> tuple[int | None, float | None,
+                                                                    float | None]:
+        """(satellites, hdop, vdop) to report at ``t_mono_ns``: the latest fix's, or
+        (0, None, None) once no fix has come for longer than ``stale_s`` (receiver lost:
+        no satellites, DOPs unknown; never the last values carried past the loss)."""
+        f = self.latest
+        if f is None:
+            return None, None, None
+        if (t_mono_ns - f.t_mono_ns) > stale_s * 1e9:
+            return 0, None, None
+        return f.satellites, f.hdop, f.vdop
+
     @property
     def satellites(self) -> int | None:
         return None if self.latest is None else self.latest.satellites
@@ -95,9 +107,11 @@ class FixMeta:
 
 
 def estimate_from_fix(fix: GpsFix, t_mono_ns: int, meta: FixMeta, default_h_std_m: float = 5.0,
-                      default_v_std_m: float = 10.0, default_s_std_m_s: float = 1.0):
+                      default_v_std_m: float = 10.0, default_s_std_m_s: float = 1.0,
+                      stale_s: float | None = None):
     """GPS-only ``NavEstimate`` (the degraded mode while the IMU is lost): the fix's own
-    position, velocity and accuracies, no attitude. None if the fix has no position."""
+    position, velocity and accuracies, no attitude. None if the fix has no position.
+    ``stale_s``: satellites 0 and DOPs unknown once no fix has come for longer."""
     from .estimate import NavEstimate
 
     if not fix.has_position or not position_fix_ok(fix, None):
@@ -107,6 +121,9 @@ def estimate_from_fix(fix: GpsFix, t_mono_ns: int, meta: FixMeta, default_h_std_
     h = fix.h_acc_m if fix.h_acc_m is not None and fix.h_acc_m > 0 else default_h_std_m
     v = fix.v_acc_m if fix.v_acc_m is not None and fix.v_acc_m > 0 else default_v_std_m
     sp = fix.s_acc_m_s if fix.s_acc_m_s is not None and fix.s_acc_m_s > 0 else default_s_std_m_s
+    sats, hdop, vdop = fix.satellites, fix.hdop, fix.vdop
+    if stale_s is not None and (t_mono_ns - fix.t_mono_ns) > stale_s * 1e9:
+        sats, hdop, vdop = 0, None, None
     fix_type = int(fix.fix_type) if fix.alt_msl_m is not None else min(int(fix.fix_type), int(GpsFixType.FIX_2D))
     return NavEstimate(
         t_mono_ns=int(t_mono_ns),
@@ -122,9 +139,9 @@ def estimate_from_fix(fix: GpsFix, t_mono_ns: int, meta: FixMeta, default_h_std_
         pos_std_ned_m=(h / math.sqrt(2.0), h / math.sqrt(2.0), v),
         vel_std_ned_m_s=(sp, sp, sp if vd is not None else 10.0 * sp),
         fix_type=fix_type,
-        satellites=fix.satellites,
-        hdop=fix.hdop,
-        vdop=fix.vdop,
+        satellites=sats,
+        hdop=hdop,
+        vdop=vdop,
         time_utc=meta.utc_at(t_mono_ns),
         heading_valid=False,
         attitude_valid=False,

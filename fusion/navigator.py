@@ -482,6 +482,7 @@ class PaperNavigator(NavigatorCounters):
             self._pos_fix_type, age_s, s.gps_timeout_s, s.dead_reckoning_2d_s
         )
         meta = self._fix_meta
+        sats, hdop, vdop = meta.quality_at(t, s.gps_timeout_s)  # 0/unknown: GPS lost
         # Velocity sigma: GPS accuracy at the last anchor, growing linearly since.
         def vstd(t_anchor: int | None, std0: float) -> float:
             age = 0.0 if t_anchor is None else max(0.0, (t - t_anchor) * _NS)
@@ -509,9 +510,9 @@ class PaperNavigator(NavigatorCounters):
             pos_std_ned_m=pos_std,
             vel_std_ned_m_s=(sh, sh, sv),
             fix_type=int(fix_type),
-            satellites=meta.satellites,
-            hdop=meta.hdop,
-            vdop=meta.vdop,
+            satellites=sats,
+            hdop=hdop,
+            vdop=vdop,
             time_utc=meta.utc_at(t),
             heading_valid=self._heading_recent(t),
             attitude_valid=True,

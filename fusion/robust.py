@@ -1214,6 +1214,7 @@ class RobustNavigator(NavigatorCounters):
             self._pos_fix_type, age_s, s.gps_timeout_s, s.dead_reckoning_2d_s
         )
         meta = self._fix_meta
+        sats, hdop, vdop = meta.quality_at(t, s.gps_timeout_s)  # 0/unknown: GPS lost
         yaw_std = ekf.yaw_std_rad()
         tilt_std = max(ekf.std(ITH)[:2])
         vals = (lat, lon, h, *v, *q, roll, pitch, yaw, *rate, *pos_std, *vel_std, yaw_std)
@@ -1234,9 +1235,9 @@ class RobustNavigator(NavigatorCounters):
             pos_std_ned_m=pos_std,
             vel_std_ned_m_s=vel_std,
             fix_type=int(fix_type),
-            satellites=meta.satellites,
-            hdop=meta.hdop,
-            vdop=meta.vdop,
+            satellites=sats,
+            hdop=hdop,
+            vdop=vdop,
             time_utc=meta.utc_at(t),
             heading_valid=(self._heading_source != "none" and not self._yaw_reset_reason
                            and yaw_std < s.heading_valid_max_std_rad),

@@ -586,13 +586,14 @@ _PROFILE_MESSAGES: dict[str, tuple[tuple[str, str | None, float], ...]] = {
         ("GPS_INPUT", "gps", 5.0),
         ("ATTITUDE", "attitude", 10.0),
     ),
-    # PX4: HIL_GPS (MAV_USEHILGPS=1), accepted only from the autopilot's own system id.
-    # ATTITUDE is off by default (it would come from the vehicle's system id: GCSs might
-    # mix it with the autopilot's); GLOBAL_POSITION_SENSOR is opt-in via rates=.
+    # PX4: HIL_GPS (MAV_USEHILGPS=1), accepted only from the autopilot's own system id,
+    # and GLOBAL_POSITION_SENSOR (aux global position, newer PX4: EKF2_AGP0_ID = its id) at
+    # the same rate while aux_global_position_id >= 1. ATTITUDE is off by default (it would
+    # come from the vehicle's system id: GCSs might mix it with the autopilot's).
     "px4": (
         ("HEARTBEAT", "heartbeat", 1.0),
         ("HIL_GPS", "gps", 5.0),
-        ("GLOBAL_POSITION_SENSOR", None, 0.0),
+        ("GLOBAL_POSITION_SENSOR", "aux", 5.0),
         ("ATTITUDE", None, 0.0),
     ),
     # No autopilot: the unit is the vehicle (component 1) for QGroundControl.
@@ -624,6 +625,11 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
 _OPPOSITE_EVENTS = {"gps_lost": "gps_regained", "gps_regained": "gps_lost",
                     "imu_lost": "imu_regained", "imu_regained": "imu_lost"}
 STATUSTEXT_DEDUP_S = 5.0  # the same text+severity again within this is dropped
+# (a re-announcement of a persistent condition, health_event(repeat=True), is not)
+# The position message each profile sends (the one the daemon's status line counts).
+POSITION_MESSAGES = {"ardupilot": "GPS_INPUT", "px4": "HIL_GPS",
+                     "standalone": "GLOBAL_POSITION_INT"}
+AUX_GLOBAL_POSITION_ID = 1  # GLOBAL_POSITION_SENSOR.id (PX4 EKF2_AGP0_ID; 0 = not sent)
 STATUSTEXT_MIN_INTERVAL_S = 0.2  # at most 5 STATUSTEXT per second, one per tick
 STATUSTEXT_QUEUE_MAX = 16  # beyond this the oldest queued text is dropped
 GPS_TIME_RESYNC_S: float | None = None  # None: a GPS time going back is skipped forever
@@ -723,10 +729,10 @@ class MavlinkBridge:
     """Sends each profile's messages at fixed rates to every endpoint; reads what comes in.
 
     Profiles: ``"ardupilot"`` (HEARTBEAT 1 Hz, GPS_INPUT, ATTITUDE; the default, as before),
-    ``"px4"`` (HEARTBEAT, HIL_GPS; GLOBAL_POSITION_SENSOR and ATTITUDE opt-in with
-    ``rates``), ``"standalone"`` (the unit is the vehicle: HEARTBEAT from component 1 with
-    ``vehicle_type`` and MAV_AUTOPILOT_GENERIC, GLOBAL_POSITION_INT, GPS_RAW_INT, ATTITUDE,
-    SYS_STATUS). ``rates`` overrides bridge-wide rates (Hz, 0 disables); an endpoint's own
+    ``"px4"`` (HEARTBEAT, HIL_GPS, GLOBAL_POSITION_SENSOR with ``aux_global_position_id``
+    (default 1; 0: not sent); ATTITUDE opt-in with ``rates``), ``"standalone"`` (the unit
+    is the vehicle: HEARTBEAT from component 1 with ``vehicle_type`` and
+    MAV_AUTOPILOT_GENERIC, GLOBAL_POSITION_INT, GPS_RAW_INT, ATTITUDE, SYS_STATUS). ``rates`` overrides bridge-wide rates (Hz, 0 disables); an endpoint's own
     ``rates``/``messages`` override again for that endpoint.
 
     ``system_id``: ``None`` keeps each endpoint's source_system; an int sets it on all;
@@ -748,6 +754,7 @@ class MavlinkBridge:
         rates: dict[str, float] | None = None,
         signing: SigningConfig | None = None,
         sensors_present: int = SENSORS_GPS_INS,
+        aux_global_position_id: int = AUX_GLOBAL_POSITION_ID,
         statustext_dedup_s: float = STATUSTEXT_DEDUP_S,
         statustext_min_interval_s: float = STATUSTEXT_MIN_INTERVAL_S,
         gps_time_resync_s: float | None = GPS_TIME_RESYNC_S,
@@ -761,13 +768,20 @@ class MavlinkBridge:
         self.endpoints = list(endpoints)
         self.profile = profile
         self.gps_id = int(gps_id)
+        if not 0 <= int(aux_global_position_id) <= 255:
+            raise ValueError(f"aux_global_position_id must be 0..255, got {aux_global_position_id}")
+        self.aux_global_position_id = int(aux_global_position_id)
+        # HEARTBEAT.system_status and SYS_STATUS health: the caller's (the daemon sets both
+        # from its health monitor, ``companion.health``); None health: from the estimate.
         self.system_status: int = MavState.ACTIVE
+        self.sensors_health: int | None = None
         self.vehicle_type = int(vehicle_type)
         self.sensors_present = int(sensors_present)
         self.load_permille = 0  # SYS_STATUS.load; the daemon may set it
         self.system_id_mode = system_id
         by_arg = {"heartbeat": heartbeat_rate_hz, "gps": gps_input_rate_hz,
-                  "attitude": attitude_rate_hz}
+                  "attitude": attitude_rate_hz,
+                  "aux": gps_input_rate_hz if self.aux_global_position_id >= 1 else 0.0}
         self.rates: dict[str, float] = {}
         for name, arg, default in _PROFILE_MESSAGES[profile]:
             self.rates[name] = float(by_arg[arg]) if arg is not None else default
@@ -835,6 +849,11 @@ class MavlinkBridge:
 
     # -- state -----------------------------------------------------------------------------
     @property
+    def position_message(self) -> str:
+        """The profile's position message (GPS_INPUT, HIL_GPS, GLOBAL_POSITION_INT)."""
+        return POSITION_MESSAGES[self.profile]
+
+    @property
     def stats(self) -> dict:
         return {
             "endpoints": {ep.name: ep.stats.as_dict() for ep in self.endpoints},
@@ -871,18 +890,21 @@ class MavlinkBridge:
 
     # -- STATUSTEXT --------------------------------------------------------------------------
     def statustext(self, text: str, severity: int = MavSeverity.WARNING,
-                   t_mono_ns: int | None = None) -> bool:
+                   t_mono_ns: int | None = None, *, repeat: bool = False) -> bool:
         """Queue a STATUSTEXT for the next tick; False if deduplicated.
 
         The same text and severity within ``statustext_dedup_s`` (of ``t_mono_ns``, default
-        the last tick's time) is dropped; the queue keeps the newest 16.
+        the last tick's time) is dropped, unless ``repeat`` (a deliberate re-announcement
+        of a condition that lasts); the same text already queued is always dropped. The
+        queue keeps the newest 16.
         """
         fields = statustext_fields(text, severity)
         key = _text_key(fields)
         now = t_mono_ns if t_mono_ns is not None else self._last_tick_ns
         last = self._text_seen.get(key)
         if any(t.key == key for t in self._texts) or (
-            last is not None and now is not None and now - last < self._text_dedup_ns
+            not repeat and last is not None and now is not None
+            and now - last < self._text_dedup_ns
         ):
             self.statustext_stats["deduplicated"] += 1
             return False
@@ -895,12 +917,15 @@ class MavlinkBridge:
         self.statustext_stats["queued"] += 1
         return True
 
-    def health_event(self, event: str, t_mono_ns: int | None = None) -> bool:
+    def health_event(self, event: str, t_mono_ns: int | None = None, *,
+                     repeat: bool = False) -> bool:
         """Queue the STATUSTEXT of a health event (a key of ``HEALTH_TEXTS``). An event
         re-arms its opposite (``gps_regained`` -> ``gps_lost``...): lost, regained, lost
-        again within the de-duplication window are three real events, all sent."""
+        again within the de-duplication window are three real events, all sent.
+        ``repeat``: the periodic re-announcement of a condition that lasts
+        (``companion.health.REANNOUNCE_S``), never de-duplicated away."""
         text, severity = HEALTH_TEXTS[event]
-        queued = self.statustext(text, severity, t_mono_ns)
+        queued = self.statustext(text, severity, t_mono_ns, repeat=repeat)
         other = _OPPOSITE_EVENTS.get(event)
         if queued and other is not None:
             self._text_seen.pop(_text_key(statustext_fields(*HEALTH_TEXTS[other])), None)
@@ -1003,7 +1028,8 @@ class MavlinkBridge:
             if name == "SYS_STATUS":
                 errors = sum(ep.stats.bad_frames for ep in self.endpoints)
                 return sys_status_fields(est, sensors_present=self.sensors_present,
-                                         load_permille=self.load_permille, errors_comm=errors)
+                                         load_permille=self.load_permille, errors_comm=errors,
+                                         sensors_health=self.sensors_health)
             if est is None:
                 return None
             if name == "GPS_INPUT":
@@ -1021,7 +1047,7 @@ class MavlinkBridge:
                 return attitude_fields(est, time_boot_ms) if est.attitude_valid else None
             if name == "GLOBAL_POSITION_SENSOR":
                 age_us = max(0, (t_mono_ns - est.t_mono_ns) // 1000)
-                return global_position_sensor_fields(est, self.gps_id, age_us)
+                return global_position_sensor_fields(est, self.aux_global_position_id, age_us)
             if name == "GLOBAL_POSITION_INT":
                 return global_position_int_fields(est, time_boot_ms, self.home_alt_msl_m)
             if name == "GPS_RAW_INT":

@@ -22,6 +22,13 @@ HDOP <= 2.5 to align; with the HDOP ignore bit set it never aligns):
 
 VDOP is only passed through (ignore bit when unknown): no autopilot gate depends on it.
 
+GPS lost (the estimate's ``satellites`` is 0: the navigators zero it once no fix has come
+for their GPS timeout, ``fusion.gps_input.FixMeta.quality_at``): ``satellites_visible`` 0
+and HDOP/VDOP ``DOP_UNKNOWN`` with their ignore bits *clear*. AP_GPS_MAV.cpp writes
+``state.hdop``/``vdop`` only when the bit is clear, so a set bit would leave the last good
+HDOP of the unplugged receiver in force; the explicit 99.99 becomes its own 9999 "unknown".
+GPS_RAW_INT sends UINT16_MAX (common.xml's unknown) for its DOPs.
+
 Where a field choice follows an autopilot's reading of it, the comment cites the source:
 ArduPilot ``libraries/AP_GPS/AP_GPS_MAV.cpp`` (GPS_INPUT) and PX4
 ``src/modules/mavlink/mavlink_receiver.cpp`` (``handle_message_hil_gps``); the facts are in
@@ -213,14 +220,18 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         flags |= GpsInputIgnoreFlags.VEL_HORIZ
 
     # HDOP: see the module docstring for the policy.
-    if est.hdop is not None:
+    if est.satellites == 0 and est.hdop is None:  # GPS lost: tell ArduPilot it is unknown
+        hdop = DOP_UNKNOWN
+    elif est.hdop is not None:
         hdop = _clamp_dop(_finite("hdop", est.hdop))
     elif h_acc_m > 0.0:
         hdop = _clamp_dop(h_acc_m / HDOP_DERIVATION_UERE_M)
     else:
         hdop = DOP_UNKNOWN
         flags |= GpsInputIgnoreFlags.HDOP
-    if est.vdop is not None:
+    if est.satellites == 0 and est.vdop is None:
+        vdop = DOP_UNKNOWN
+    elif est.vdop is not None:
         vdop = _clamp_dop(_finite("vdop", est.vdop))
     else:
         vdop = DOP_UNKNOWN
@@ -520,21 +531,41 @@ def gps_raw_int_fields(est: NavEstimate) -> dict:
     }
 
 
+def sensor_health_bits(*, imu_ok: bool, gps_ok: bool, mag_ok: bool) -> int:
+    """MAV_SYS_STATUS_SENSOR health bits of the health monitor's view: gyro and accel
+    while the IMU delivers, mag while it delivers and the navigator trusts it (not
+    disturbed, not disagreeing with the GPS heading), GPS while position fixes arrive."""
+    bits = 0
+    if imu_ok:
+        bits |= SENSOR_3D_GYRO | SENSOR_3D_ACCEL
+        if mag_ok:
+            bits |= SENSOR_3D_MAG
+    if gps_ok:
+        bits |= SENSOR_GPS
+    return bits
+
+
 def sys_status_fields(
     est: NavEstimate | None,
     *,
     sensors_present: int = SENSORS_GPS_INS,
     load_permille: int = 0,
     errors_comm: int = 0,
+    sensors_health: int | None = None,
 ) -> dict:
-    """SYS_STATUS: sensor bits from the estimate's flags, battery unknown per common.xml.
+    """SYS_STATUS: sensor bits, battery unknown per common.xml.
 
-    Health: gyro and accel healthy when the attitude is valid, mag when the heading is,
-    GPS when the estimate has a 3D fix and is not dead reckoning. No estimate: none healthy.
+    ``sensors_health`` (``sensor_health_bits``: the daemon's health monitor and the
+    navigator's magnetometer flags) is sent as the health bits when given. Without it they
+    come from the estimate's flags: gyro and accel healthy when the attitude is valid, mag
+    when the heading is, GPS when the estimate has a 3D fix and is not dead reckoning; no
+    estimate: none healthy. Present and enabled are ``sensors_present``.
     ``voltage_battery`` UINT16_MAX, ``current_battery`` -1, ``battery_remaining`` -1.
     """
     health = 0
-    if est is not None:
+    if sensors_health is not None:
+        health = int(sensors_health)
+    elif est is not None:
         if est.attitude_valid:
             health |= SENSOR_3D_GYRO | SENSOR_3D_ACCEL
         if est.heading_valid:

@@ -131,17 +131,30 @@ def test_dead_reckoning_fix_type_passed_through_everywhere():
 
 # --- on the wire ---------------------------------------------------------------------------
 def test_px4_profile_hil_gps_and_global_position_sensor_on_the_wire(peer):
-    rx, bridge = peer(profile="px4", rates={"GLOBAL_POSITION_SENSOR": 5})
+    rx, bridge = peer(profile="px4")  # GLOBAL_POSITION_SENSOR on by default, id 1
     est = make_est(t_mono_ns=4_990 * MS)
     sent = dict(bridge.tick(5_000 * MS, est, 100))
     assert set(sent) == {"HEARTBEAT", "HIL_GPS", "GLOBAL_POSITION_SENSOR"}
     msgs = {m.get_type(): m for m in drain(rx, want=3)}
     assert set(msgs) == set(sent)
     assert_fields_equal(msgs["HIL_GPS"].to_dict(), hil_gps_fields(est))
-    gps = global_position_sensor_fields(est, 0, 10_000)
+    gps = global_position_sensor_fields(est, 1, 10_000)
     assert sent["GLOBAL_POSITION_SENSOR"] == pytest.approx(gps, nan_ok=True)
     assert_fields_equal(msgs["GLOBAL_POSITION_SENSOR"].to_dict(), gps)
+    assert msgs["GLOBAL_POSITION_SENSOR"].id == 1  # PX4: EKF2_AGP0_ID = 1 (0 = slot disabled)
     assert (msgs["HEARTBEAT"].get_srcComponent(), msgs["HEARTBEAT"].autopilot) == (191, 8)
+    assert bridge.position_message == "HIL_GPS"
+
+
+def test_px4_aux_global_position_id_configurable_and_zero_means_off(peer):
+    rx, bridge = peer(profile="px4", aux_global_position_id=3, gps_id=0)
+    est = make_est(t_mono_ns=4_990 * MS)
+    sent = dict(bridge.tick(5_000 * MS, est, 100))
+    assert sent["GLOBAL_POSITION_SENSOR"]["id"] == 3 and sent["HIL_GPS"]["id"] == 0
+    rx2, off = peer(profile="px4", aux_global_position_id=0)
+    assert set(dict(off.tick(5_000 * MS, est, 100))) == {"HEARTBEAT", "HIL_GPS"}
+    with pytest.raises(ValueError):
+        MavlinkBridge([], profile="px4", aux_global_position_id=256)
 
 
 def test_standalone_profile_is_a_vehicle(peer):
