@@ -15,11 +15,16 @@ part and vice versa) and written atomically (tmp + fsync + rename, mode 0644) to
 ``/var/lib/gps-ins-companion/calibration.json``. A "poor" verdict is not written
 unless ``--force``.
 
-``--sim``: a simulated MPU-9150 (``drivers.sim``) with raw installation errors
-(``calibration_demo_error_model``) on a ``PoseTrajectory`` that this command turns into
-each requested pose (and tumbles for ``mag``); the clock is simulated and advanced by
-the command, so the whole procedure runs in seconds on any machine. Without ``--out`` a
-simulated calibration goes to ``./calibration-sim.json``, never to the daemon's file.
+``--sim``: a simulated MPU-9150 (``drivers.sim``) on a ``PoseTrajectory`` that this
+command turns into each requested pose (and tumbles for ``mag``); the clock is simulated
+and advanced by the command, so the whole procedure runs in seconds on any machine. The
+unit is the demo's: the same error model and seed as ``companion demo --seed N``'s
+vehicle (``SimVehicle``'s default, ``ErrorModel.default(seed)``), so ``companion demo
+--calibration FILE`` applies the result to the unit it was measured on. ``--sim-raw``
+models a raw installation instead (``calibration_demo_error_model``: accelerometer
+scale +-2 %, bias +-0.3 m/s^2, hard iron +-15 uT), to see a fit remove large errors; its
+result belongs to that unit, not to the demo's. Without ``--out`` a simulated calibration
+goes to ``./calibration-sim.json``, never to the daemon's file.
 
 Exit codes: 0 written (good or acceptable, or poor with ``--force``), 1 poor / aborted /
 device error, 2 bad configuration or arguments.
@@ -176,8 +181,9 @@ def _mpu_config(cfg, *, mag: bool):
     )
 
 
-def open_device(cfg, *, sim: bool, mag: bool, seed: int = 0) -> Device:
-    """The configured MPU-9150 (``imu.bus``, ``imu.address``, ranges), or the simulator."""
+def open_device(cfg, *, sim: bool, mag: bool, seed: int = 0, sim_raw: bool = False) -> Device:
+    """The configured MPU-9150 (``imu.bus``, ``imu.address``, ranges), or the simulator:
+    the demo's unit of ``seed``, or with ``sim_raw`` a raw installation (module doc)."""
     from drivers.mpu9150 import Mpu9150Driver
 
     mcfg = _mpu_config(cfg, mag=mag)
@@ -187,12 +193,15 @@ def open_device(cfg, *, sim: bool, mag: bool, seed: int = 0) -> Device:
 
         clock = _FakeClock()
         traj = PoseTrajectory(mounting=cfg.imu.mounting)
+        # error_model None: SimVehicle's default for ``seed``, the demo vehicle's own unit
         vehicle = SimVehicle(scenario=traj, clock_ns=clock.clock_ns, seed=seed, mounting=cfg.imu.mounting,
                              imu_rate_hz=cfg.imu.sample_rate_hz,
-                             error_model=calibration_demo_error_model(seed))
+                             error_model=calibration_demo_error_model(seed) if sim_raw else None)
         drv = Mpu9150Driver(vehicle.i2c_bus, mcfg, clock_ns=clock.clock_ns, sleep=clock.sleep)
+        unit = ("raw installation errors" if sim_raw
+                else "the unit of `companion demo --seed " + str(seed) + "`")
         dev = Device(drv, clock.clock_ns, clock.sleep, pose_traj=traj, vehicle=vehicle,
-                     description=f"simulated MPU-9150 (raw installation errors, seed {seed})")
+                     description=f"simulated MPU-9150 ({unit}, seed {seed})")
     else:
         from drivers.i2c import open_smbus
 
@@ -567,7 +576,8 @@ def _cmd_calibrate(args) -> int:
         g = STANDARD_GRAVITY_M_S2
         g_note = "the simulator's" if sim else "standard; pass --latitude for the local value"
     try:
-        dev = open_device(cfg, sim=sim, mag=args.what == "mag", seed=args.seed)
+        dev = open_device(cfg, sim=sim, mag=args.what == "mag", seed=args.seed,
+                          sim_raw=getattr(args, "sim_raw", False))
     except (DriverError, OSError) as exc:
         print(f"companion calibrate: device error: {exc}", file=sys.stderr)
         return 1
@@ -641,7 +651,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="config file for the device and fusion.calibration_file "
                         "(default /etc/gps-ins-companion/config.toml if it exists)")
     p.add_argument("--sim", action="store_true",
-                   help="use a simulated MPU-9150 with raw installation errors (fast, simulated clock)")
+                   help="use the demo's simulated MPU-9150 (same unit as `companion demo --seed N`; "
+                        "fast, simulated clock)")
+    p.add_argument("--sim-raw", action="store_true",
+                   help="with --sim: a raw installation with large errors instead (its result does "
+                        "not fit the demo's unit)")
     p.add_argument("--out", default=None, metavar="FILE",
                    help=f"calibration file (default: fusion.calibration_file, else {DEFAULT_CALIBRATION_FILE}; "
                         f"with --sim: ./{SIM_DEFAULT_OUT})")
@@ -653,7 +667,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--latitude", type=float, default=None, metavar="DEG",
                    help="imu: use the WGS-84 normal gravity here instead of 9.80665 m/s^2")
     p.add_argument("--altitude", type=float, default=0.0, metavar="M", help="height for --latitude (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="--sim: simulator seed (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="--sim: simulator seed, the demo's --seed (default 0)")
     p.add_argument("--sim-shake", type=int, default=None, metavar="N",
                    help="--sim: keep the unit rocking during the first attempt at pose N (0 = the rest step), "
                         "to show the stillness check")

@@ -73,6 +73,9 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--gps-baud", type=_parse_baud, default=115200, metavar="BAUD",
                    help="the daemon's gps.baudrate (default 115200; 0: detect on every open); the "
                         "simulated receiver runs at that rate (9600 when detected)")
+    d.add_argument("--calibration", default=None, metavar="FILE",
+                   help="installation calibration to apply (fusion.calibration_file), e.g. from "
+                        "`companion calibrate imu --sim --out FILE` (same --seed: the same unit)")
     d.add_argument("--fault", action="append", default=[], metavar="KIND@START[+DUR]",
                    help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3 "
                         "(kinds: gps_unplug, gps_garbage, gps_freeze, gps_jump, gps_baud, i2c_eio, "
@@ -102,7 +105,9 @@ def _demo_config(args) -> Config:
         gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=args.gps_baud),
         # the simulated receiver writes each epoch at its measurement instant: no latency
         fusion=dataclasses.replace(base.fusion, profile=args.profile, gps_latency_s=0.0,
-                                   declination_source="wmm" if args.wmm else "configured"),
+                                   declination_source="wmm" if args.wmm else "configured",
+                                   calibration_file=(args.calibration if args.calibration
+                                                     is not None else base.fusion.calibration_file)),
         mavlink=dataclasses.replace(MavlinkConfig(), endpoints=args.endpoint or ["udpout:127.0.0.1:14550"]),
         log=LogConfig(enabled=not args.no_log, dir=args.log_dir),
         sim=SimConfig(scenario=args.scenario, origin=origin, seed=args.seed, gps_rate_hz=args.gps_rate),
@@ -158,7 +163,7 @@ def _print_summary(s) -> None:
         print(f"MAVLink sent: {rates}")
     if s.rms_pos_err_m is not None:
         print(f"error vs simulator truth: horizontal RMS {s.rms_pos_err_m:.2f} m, max {s.max_pos_err_m:.2f} m; "
-              f"attitude max {s.max_att_err_deg:.2f} deg")
+              f"attitude max {s.max_att_err_deg:.2f} deg, RMS {s.rms_att_err_deg:.2f} deg")
     if s.log_path is not None:
         counts = ", ".join(f"{k} {v}" for k, v in sorted(s.log_counts.items()))
         print(f"log: {s.log_path} ({counts})")
@@ -186,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "demo":
             cfg = _demo_config(args)
+            if args.calibration is not None and not os.path.isfile(args.calibration):
+                raise ConfigError("--calibration", f"{args.calibration}: no such file")
             from drivers.sim.trajectory import SCENARIOS
 
             if cfg.sim.scenario not in SCENARIOS:

@@ -65,6 +65,7 @@ class RunSummary:
     max_pos_err_m: float | None = None
     rms_pos_err_m: float | None = None
     max_att_err_deg: float | None = None
+    rms_att_err_deg: float | None = None
     nav_phase: str = ""
 
 
@@ -210,6 +211,7 @@ class TruthScore:
     def __init__(self) -> None:
         self.last: tuple[float, float] | None = None  # (horizontal m, attitude deg)
         self.pos_err_sq = 0.0
+        self.att_err_sq = 0.0
         self.n = 0
         self.max_pos_m = 0.0
         self.max_att_deg = 0.0
@@ -220,6 +222,7 @@ class TruthScore:
         self.last = (perr, aerr)
         if navigating:
             self.pos_err_sq += perr * perr
+            self.att_err_sq += aerr * aerr
             self.n += 1
             self.max_pos_m = max(self.max_pos_m, perr)
             self.max_att_deg = max(self.max_att_deg, aerr)
@@ -573,6 +576,7 @@ class Daemon:
                 s.rms_pos_err_m = math.sqrt(score.pos_err_sq / score.n)
                 s.max_pos_err_m = score.max_pos_m
                 s.max_att_err_deg = score.max_att_deg
+                s.rms_att_err_deg = math.sqrt(score.att_err_sq / score.n)
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:

@@ -41,7 +41,7 @@ def _load(path: Path) -> CalibrationSet:
 def imu_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("cal")
     out = d / "calibration.json"
-    p = _run("imu", "--sim", "--yes", "--out", str(out), cwd=d)
+    p = _run("imu", "--sim", "--sim-raw", "--yes", "--out", str(out), cwd=d)
     return p, out
 
 
@@ -70,7 +70,7 @@ def test_mag_sim_recovers_iron_and_keeps_imu_half(imu_run, tmp_path):
     out = tmp_path / "calibration.json"
     out.write_bytes(imu_out.read_bytes())
     before = _load(out)
-    p = _run("mag", "--sim", "--yes", "--out", str(out), cwd=tmp_path)
+    p = _run("mag", "--sim", "--sim-raw", "--yes", "--out", str(out), cwd=tmp_path)
     assert p.returncode == 0, p.stdout + p.stderr
     assert "verdict: good:" in p.stdout and "merged with the existing file" in p.stdout
     cs = _load(out)
@@ -88,7 +88,7 @@ def test_mag_sim_recovers_iron_and_keeps_imu_half(imu_run, tmp_path):
 
 def test_non_still_pose_is_detected_and_redone(tmp_path):
     out = tmp_path / "c.json"
-    p = _run("imu", "--sim", "--yes", "--out", str(out), "--sim-shake", "3", cwd=tmp_path)
+    p = _run("imu", "--sim", "--sim-raw", "--yes", "--out", str(out), "--sim-shake", "3", cwd=tmp_path)
     assert p.returncode == 0, p.stdout + p.stderr
     lines = p.stdout.splitlines()
     bad = [ln for ln in lines if ln.strip().startswith("pose 3:") and "NOT STILL" in ln]

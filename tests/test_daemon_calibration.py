@@ -2,8 +2,14 @@
 sensor; it must equal applying CalibrationSet's corrections, then the mounting rotation."""
 
 import json
+import os
+import re
+import subprocess
 
 import numpy as np
+import pytest
+
+from conftest import REPO, companion_cmd, demo_cmd
 
 from companion.daemon import load_calibration, sensor_to_body_maps
 from fusion.calibration_fit import CalibrationSet
@@ -41,3 +47,41 @@ def test_load_calibration_never_raises(tmp_path):
     good = tmp_path / "good.json"
     good.write_text(json.dumps(_cal().to_dict()))
     assert load_calibration(str(good))[0] == _cal()
+
+
+# --- calibrate --sim measures the demo's own unit: applying it never makes things worse --------
+_ERR = re.compile(r"attitude max (\d+\.\d+) deg, RMS (\d+\.\d+) deg")
+
+
+def _demo_attitude_error(tmp_path, *extra: str) -> tuple[float, float]:
+    r = subprocess.run(demo_cmd(tmp_path, 14) + ["--no-log", *extra], cwd=REPO,
+                       capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = _ERR.search(r.stdout)
+    assert m, r.stdout[-2000:]
+    return float(m.group(1)), float(m.group(2))
+
+
+@pytest.mark.slow
+def test_sim_calibration_applied_to_the_demo_does_not_grow_the_error(tmp_path):
+    cal = tmp_path / "cal.json"
+    for what in ("imu", "mag"):
+        r = subprocess.run(companion_cmd("calibrate", what, "--sim", "--yes", "--out", str(cal)),
+                           cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                           stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(REPO)})
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "the unit of `companion demo --seed 0`" in r.stdout
+    cs = CalibrationSet.from_dict(json.loads(cal.read_text()))
+    assert cs.accel_poses == 12 and cs.mag_rms_residual_ut is not None
+    max_without, rms_without = _demo_attitude_error(tmp_path)
+    max_with, rms_with = _demo_attitude_error(tmp_path, "--calibration", str(cal))
+    # the same unit: the fit removes its (small) residual errors; it must not add any
+    assert rms_with <= rms_without * 1.1 + 0.1, (rms_with, rms_without)
+    assert max_with <= max_without * 1.1 + 0.3, (max_with, max_without)
+    assert max_with < 5.0
+
+
+def test_demo_calibration_file_must_exist(tmp_path):
+    r = subprocess.run(demo_cmd(tmp_path, 1) + ["--calibration", str(tmp_path / "none.json")],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--calibration" in r.stderr
