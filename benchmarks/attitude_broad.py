@@ -1,6 +1,6 @@
 """Attitude of both profiles against BROAD optical ground truth, beside VQF.
 
-    python -m benchmarks.attitude_broad /work/shared/datasets/broad/*.hdf5
+    python -m benchmarks.attitude_broad ../shared/datasets/broad/*.hdf5   (from the repository)
 
 For each trial prints one JSON line per estimator ("paper", "robust", "vqf") with the
 total / heading / inclination RMSE in degrees (BROAD metric, README.txt of the dataset):

@@ -1,6 +1,6 @@
 """GPS-only vs paper vs robust horizontal position on the comma2k19 example segment.
 
-    python -m benchmarks.comma2k19 [/work/shared/datasets/comma2k19_example1]
+    python -m benchmarks.comma2k19 [DIR]   (default: shared/datasets/comma2k19_example1 beside the repository)
 
 Data (README.txt of the dataset): the phone IMU (~104 Hz, axes forward/right/down = our
 body FRD, accelerometer specific force, gyro Android bias-corrected) and the u-blox fixes
@@ -34,12 +34,14 @@ from datetime import datetime, timezone
 
 import numpy as np
 
+from benchmarks.shared_data import datasets_dir
+
 from drivers.samples import GpsFix, GpsFixType
 from fusion.geodesy import ecef_to_geodetic, geodetic_to_ned
 from fusion.navigator import PaperNavigator
 from fusion.robust import RobustNavigator, RobustSettings
 
-DEFAULT_DIR = "/work/shared/datasets/comma2k19_example1"
+DEFAULT_DIR = str(datasets_dir() / "comma2k19_example1")
 
 
 def _load(d: str, key: str) -> tuple[np.ndarray, np.ndarray]:

@@ -41,11 +41,12 @@ import os
 
 import numpy as np
 
+from benchmarks.shared_data import datasets_dir
 from fusion.geodesy import ecef_to_geodetic, geodetic_to_ned
 from fusion.robust import RobustNavigator, RobustSettings
 
 SCENARIOS = ("tennis_court", "car_drive", "static")
-COMMA_DIR = "/work/shared/datasets/comma2k19_example1"
+COMMA_DIR = str(datasets_dir() / "comma2k19_example1")
 H_2X_TARGET = 0.95
 MEDIAN_OVER_RMS_MAX = 3.0
 

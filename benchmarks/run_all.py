@@ -7,7 +7,7 @@ Runs ``benchmarks.speed``, ``benchmarks.daemon_load`` (100 Hz and 1 kHz IMU, 10 
 throughput over a 10-minute 100 Hz log made at accelerated time; marked "not available"
 if ``companion replay --help`` does not exit 0), ``benchmarks.consistency`` (reported
 accuracy against the real error: simulated scenarios x seeds, and comma2k19 when present)
-and, when their data are present under /work/shared/datasets, the accuracy benchmarks
+and, when their data are present under shared/datasets beside the repository (``benchmarks.shared_data``), the accuracy benchmarks
 ``benchmarks.attitude_broad`` and ``benchmarks.comma2k19``.
 
 Each row: name, value, unit, target, pass/fail ("-" when the issue sets no target), and
@@ -32,9 +32,12 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from benchmarks.shared_data import datasets_dir
+from benchmarks.shared_data import shown as shown_path
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DATA = Path(os.environ.get("BENCH_DATA_DIR", "/work/shared/datasets"))
+DATA = datasets_dir()  # BENCH_DATA_DIR overrides
 PY = "python"
 
 
@@ -151,7 +154,7 @@ def accuracy_rows(quick: bool) -> tuple[list[dict], dict]:
         p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
         recs = [json.loads(ln) for ln in p.stdout.splitlines() if ln.startswith("{")]
         out["attitude_broad"] = recs
-        shown = f"{PY} -m benchmarks.attitude_broad " + " ".join(files)
+        shown = f"{PY} -m benchmarks.attitude_broad " + " ".join(map(shown_path, files))
         for prof in ("paper", "robust", "vqf"):
             v = [x["total_deg"] for x in recs if x.get("profile") == prof]
             if v:
@@ -167,7 +170,7 @@ def accuracy_rows(quick: bool) -> tuple[list[dict], dict]:
         p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
         recs = [json.loads(ln) for ln in p.stdout.splitlines() if ln.startswith("{")]
         out["comma2k19"] = recs
-        shown = f"{PY} -m benchmarks.comma2k19 {c2k}"
+        shown = f"{PY} -m benchmarks.comma2k19 {shown_path(c2k)}"
         for x in recs:
             if x.get("estimator") in ("paper", "robust", "gps_only"):
                 rms_tgt = x["estimator"] == "robust" and x["scenario"] == "outage_0s"

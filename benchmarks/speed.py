@@ -3,7 +3,7 @@
     python -m benchmarks.speed [--csv PATH] [--samples N] [--reps R] [--json OUT]
 
 All estimators run in this one process, one after the other, on THE SAME samples: the
-x-io Fusion example recording (``/work/shared/datasets/xio_fusion/sensor_data.csv``,
+x-io Fusion example recording (``shared/datasets/xio_fusion/sensor_data.csv`` beside the repository,
 ~100 Hz, gyro deg/s, accelerometer g, magnetometer uT, sensor frame z up). Units and
 frames per library:
 
@@ -61,7 +61,9 @@ from typing import Callable
 
 import numpy as np
 
-DEFAULT_CSV = "/work/shared/datasets/xio_fusion/sensor_data.csv"
+from benchmarks.shared_data import datasets_dir
+
+DEFAULT_CSV = str(datasets_dir() / "xio_fusion" / "sensor_data.csv")
 S2B = np.diag([1.0, -1.0, -1.0])  # x-io sensor (z up) -> body FRD
 G = 9.80665
 DEG = math.pi / 180.0

@@ -31,8 +31,8 @@ GPS_RAW_INT sends UINT16_MAX (common.xml's unknown) for its DOPs.
 
 Where a field choice follows an autopilot's reading of it, the comment cites the source:
 ArduPilot ``libraries/AP_GPS/AP_GPS_MAV.cpp`` (GPS_INPUT) and PX4
-``src/modules/mavlink/mavlink_receiver.cpp`` (``handle_message_hil_gps``); the facts are in
-/work/shared/notes/FIELD-NOTES.md (MAVLink section).
+``src/modules/mavlink/mavlink_receiver.cpp`` (``handle_message_hil_gps``); the facts are
+summarised in docs/mavlink.md.
 
 fix_type is always the estimate's own ``fix_type``: the navigator lowers it in dead
 reckoning (<= 2D, then NO_FIX), and every builder here passes it through unchanged (clamped

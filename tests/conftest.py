@@ -17,11 +17,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_dir() -> Path | None:
-    """The shared data folder: ../shared beside the repo (CI), else /work/shared."""
-    for cand in (REPO.parent / "shared", Path("/work/shared")):
-        if cand.is_dir():
-            return cand
-    return None
+    """The shared data folder beside the repository (``benchmarks.shared_data``), or None."""
+    from benchmarks.shared_data import shared_dir as _shared
+
+    cand = _shared()
+    return cand if cand.is_dir() else None
 
 
 def corpus(name: str, kind: str = "nmea") -> Path:
@@ -32,7 +32,7 @@ def corpus(name: str, kind: str = "nmea") -> Path:
     base = shared_dir()
     path = base / "corpus" / "gpsd" / kind / name if base else None
     if path is None or not path.is_file():
-        pytest.skip(f"gpsd corpus capture {kind}/{name} not available (needs ../shared or /work/shared)")
+        pytest.skip(f"gpsd corpus capture {kind}/{name} not available (needs the shared folder beside the repository)")
     return path
 
 

@@ -310,7 +310,7 @@ def test_capture_with_every_gga_corrupted_gives_only_2d_rmc_fixes():
 def test_every_corpus_capture_parses_without_exceptions():
     base = shared_dir()
     if base is None or not (base / "corpus/gpsd/nmea").is_dir():
-        pytest.skip("gpsd corpus not available (needs ../shared or /work/shared)")
+        pytest.skip("gpsd corpus not available (needs the shared folder beside the repository)")
     total = 0
     for path in sorted((base / "corpus/gpsd/nmea").glob("*.log")):
         src = GpsSerialSource(str(path))

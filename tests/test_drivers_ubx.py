@@ -12,17 +12,15 @@ from pyubx2 import GET, SET, UBXMessage, UBXReader
 from drivers.gps_stream import GnssFixAssembler, GnssStreamParser, crc24q, ubx_checksum
 from drivers.gps_ubx import UbxFixAssembler, cfg_rate_m8, cfg_valset_rate, map_fix_type
 from drivers.samples import GpsFixType
+from benchmarks.shared_data import shared_path
 from fusion.geodesy import ecef_to_geodetic
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_capture(rel: str) -> bytes | None:
-    for cand in (REPO.parent / "shared", Path("/work/shared")):
-        p = cand / "corpus" / "gpsd" / rel
-        if p.is_file():
-            return p.read_bytes()
-    return None
+    p = shared_path("corpus", "gpsd", rel)
+    return p.read_bytes() if p.is_file() else None
 
 
 def pvt(**kw) -> UBXMessage:

@@ -39,7 +39,7 @@ def captures():
 
 
 NEEDS_CORPUS = pytest.mark.skipif(
-    not captures(), reason="gpsd corpus not available (needs ../shared or /work/shared)")
+    not captures(), reason="gpsd corpus not available (needs the shared folder beside the repository)")
 
 
 def gpsd_positions(chk: Path) -> set[tuple[float, float]]:
