@@ -213,19 +213,24 @@ class TruthScore:
         self.pos_err_sq = 0.0
         self.att_err_sq = 0.0
         self.n = 0
+        self.n_att = 0
         self.max_pos_m = 0.0
         self.max_att_deg = 0.0
 
     def add(self, est, truth, navigating: bool) -> None:
+        """Attitude scored only while the estimate says it is valid (the GPS-only estimate
+        of an IMU outage carries a placeholder attitude)."""
         perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
-        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
-        self.last = (perr, aerr)
+        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz) if est.attitude_valid else None
+        self.last = (perr, math.nan if aerr is None else aerr)
         if navigating:
             self.pos_err_sq += perr * perr
-            self.att_err_sq += aerr * aerr
             self.n += 1
             self.max_pos_m = max(self.max_pos_m, perr)
-            self.max_att_deg = max(self.max_att_deg, aerr)
+            if aerr is not None:
+                self.att_err_sq += aerr * aerr
+                self.n_att += 1
+                self.max_att_deg = max(self.max_att_deg, aerr)
 
 
 class Daemon:
@@ -576,7 +581,7 @@ class Daemon:
                 s.rms_pos_err_m = math.sqrt(score.pos_err_sq / score.n)
                 s.max_pos_err_m = score.max_pos_m
                 s.max_att_err_deg = score.max_att_deg
-                s.rms_att_err_deg = math.sqrt(score.att_err_sq / score.n)
+                s.rms_att_err_deg = math.sqrt(score.att_err_sq / max(1, score.n_att))
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:
@@ -598,14 +603,16 @@ class Daemon:
                 f"({s.imu_rejected} not fused), mag {s.mag_samples}, gps {s.gps_fixes}, "
                 f"dropped {s.dropped_samples}; sent {sent}")
 
-    @staticmethod
-    def _health_record(nav, health) -> dict:
+    def _health_record(self, nav, health) -> dict:
         flags = getattr(nav, "health", None)
         return {
             "status": dataclasses.asdict(nav.status),
             "flags": None if flags is None else dataclasses.asdict(flags),
             "sources": {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
                         "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok},
+            # the counters of the daemon's summary, so `companion review` reports the same
+            "daemon": {"dropped_samples": self.dropped, "imu_samples": self.summary.imu_samples,
+                       "imu_rejected": self.summary.imu_rejected},
         }
 
     def _first_fix(self, fix, nav, rec, now_ns: int) -> None:

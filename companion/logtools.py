@@ -57,6 +57,8 @@ class WalkResult:
     good_end: int = 0  # offset just after the last whole record read
     chunks_ok: int = 0
     chunks_bad: int = 0  # whole chunk records whose content failed to decode (CRC, zstd)
+    # each damaged chunk: (file offset, message_start_time, message_end_time, reason)
+    damaged: list[tuple[int, int, int, str]] = field(default_factory=list)
     footer: bool = False  # the file is complete (footer read)
     data_end: bool = False
     stop_error: str | None = None  # why the walk stopped before the footer
@@ -78,17 +80,21 @@ def walk_records(f, result: WalkResult) -> Iterator[object]:
         pass
     reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=False)
     try:
+        start = f.tell()
         for record in reader.records:
             end = f.tell()
             if isinstance(record, Chunk):
                 try:
                     inner = breakup_chunk(record, validate_crc=True)
-                except Exception:  # noqa: BLE001 - a whole chunk with bad content: skip it
+                except Exception as e:  # noqa: BLE001 - a whole chunk with bad content: skip it
                     result.chunks_bad += 1
-                    result.good_end = end
+                    result.damaged.append((start, int(record.message_start_time),
+                                           int(record.message_end_time),
+                                           f"{type(e).__name__}: {e}".rstrip(": ")[:200]))
+                    result.good_end = start = end
                     continue
                 result.chunks_ok += 1
-                result.good_end = end
+                result.good_end = start = end
                 yield from inner
                 continue
             if isinstance(record, Header):
@@ -98,7 +104,7 @@ def walk_records(f, result: WalkResult) -> Iterator[object]:
             elif isinstance(record, Footer):
                 result.footer = True
                 end = result.file_size or f.tell() + 8  # trailing magic follows
-            result.good_end = end
+            result.good_end = start = end
             yield record
     except Exception as e:  # noqa: BLE001 - EndOfFile, InvalidMagic, struct, zstd, ...
         result.stop_error = f"{type(e).__name__}: {e}".rstrip(": ")
