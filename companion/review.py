@@ -1,14 +1,27 @@
 """``review LOG.mcap``: a self-contained HTML report of one recorded run.
 
 Figures (PNG, matplotlib Agg backend, base64-embedded ``<img>``; no external file, no JS):
-accelerometer at rest before/after bias removal, roll/pitch/yaw, NED velocity, GPS-only vs
-fused track in local metres, latitude/longitude over time; plus a summary table (duration,
-distance, fix availability, GPS outages, filter resets, dropped IMU samples, MAVLink rates,
-per-channel counts).
+accelerometer at rest before/after bias removal, roll/pitch/yaw (gaps where the estimate's
+attitude is not valid), NED velocity, GPS-only vs fused track in local metres,
+latitude/longitude over time, and the error against the simulator's truth when the log
+has ``/sim/truth``. Tables:
 
-The log is read sequentially (``companion.logtools.iter_messages_robust``), which works for
-complete and truncated/unclosed logs alike; a complete log's summary statistics give the
-message count for the progress display (else the file size is used).
+* summary: duration, distance, fix availability, GPS outages, filter resets, dropped
+  samples (the daemon's own count, from ``/nav/health``, else its summary ``/log`` line)
+  and, labelled apart, IMU samples lost before the daemon (gaps in ``/imu/raw`` seq),
+  MAVLink rates, per-channel counts, damaged or skipped chunks, the profiles and the
+  calibration in force (MCAP metadata ``companion.config`` / ``companion.calibration``),
+  the error against truth (horizontal position, attitude, heading: RMS and max);
+* events with their times: STATUSTEXT sent (``/mavlink/out``), ``/log`` records, health
+  changes and resets (``/nav/health``: sources lost/regained, phase changes, filter and
+  yaw resets);
+* the run's configuration, key by key.
+
+The log is read record by record (``companion.logtools.walk_records``, as ``log salvage``
+does), which works for complete, truncated and damaged logs alike: a chunk whose content
+fails its CRC or decompression is skipped and reported with the log time it covered; a
+complete log's summary statistics give the message count for the progress display (else
+the file size is used).
 """
 
 from __future__ import annotations
@@ -24,7 +37,7 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.logtools import WalkResult, iter_messages_robust, run_subcommand
+from companion.logtools import WalkResult, run_subcommand, walk_records
 from fusion.geodesy import geodetic_to_ned
 
 OUTAGE_S = 1.0
@@ -34,7 +47,20 @@ FIGURES = (
     ("fig-velocity", "NED velocity"),
     ("fig-track", "GPS-only vs fused track"),
     ("fig-latlon", "Latitude and longitude"),
+    ("fig-truth-error", "Error against the simulator's truth"),
 )
+EVENTS_MAX = 500  # rows of the events table (the rest counted)
+TRUTH_MAX_GAP_NS = 300_000_000  # truth interpolated only between samples this close
+SEVERITY = ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")
+SOURCE_TEXTS = {"imu_ok": ("IMU lost", "IMU ok"), "gps_ok": ("GPS lost", "GPS ok"),
+                "logging_ok": ("logging stopped", "logging ok"),
+                "mag_disturbed": ("magnetometer ok", "magnetometer disturbed")}
+# /nav/health counters whose increase is an event: (where, key, text)
+HEALTH_COUNTERS = (("status", "resets", "filter reset"),
+                   ("status", "calibration_restarts", "calibration restarted"),
+                   ("flags", "gps_resets", "position reset to the GPS"),
+                   ("flags", "yaw_resets_gps", "yaw reset from GPS"),
+                   ("flags", "yaw_resets_mag", "yaw reset from magnetometer"))
 
 
 @dataclass
@@ -47,6 +73,10 @@ class ReviewReport:
     read_stop: str | None = None
     figures: list[str] = field(default_factory=list)  # figure ids written
     summary: list[tuple[str, str]] = field(default_factory=list)  # the table rows
+    events: list[tuple[float, str, str]] = field(default_factory=list)  # (s, source, text)
+    config: dict[str, str] = field(default_factory=dict)  # dotted key -> value
+    damaged_chunks: list[tuple[int, int, int, str]] = field(default_factory=list)
+    truth_error: dict | None = None  # {"horizontal_m": {"rms","max","n"}, "attitude_deg"...}
 
 
 # --- reading -------------------------------------------------------------------------------
@@ -111,10 +141,20 @@ class _Data:
         self.imu_gyro_norm: list[float] = []
         self.imu_seq: list[int] = []
         self.gps: list[tuple[int, int, float, float]] = []  # t, fix_type, lat, lon
-        self.nav: list[tuple] = []  # t, lat, lon, vn, ve, vd, roll, pitch, yaw
+        # t, lat, lon, vn, ve, vd, roll, pitch, yaw (attitude NaN where not valid)
+        self.nav: list[tuple] = []
+        self.nav_q: list[tuple] = []  # per nav row: (quat or None, attitude ok, heading ok)
         self.health_status: dict | None = None  # the last /nav/health status (cumulative counters)
+        self.health_prev: dict | None = None  # the previous /nav/health record
+        self.daemon_counts: dict | None = None  # the last /nav/health "daemon" counters
+        self.summary_text: str | None = None  # the daemon's closing "summary: ..." /log line
+        self.events: list[tuple[int, str, str]] = []  # (log time, source, text)
+        self.metadata: dict[str, dict] = {}
         self.att: list[tuple[int, float, float, float]] = []  # ATTITUDE t, r, p, y
         self.truth: list[tuple] = []  # t, lat, lon, vn, ve, vd, roll, pitch, yaw
+        self.truth_q: list[tuple] = []  # per truth row: quat_wxyz
+        self._truth_sorted: list[tuple] = []  # (truth row, quat) by time (_truth_errors)
+        self._truth_t: list[int] = []
         self.mav_t: dict[str, list[int]] = defaultdict(list)
 
     def add(self, topic: str, log_time: int, publish_time: int, data: bytes) -> None:
@@ -144,19 +184,62 @@ class _Data:
                              _f(d.get("lon_deg"))))
         elif topic in ("/nav/state", "/sim/truth"):
             v = d.get("vel_ned_m_s") or [None] * 3
-            row = (t, _f(d.get("lat_deg")), _f(d.get("lon_deg")), *(_f(x) for x in v[:3]),
-                   _f(d.get("roll_rad")), _f(d.get("pitch_rad")), _f(d.get("yaw_rad")))
-            (self.nav if topic == "/nav/state" else self.truth).append(row)
+            att_ok = topic == "/sim/truth" or d.get("attitude_valid", True) is not False
+            att = ((_f(d.get("roll_rad")), _f(d.get("pitch_rad")), _f(d.get("yaw_rad")))
+                   if att_ok else (math.nan,) * 3)  # a placeholder attitude is a gap
+            row = (t, _f(d.get("lat_deg")), _f(d.get("lon_deg")), *(_f(x) for x in v[:3]), *att)
+            q = d.get("quat_wxyz")
+            q = tuple(_f(x) for x in q[:4]) if isinstance(q, list) and len(q) >= 4 else None
+            if topic == "/nav/state":
+                self.nav.append(row)
+                self.nav_q.append((q, att_ok, att_ok and d.get("heading_valid", True) is not False))
+            else:
+                self.truth.append(row)
+                self.truth_q.append(q)
         elif topic == "/nav/health":
-            if isinstance(d.get("status"), dict):
-                self.health_status = d["status"]
+            self._health(log_time, d)
+        elif topic == "/log":
+            text = str(d.get("text", ""))
+            self.events.append((log_time, "log", f"{d.get('level', '?')}: {text}"))
+            if text.startswith("summary: "):
+                self.summary_text = text
         elif topic == "/mavlink/out":
             name = str(d.get("name", "?"))
             self.mav_t[name].append(log_time)
+            fl = d.get("fields") or {}
             if name == "ATTITUDE":
-                fl = d.get("fields") or {}
                 self.att.append((log_time, _f(fl.get("roll")), _f(fl.get("pitch")),
                                  _f(fl.get("yaw"))))
+            elif name == "STATUSTEXT":
+                sev = fl.get("severity")
+                sev = SEVERITY[sev] if isinstance(sev, int) and 0 <= sev < len(SEVERITY) else sev
+                self.events.append((log_time, "STATUSTEXT sent", f"[{sev}] {fl.get('text', '')}"))
+
+    def _health(self, log_time: int, d: dict) -> None:
+        """Changes between consecutive /nav/health records become events."""
+        if isinstance(d.get("status"), dict):
+            self.health_status = d["status"]
+        if isinstance(d.get("daemon"), dict):
+            self.daemon_counts = d["daemon"]
+        prev = self.health_prev or {}
+        self.health_prev = d
+        st, pst = d.get("status") or {}, prev.get("status") or {}
+        if st.get("phase") != pst.get("phase"):
+            self.events.append((log_time, "health", f"navigator phase {st.get('phase')}"
+                                + (f" (was {pst['phase']})" if pst.get("phase") else "")))
+        src, psrc = d.get("sources") or {}, prev.get("sources")
+        if isinstance(psrc, dict):
+            for key, (off, on) in SOURCE_TEXTS.items():
+                if key in src and key in psrc and bool(src[key]) != bool(psrc[key]):
+                    self.events.append((log_time, "health", on if src[key] else off))
+        for where, key, text in HEALTH_COUNTERS:
+            a = (d.get(where) or {}).get(key)
+            b = (prev.get(where) or {}).get(key, 0) if prev else 0
+            if isinstance(a, int) and isinstance(b, int) and a > b:
+                self.events.append((log_time, "health", f"{text} (total {a})"))
+
+    def add_metadata(self, name: str, metadata: dict) -> None:
+        self.metadata[name] = dict(metadata)
 
 
 # --- geometry / summary --------------------------------------------------------------------
@@ -170,11 +253,154 @@ def _fmt_s(x: float) -> str:
     return f"{x:.1f} s"
 
 
-def _summary(d: _Data, truncated: bool, read_stop: str | None) -> list[tuple[str, str]]:
+def _wrap180(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _yaw_of(q) -> float:
+    """Yaw (rad) of a body -> NED quaternion (w, x, y, z), ZYX convention."""
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _truth_at(d: _Data, t: int):
+    """(lat, lon, quat or None) of the truth at ``t``, interpolated between the two
+    surrounding /sim/truth samples (quaternion: normalised lerp), or None outside."""
+    import bisect
+
+    ts = d._truth_t
+    i = bisect.bisect_left(ts, t)
+    if i < len(ts) and ts[i] == t:
+        j = k = i
+    elif 0 < i < len(ts):
+        j, k = i - 1, i
+    else:
+        return None
+    if ts[k] - ts[j] > TRUTH_MAX_GAP_NS:
+        return None
+    a = 0.0 if k == j else (t - ts[j]) / (ts[k] - ts[j])
+    rj, rk = d._truth_sorted[j], d._truth_sorted[k]
+    lat = rj[0][1] + a * (rk[0][1] - rj[0][1])
+    lon = rj[0][2] + a * (rk[0][2] - rj[0][2])
+    qj, qk = rj[1], rk[1]
+    q = None
+    if qj is not None and qk is not None:
+        dot = sum(x * y for x, y in zip(qj, qk))
+        sgn = -1.0 if dot < 0 else 1.0
+        q = [(1 - a) * x + a * sgn * y for x, y in zip(qj, qk)]
+        n = math.sqrt(sum(x * x for x in q)) or 1.0
+        q = tuple(x / n for x in q)
+    return lat, lon, q
+
+
+def _truth_errors(d: _Data) -> tuple[list[tuple[int, float, float, float]], dict | None]:
+    """Per /nav/state row: (t, horizontal m, attitude deg, heading deg), NaN where not
+    scored (attitude: only while the estimate's attitude is valid; heading: while its
+    heading is valid, i.e. what GPS_INPUT.yaw carries); and the RMS/max of each."""
+    if not d.truth or not d.nav:
+        return [], None
+    order = sorted(range(len(d.truth)), key=lambda i: d.truth[i][0])
+    d._truth_sorted = [(d.truth[i], d.truth_q[i]) for i in order]
+    d._truth_t = [r[0][0] for r in d._truth_sorted]
+    out = []
+    for row, (q, att_ok, hdg_ok) in zip(d.nav, d.nav_q):
+        tr = _truth_at(d, row[0])
+        if tr is None or not (math.isfinite(row[1]) and math.isfinite(row[2])):
+            continue
+        n, e = _local_ne(row[1], row[2], tr[0], tr[1])
+        h = math.hypot(n, e)
+        att = hdg = math.nan
+        if tr[2] is not None and q is not None and att_ok and all(map(math.isfinite, q)):
+            dot = abs(sum(x * y for x, y in zip(q, tr[2])))
+            att = math.degrees(2.0 * math.acos(min(1.0, dot)))
+            if hdg_ok and math.isfinite(row[8]):
+                hdg = abs(_wrap180(math.degrees(row[8] - _yaw_of(tr[2]))))
+        out.append((row[0], h, att, hdg))
+    if not out:
+        return [], None
+
+    def stats(k):
+        v = [r[k] for r in out if math.isfinite(r[k])]
+        if not v:
+            return None
+        return {"rms": math.sqrt(sum(x * x for x in v) / len(v)), "max": max(v), "n": len(v)}
+
+    return out, {"horizontal_m": stats(1), "attitude_deg": stats(2), "heading_deg": stats(3),
+                 "estimates": len(d.nav)}
+
+
+def _flatten(prefix: str, value, out: dict[str, str]) -> None:
+    if isinstance(value, dict) and value:
+        for k in sorted(value):
+            _flatten(f"{prefix}.{k}" if prefix else str(k), value[k], out)
+    else:
+        out[prefix] = json.dumps(value) if not isinstance(value, str) else value
+
+
+def _config(d: _Data) -> tuple[dict[str, str], dict | None]:
+    """(flattened config, parsed config) from the ``companion.config`` metadata."""
+    meta = d.metadata.get("companion.config") or {}
+    try:
+        cfg = json.loads(meta.get("config_json", ""))
+    except ValueError:
+        return {}, None
+    flat: dict[str, str] = {}
+    if isinstance(cfg, dict):
+        _flatten("", cfg, flat)
+        if meta.get("companion_version"):
+            flat["(companion version)"] = str(meta["companion_version"])
+        return flat, cfg
+    return {}, None
+
+
+def _calibration_text(d: _Data) -> str:
+    meta = d.metadata.get("companion.calibration")
+    if meta is None:
+        return "not recorded (no companion.calibration metadata)"
+    raw = meta.get("calibration_json", "")
+    if not raw:
+        return f"missing: {meta.get('missing_reason') or 'no calibration'} (ran uncalibrated)"
+    try:
+        cal = json.loads(raw)
+    except ValueError:
+        return "recorded but unreadable"
+    parts = [f"applied (created {cal.get('created_utc', '?')})"]
+    if cal.get("accel_poses"):
+        parts.append(f"accelerometer from {cal['accel_poses']} poses")
+    if cal.get("mag_rms_residual_ut") is not None:
+        parts.append(f"magnetometer residual {float(cal['mag_rms_residual_ut']):.2f} uT")
+    return ", ".join(parts)
+
+
+def _damaged_text(walk: WalkResult, t_first: int | None) -> str:
+    if not walk.damaged:
+        return f"none ({walk.chunks_ok} whole chunks read)"
+    t0 = t_first or 0
+    spans = "; ".join(
+        f"at byte {off}: log time {(a - t0) / 1e9:.1f}-{(b - t0) / 1e9:.1f} s lost ({why})"
+        for off, a, b, why in walk.damaged[:10])
+    more = f"; {len(walk.damaged) - 10} more" if len(walk.damaged) > 10 else ""
+    return (f"{len(walk.damaged)} skipped (content failed its CRC or decompression), "
+            f"{walk.chunks_ok} read: {spans}{more}")
+
+
+def _summary(d: _Data, truncated: bool, read_stop: str | None, walk: WalkResult | None = None,
+             truth: dict | None = None) -> list[tuple[str, str]]:
     rows: list[tuple[str, str]] = []
     dur = (d.t_last - d.t_first) / 1e9 if d.t_first is not None else 0.0
     rows.append(("Duration", _fmt_s(dur) + (" (truncated log: up to its last whole chunk)"
                                            if truncated else "")))
+    _flat, cfg = _config(d)
+    if cfg is not None:
+        fus, mav = cfg.get("fusion") or {}, cfg.get("mavlink") or {}
+        rows.append(("Profile", f"fusion {fus.get('profile', '?')} at "
+                     f"{fus.get('update_rate_hz', '?')} Hz, MAVLink {mav.get('profile', '?')}, "
+                     f"IMU {(cfg.get('imu') or {}).get('sample_rate_hz', '?')} Hz"))
+    else:
+        rows.append(("Profile", "not recorded (no companion.config metadata)"))
+    rows.append(("Calibration", _calibration_text(d)))
+    if walk is not None:
+        rows.append(("Damaged chunks", _damaged_text(walk, d.t_first)))
     # distance (fused): sum of horizontal steps between /nav/state positions
     pos = [(r[1], r[2]) for r in d.nav if math.isfinite(r[1]) and math.isfinite(r[2])]
     if pos:
@@ -223,7 +449,22 @@ def _summary(d: _Data, truncated: bool, read_stop: str | None) -> list[tuple[str
                      f"{st.get('rejected_samples', 0)}, GPS fixes rejected {st.get('gps_rejected', 0)})"))
     else:
         rows.append(("Filter resets", "not recorded (no /nav/health channel in this log)"))
-    # dropped IMU samples from seq gaps
+    # dropped samples: the daemon's own count (its queue overflowed), as its summary says
+    import re
+
+    dc = d.daemon_counts
+    m = re.search(r"dropped (\d+)", d.summary_text or "")
+    if m:  # the final count
+        rows.append(("Dropped samples", f"{m.group(1)} (the daemon's count: samples its "
+                     "queue could not take; from its summary /log line)"))
+    elif dc is not None and isinstance(dc.get("dropped_samples"), int):
+        rows.append(("Dropped samples", f"{dc['dropped_samples']} (the daemon's count: "
+                     "samples its queue could not take; the last /nav/health record)"))
+    else:
+        rows.append(("Dropped samples", "not recorded (no daemon counters in /nav/health "
+                     "and no summary /log line)"))
+    # lost before the daemon: gaps in the driver's sample counter (FIFO overflow, bus errors)
+    label = "IMU samples lost before the daemon (gaps in /imu/raw seq)"
     if d.imu_seq:
         dropped = gaps = restarts = 0
         for a, b in zip(d.imu_seq, d.imu_seq[1:]):
@@ -232,12 +473,22 @@ def _summary(d: _Data, truncated: bool, read_stop: str | None) -> list[tuple[str
                 gaps += 1
             elif b <= a:
                 restarts += 1
-        txt = f"{dropped} in {gaps} gaps of /imu/raw seq ({len(d.imu_seq)} samples)"
+        txt = (f"{dropped} in {gaps} gaps of the driver's sample counter ({len(d.imu_seq)} "
+               "samples recorded; FIFO overflow, bus errors, an unresponsive chip)")
         if restarts:
             txt += f"; seq went back {restarts} times"
-        rows.append(("Dropped samples", txt))
+        rows.append((label, txt))
     else:
-        rows.append(("Dropped samples", "no /imu/raw seq"))
+        rows.append((label, "no /imu/raw seq"))
+    if truth is not None:
+        for key, label, unit in (("horizontal_m", "horizontal position", "m"),
+                                 ("attitude_deg", "attitude", "deg"),
+                                 ("heading_deg", "heading", "deg")):
+            st = truth.get(key)
+            rows.append((f"Error vs truth: {label}",
+                         f"RMS {st['rms']:.2f} {unit}, max {st['max']:.2f} {unit} "
+                         f"({st['n']} of {truth['estimates']} estimates)"
+                         if st else "no estimate to score"))
     # MAVLink rates
     if d.mav_t:
         for name in sorted(d.mav_t):
@@ -309,7 +560,7 @@ def _rest_window(d: _Data) -> int:
     return max(end, 1)
 
 
-def _figures(d: _Data) -> dict[str, tuple[str, str]]:
+def _figures(d: _Data, errors: list | None = None) -> dict[str, tuple[str, str]]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -373,8 +624,11 @@ def _figures(d: _Data) -> dict[str, tuple[str, str]]:
             ax.grid(alpha=0.3)
         axes[0].legend(loc="upper right", fontsize=8)
         axes[-1].set_xlabel("time since log start [s]")
+        gaps = sum(1 for q in d.nav_q if not q[1]) if src == "/nav/state" else 0
         cap = (f"Roll, pitch and yaw (true heading, 0 = north, wrapped to ±180°) from {src}"
-               + (", with the simulator's truth dashed." if d.truth else "."))
+               + (", with the simulator's truth dashed" if d.truth else "")
+               + (f"; gaps where the estimate's attitude is not valid ({gaps} estimates, "
+                  "e.g. the GPS-only output of an IMU outage)." if gaps else "."))
         out["fig-attitude"] = (_png(fig), cap)
     else:
         out["fig-attitude"] = (_nodata(plt, "no /nav/state nor ATTITUDE messages"),
@@ -449,6 +703,26 @@ def _figures(d: _Data) -> dict[str, tuple[str, str]]:
                             "Track: no GPS fix nor fused position.")
         out["fig-latlon"] = (_nodata(plt, "no position in the log"),
                              "Latitude/longitude: no position in the log.")
+
+    # error against the simulator's truth
+    if errors:
+        fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+        for ax, k, lab in zip(axes, (1, 2, 3), ("horizontal [m]", "attitude [deg]",
+                                                "|heading| [deg]")):
+            ax.plot([ts(r[0]) for r in errors], [r[k] for r in errors], lw=1.0)
+            ax.set_ylabel(lab)
+            ax.grid(alpha=0.3)
+        axes[-1].set_xlabel("time since log start [s]")
+        out["fig-truth-error"] = (_png(fig), (
+            "Error of each /nav/state estimate against /sim/truth (interpolated at the "
+            "estimate's time): horizontal position; attitude, the angle of the rotation "
+            "between the two attitudes, only while the estimate's attitude is valid; "
+            "heading, only while its heading is valid (what GPS_INPUT.yaw carries). Gaps "
+            "are estimates not scored."))
+    else:
+        out["fig-truth-error"] = (_nodata(plt, "no /sim/truth in this log"),
+                                  "Error against truth: the log has no /sim/truth "
+                                  "(recorded by `companion demo` only).")
     return out
 
 
@@ -459,7 +733,12 @@ text-align:left;vertical-align:top}th{background:#eee}figure{margin:2em 0}
 figure img{max-width:100%}figcaption{font-size:90%;color:#444}"""
 
 
-def _html(log: Path, rows, figs) -> str:
+def _events(d: _Data) -> list[tuple[float, str, str]]:
+    t0 = d.t_first or 0
+    return [((t - t0) / 1e9, src, text) for t, src, text in sorted(d.events, key=lambda x: x[0])]
+
+
+def _html(log: Path, rows, figs, events=(), config=None) -> str:
     e = html.escape
     parts = [
         "<!DOCTYPE html>", "<html lang=\"en\"><head><meta charset=\"utf-8\">",
@@ -470,12 +749,31 @@ def _html(log: Path, rows, figs) -> str:
     for k, v in rows:
         parts.append(f"<tr><th scope=\"row\">{e(k)}</th><td>{e(v)}</td></tr>")
     parts.append("</table>")
+    parts.append("<h2>Events</h2>")
+    if events:
+        parts.append("<table id=\"events\"><tr><th>Time [s]</th><th>Source</th>"
+                     "<th>Event</th></tr>")
+        for t, src, text in list(events)[:EVENTS_MAX]:
+            parts.append(f"<tr><td>{t:.2f}</td><td>{e(src)}</td><td>{e(text)}</td></tr>")
+        parts.append("</table>")
+        if len(events) > EVENTS_MAX:
+            parts.append(f"<p>{len(events) - EVENTS_MAX} more events not shown.</p>")
+    else:
+        parts.append("<p id=\"events\">No STATUSTEXT, /log record or health change in the log.</p>")
     titles = dict(FIGURES)
     for fid, (b64, cap) in figs.items():
         parts.append(f"<figure id=\"{fid}\"><img alt=\"{e(titles.get(fid, fid))}\" "
                      f"src=\"data:image/png;base64,{b64}\">"
                      f"<figcaption><b>{e(titles.get(fid, fid))}.</b> {e(cap)}</figcaption>"
                      "</figure>")
+    parts.append("<h2>Configuration</h2>")
+    if config:
+        parts.append("<table id=\"config\"><tr><th>Key</th><th>Value</th></tr>")
+        for k, v in config.items():
+            parts.append(f"<tr><th scope=\"row\">{e(k)}</th><td>{e(v)}</td></tr>")
+        parts.append("</table>")
+    else:
+        parts.append("<p id=\"config\">Not recorded (no companion.config metadata).</p>")
     parts.append("</body></html>")
     return "\n".join(parts)
 
@@ -489,25 +787,41 @@ def review(log: Path, out_html: Path, progress: bool = True) -> ReviewReport:
     d = _Data()
     prog = _Progress(progress, total, log.stat().st_size)
     n = 0
-    for ch, msg in iter_messages_robust(log, walk):
-        d.add(ch.topic, msg.log_time, msg.publish_time, msg.data)
-        n += 1
-        if n % 50 == 0:
-            prog.update(n, walk.good_end)
+    from mcap.records import Channel, Message, Metadata
+
+    channels: dict[int, Channel] = {}
+    with open(log, "rb") as f:
+        for record in walk_records(f, walk):
+            if isinstance(record, Channel):
+                channels.setdefault(record.id, record)
+            elif isinstance(record, Metadata):
+                d.add_metadata(record.name, record.metadata)
+            elif isinstance(record, Message):
+                ch = channels.get(record.channel_id)
+                if ch is None:
+                    continue
+                d.add(ch.topic, record.log_time, record.publish_time, record.data)
+                n += 1
+                if n % 50 == 0:
+                    prog.update(n, walk.good_end)
     if n == 0:
         raise ValueError(f"{log}: no readable message"
                          + (f" ({walk.stop_error})" if walk.stop_error else ""))
     prog.update(total or n, log.stat().st_size)
     truncated = not walk.footer
-    rows = _summary(d, truncated, walk.stop_error)
-    figs = _figures(d)
+    errors, truth = _truth_errors(d)
+    rows = _summary(d, truncated, walk.stop_error, walk, truth)
+    figs = _figures(d, errors)
+    events = _events(d)
+    config, _cfg = _config(d)
     out_html.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_html.with_name(out_html.name + ".tmp")
-    tmp.write_text(_html(log, rows, figs), encoding="utf-8")
+    tmp.write_text(_html(log, rows, figs, events, config), encoding="utf-8")
     tmp.replace(out_html)
     return ReviewReport(log=log, out_html=out_html, messages_read=n, counts=dict(d.counts),
                         truncated=truncated, read_stop=walk.stop_error,
-                        figures=list(figs), summary=rows)
+                        figures=list(figs), summary=rows, events=events, config=config,
+                        damaged_chunks=list(walk.damaged), truth_error=truth)
 
 
 # --- command line --------------------------------------------------------------------------
