@@ -111,7 +111,8 @@ def estimate_from_fix(fix: GpsFix, t_mono_ns: int, meta: FixMeta, default_h_std_
                       stale_s: float | None = None):
     """GPS-only ``NavEstimate`` (the degraded mode while the IMU is lost): the fix's own
     position, velocity and accuracies, no attitude. None if the fix has no position.
-    ``stale_s``: satellites 0 and DOPs unknown once no fix has come for longer."""
+    ``stale_s``: once no fix has come for longer, satellites 0, DOPs unknown and NO_FIX
+    (the position is the last fix's, held)."""
     from .estimate import NavEstimate
 
     if not fix.has_position or not position_fix_ok(fix, None):
@@ -122,9 +123,11 @@ def estimate_from_fix(fix: GpsFix, t_mono_ns: int, meta: FixMeta, default_h_std_
     v = fix.v_acc_m if fix.v_acc_m is not None and fix.v_acc_m > 0 else default_v_std_m
     sp = fix.s_acc_m_s if fix.s_acc_m_s is not None and fix.s_acc_m_s > 0 else default_s_std_m_s
     sats, hdop, vdop = fix.satellites, fix.hdop, fix.vdop
-    if stale_s is not None and (t_mono_ns - fix.t_mono_ns) > stale_s * 1e9:
-        sats, hdop, vdop = 0, None, None
+    stale = stale_s is not None and (t_mono_ns - fix.t_mono_ns) > stale_s * 1e9
     fix_type = int(fix.fix_type) if fix.alt_msl_m is not None else min(int(fix.fix_type), int(GpsFixType.FIX_2D))
+    if stale:  # the GPS lost too: the last position is held, vouched for by nothing
+        sats, hdop, vdop = 0, None, None
+        fix_type = min(fix_type, int(GpsFixType.NO_FIX))
     return NavEstimate(
         t_mono_ns=int(t_mono_ns),
         lat_deg=float(fix.lat_deg),
@@ -145,6 +148,6 @@ def estimate_from_fix(fix: GpsFix, t_mono_ns: int, meta: FixMeta, default_h_std_
         time_utc=meta.utc_at(t_mono_ns),
         heading_valid=False,
         attitude_valid=False,
-        dead_reckoning=False,
+        dead_reckoning=stale,
         profile="gps-only",
     )

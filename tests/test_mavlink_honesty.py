@@ -151,6 +151,7 @@ def test_fix_meta_quality_is_zero_and_unknown_once_stale():
     assert estimate_from_fix(_fix(1 * S), 2 * S, m, stale_s=2.0).satellites == 11
     e = estimate_from_fix(_fix(1 * S), 4 * S, m, stale_s=2.0)
     assert (e.satellites, e.hdop, e.vdop) == (0, None, None)
+    assert e.fix_type == GpsFixType.NO_FIX and e.dead_reckoning  # a held position, no fix
 
 
 def test_gps_lost_messages_say_no_satellites_and_unknown_dop():
@@ -282,3 +283,30 @@ enabled = false
     assert lines and all("GPS_INPUT=" not in ln for ln in lines)
     rates = [int(ln.split("HIL_GPS=")[1].split("Hz")[0]) for ln in lines[3:]]
     assert rates and max(rates) >= 8, lines[-3:]
+
+
+@pytest.mark.slow
+def test_daemon_standalone_sys_status_and_heartbeat_from_the_health_monitor(tmp_path):
+    port = free_udp_port()
+    cfg = tmp_path / "standalone.toml"
+    cfg.write_text(f"""version = 1
+[imu]
+backend = "sim"
+[gps]
+backend = "sim"
+[fusion]
+calibration_file = ""
+[mavlink]
+profile = "standalone"
+endpoints = ["udpout:127.0.0.1:{port}"]
+[log]
+enabled = false
+""")
+    msgs, out = _listen(companion_cmd("run", "--config", str(cfg), "--duration", "8"), 8, port)
+    hb = [m.system_status for _, m in msgs if m.get_type() == "HEARTBEAT"]
+    assert hb[0] == MavState.STANDBY and hb[-1] == MavState.ACTIVE, hb
+    health = [m.onboard_control_sensors_health for _, m in msgs if m.get_type() == "SYS_STATUS"]
+    assert health[-1] == 0x27, health  # gyro, accel, mag, GPS all delivering
+    texts = [m.text for _, m in msgs if m.get_type() == "STATUSTEXT"]
+    assert "calibration missing" in texts
+    assert "GLOBAL_POSITION_INT=" in out
