@@ -6,7 +6,6 @@ Unit tests of ``companion.health`` and the builders, then a real pymavlink peer 
 (the bridge ticked with synthetic time), then the daemon process on the simulated vehicle.
 """
 
-import math
 import os
 import subprocess
 import time
