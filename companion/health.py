@@ -93,11 +93,11 @@ class HealthMonitor:
         }
         return [k for k in PERSISTENT_EVENTS if holds[k]]
 
-    def reannounce(self, now_ns: int, period_s: float = REANNOUNCE_S) -> list[str]:
-        """Persistent conditions whose last announcement is ``period_s`` old: to be sent
-        again now (and marked announced)."""
+    def reannounce(self, now_ns: int, period_s: float | None = None) -> list[str]:
+        """Persistent conditions whose last announcement is ``period_s`` (default
+        ``REANNOUNCE_S``) old: to be sent again now (and marked announced)."""
         out = []
-        period_ns = int(period_s * NS_PER_S)
+        period_ns = int((REANNOUNCE_S if period_s is None else period_s) * NS_PER_S)
         for key in self.active_conditions():
             last = self._announced.get(key)
             if last is None or now_ns - last >= period_ns:

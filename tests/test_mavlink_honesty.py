@@ -6,6 +6,8 @@ Unit tests of ``companion.health`` and the builders, then a real pymavlink peer 
 (the bridge ticked with synthetic time), then the daemon process on the simulated vehicle.
 """
 
+import dataclasses
+import json
 import os
 import subprocess
 import time
@@ -309,3 +311,37 @@ enabled = false
     texts = [m.text for _, m in msgs if m.get_type() == "STATUSTEXT"]
     assert "calibration missing" in texts
     assert "GLOBAL_POSITION_INT=" in out
+
+
+def test_daemon_reannounces_calibration_missing(tmp_path, monkeypatch):
+    """The daemon in this process on the simulated vehicle, the period shortened to 2 s:
+    "calibration missing" goes out at start and again every period, each one recorded."""
+    from companion import cli, health
+    from companion.config import Config
+    from companion.daemon import Daemon
+    from companion.logtools import iter_messages_robust
+
+    monkeypatch.setattr(health, "REANNOUNCE_S", 2.0)
+    port = free_udp_port()
+    rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
+    base = Config()
+    cfg = dataclasses.replace(
+        base,
+        imu=dataclasses.replace(base.imu, backend="sim"),
+        gps=dataclasses.replace(base.gps, backend="sim", baudrate=115200),
+        fusion=dataclasses.replace(base.fusion, calibration_file="", gps_latency_s=0.0),
+        mavlink=dataclasses.replace(base.mavlink, endpoints=[f"udpout:127.0.0.1:{port}"]),
+        log=dataclasses.replace(base.log, dir=str(tmp_path)))
+    sim = cli._make_sim(cfg, gps_link_path=str(tmp_path / "gps0"))
+    sim.start()
+    try:
+        summary = Daemon(cfg, sim_vehicle=sim).run(duration_s=7.0)
+    finally:
+        sim.stop()
+    texts = [m.text for m in drain(rx, timeout_s=0.5) if m.get_type() == "STATUSTEXT"]
+    rx.close()
+    assert texts.count("calibration missing") >= 3, texts  # 0, 2, 4, 6 s
+    assert summary.sent["STATUSTEXT"] == len(texts)
+    logs = [json.loads(m.data)["text"] for ch, m in iter_messages_robust(summary.log_path)
+            if ch.topic == "/log"]
+    assert logs.count("calibration missing (still)") == texts.count("calibration missing") - 1
