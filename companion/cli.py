@@ -118,6 +118,9 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--gps-baud", type=_parse_baud, default=115200, metavar="BAUD",
                    help="the daemon's gps.baudrate (default 115200; 0: detect on every open); the "
                         "simulated receiver runs at that rate (9600 when detected)")
+    d.add_argument("--calibration", default=None, metavar="FILE",
+                   help="installation calibration to apply (fusion.calibration_file), e.g. from "
+                        "`companion calibrate imu --sim --out FILE` (same --seed: the same unit)")
     d.add_argument("--fault", action="append", default=[], type=_fault, metavar="KIND@START[+DUR]",
                    help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3: "
                         f"from START s for DUR s (default {DEFAULT_FAULT_DURATION_S:g} s; bursts and "
@@ -151,7 +154,9 @@ def _demo_config(args) -> Config:
         gps=dataclasses.replace(GpsConfig(), backend="sim", baudrate=args.gps_baud),
         # the simulated receiver writes each epoch at its measurement instant: no latency
         fusion=dataclasses.replace(base.fusion, profile=args.profile, gps_latency_s=0.0,
-                                   declination_source="wmm" if args.wmm else "configured"),
+                                   declination_source="wmm" if args.wmm else "configured",
+                                   calibration_file=(args.calibration if args.calibration
+                                                     is not None else base.fusion.calibration_file)),
         mavlink=dataclasses.replace(MavlinkConfig(), endpoints=args.endpoint or ["udpout:127.0.0.1:14550"]),
         log=LogConfig(enabled=not args.no_log, dir=args.log_dir),
         sim=SimConfig(scenario=args.scenario, origin=origin, seed=args.seed, gps_rate_hz=args.gps_rate),
@@ -224,7 +229,7 @@ def _print_summary(s) -> None:
         print(f"MAVLink endpoint {name}: DOWN at the end: {reason} ({attempts} failed attempts)")
     if s.rms_pos_err_m is not None:
         print(f"error vs simulator truth: horizontal RMS {s.rms_pos_err_m:.2f} m, max {s.max_pos_err_m:.2f} m; "
-              f"attitude max {s.max_att_err_deg:.2f} deg")
+              f"attitude max {s.max_att_err_deg:.2f} deg, RMS {s.rms_att_err_deg:.2f} deg")
     if s.log_path is not None and not s.log_path.exists():
         print(f"log: none written in {s.log_path.parent} (logging stopped: see the errors above)")
     elif s.log_path is not None:
@@ -294,6 +299,8 @@ def _main(argv: list[str] | None) -> int:
     try:
         if args.command == "demo":
             cfg = _demo_config(args)
+            if args.calibration is not None and not os.path.isfile(args.calibration):
+                raise ConfigError("--calibration", f"{args.calibration}: no such file")
             from drivers.sim.trajectory import SCENARIOS
 
             if cfg.sim.scenario not in SCENARIOS:

@@ -62,10 +62,11 @@ class PassThroughEstimate(NavEstimate):
     vd_known: bool = True
 
 
-def gps_only_estimate(fix: GpsFix, t_mono_ns: int, meta: FixMeta):
+def gps_only_estimate(fix: GpsFix, t_mono_ns: int, meta: FixMeta, stale_s: float | None = None):
     """``fusion.gps_input.estimate_from_fix`` with unknown accuracies left unknown and an
-    unknown vertical velocity marked so (``PassThroughEstimate``); None without a position."""
-    est = estimate_from_fix(fix, t_mono_ns, meta, **GPS_ONLY_UNKNOWN_ACCURACY)
+    unknown vertical velocity marked so (``PassThroughEstimate``); None without a position.
+    ``stale_s``: a fix older than this is held with NO_FIX, 0 satellites, unknown DOPs."""
+    est = estimate_from_fix(fix, t_mono_ns, meta, **GPS_ONLY_UNKNOWN_ACCURACY, stale_s=stale_s)
     if est is None or gps_velocity_ned(fix)[1] is not None:
         return est
     return PassThroughEstimate(**{f.name: getattr(est, f.name) for f in dataclasses.fields(est)},
@@ -88,6 +89,7 @@ class RunSummary:
     max_pos_err_m: float | None = None
     rms_pos_err_m: float | None = None
     max_att_err_deg: float | None = None
+    rms_att_err_deg: float | None = None
     nav_phase: str = ""
     endpoints: list[str] = field(default_factory=list)  # MAVLink endpoint names
     # endpoint name -> (why it was down at the end, failed open attempts)
@@ -237,19 +239,26 @@ class TruthScore:
     def __init__(self) -> None:
         self.last: tuple[float, float] | None = None  # (horizontal m, attitude deg)
         self.pos_err_sq = 0.0
+        self.att_err_sq = 0.0
         self.n = 0
+        self.n_att = 0
         self.max_pos_m = 0.0
         self.max_att_deg = 0.0
 
     def add(self, est, truth, navigating: bool) -> None:
+        """Attitude scored only while the estimate says it is valid (the GPS-only estimate
+        of an IMU outage carries a placeholder attitude)."""
         perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
-        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz)
-        self.last = (perr, aerr)
+        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz) if est.attitude_valid else None
+        self.last = (perr, math.nan if aerr is None else aerr)
         if navigating:
             self.pos_err_sq += perr * perr
             self.n += 1
             self.max_pos_m = max(self.max_pos_m, perr)
-            self.max_att_deg = max(self.max_att_deg, aerr)
+            if aerr is not None:
+                self.att_err_sq += aerr * aerr
+                self.n_att += 1
+                self.max_att_deg = max(self.max_att_deg, aerr)
 
 
 class Daemon:
@@ -284,6 +293,7 @@ class Daemon:
         self.calibration, self.calibration_error = load_calibration(cfg.fusion.calibration_file)
         self._maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), self.calibration)
         self.summary = RunSummary()
+        self.position_message = "GPS_INPUT"  # the profile's position message (status line)
         if notifier is None:
             from companion.sdnotify import Notifier
 
@@ -389,6 +399,7 @@ class Daemon:
             system_id=m.system_id,
             vehicle_type=m.vehicle_type,
             signing=signing,
+            aux_global_position_id=m.px4_aux_global_position_id,
         )
 
     def _make_recorder(self):
@@ -452,6 +463,7 @@ class Daemon:
         gps = self._gps_source = self._make_gps()
         nav = make_navigator(self.cfg)
         bridge = self._make_bridge()
+        self.position_message = bridge.position_message  # the status line counts it
         rec = self._make_recorder()
         if rec is not None:
             rec.write_metadata(CONFIG_METADATA, {
@@ -487,9 +499,12 @@ class Daemon:
         links = self.links = EndpointHealth()
         s.endpoints = [ep.name for ep in bridge.endpoints]
         next_health = t_start
+        health.calibration_missing = self.calibration is None
+        bridge.system_status = health.mav_state(t_start, nav.status.phase, False)
         if self.calibration is None:
             log.warning("calibration missing: %s", self.calibration_error)
             bridge.health_event("calibration_missing", t_start)
+            health.announced("calibration_missing", t_start)
             if rec is not None:
                 rec.write_log("warning", f"calibration missing: {self.calibration_error}", t_start)
         last_est: list = [None]  # the latest estimate computed (for the status line)
@@ -515,10 +530,12 @@ class Daemon:
             from_nav = health.imu_ok or last_fix[0] is None
             if from_nav:
                 est = nav.estimate()
+                health.on_estimate(est)
             else:  # IMU lost or none: pass the GPS through, no attitude, no yaw; an
                 # accuracy the receiver did not give is sent as unknown (a zero sigma: the
                 # bridge sets its ignore bit), never a made-up one
-                est = gps_only_estimate(last_fix[0], self.clock_ns(), fix_meta)
+                est = gps_only_estimate(last_fix[0], self.clock_ns(), fix_meta,
+                                        stale_s=hcfg.gps_stale_s)
             last_est[0] = est
             computed.append((est, self.clock_ns(), from_nav))
             return est
@@ -622,6 +639,7 @@ class Daemon:
                         self._report_event(event, now, bridge, rec)
                     for name, reason in links.update(bridge.endpoint_problems):
                         self._report_endpoint(name, reason, now, rec)
+                    self._health_to_mavlink(now, nav, health, bridge, rec)
 
                 while self._nav_faults:
                     self._apply_nav_fault(self._nav_faults.popleft(), nav, rec, now)
@@ -659,6 +677,7 @@ class Daemon:
                 s.rms_pos_err_m = math.sqrt(score.pos_err_sq / score.n)
                 s.max_pos_err_m = score.max_pos_m
                 s.max_att_err_deg = score.max_att_deg
+                s.rms_att_err_deg = math.sqrt(score.att_err_sq / max(1, score.n_att))
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:
@@ -701,6 +720,9 @@ class Daemon:
             "gps_gate": None if gate is None else {
                 "passed": gate.passed, "lowered_to_2d": gate.lowered_to_2d,
                 "rejected": dict(sorted(gate.rejected.items()))},
+            # the counters of the daemon's summary, so `companion review` reports the same
+            "daemon": {"dropped_samples": self.dropped, "imu_samples": self.summary.imu_samples,
+                       "imu_rejected": self.summary.imu_rejected},
         }
 
     @staticmethod
@@ -762,6 +784,21 @@ class Daemon:
         if event == "logging_stopped" and rec is not None:
             log.error("logging stopped: %s; navigation and MAVLink go on", rec.failure_reason)
 
+    @staticmethod
+    def _health_to_mavlink(now_ns: int, nav, health, bridge, rec) -> None:
+        """After each health check: HEARTBEAT system_status and SYS_STATUS health from the
+        monitor, and the conditions that last announced again every REANNOUNCE_S
+        (``companion.health``), past the STATUSTEXT de-duplication."""
+        from mavlink_bridge.link import HEALTH_TEXTS
+
+        phase = nav.status.phase
+        bridge.system_status = health.mav_state(now_ns, phase, phase == "navigating")
+        bridge.sensors_health = health.sensor_health()
+        for event in health.reannounce(now_ns):
+            bridge.health_event(event, now_ns, repeat=True)
+            if rec is not None:
+                rec.write_log("warning", f"{HEALTH_TEXTS[event][0]} (still)", now_ns)
+
     def _truth_record(self, truth, now_ns: int, time_boot_ms: int) -> dict:
         week, week_ms = utc_to_gps_week_ms(self.sim.utc_at(now_ns))
         return {
@@ -780,7 +817,8 @@ class Daemon:
         }
 
     def _status_line(self, now, t_start, est, nav, s, last_sent, truth_err) -> str:
-        rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
+        pos_msg = self.position_message
+        rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in (pos_msg, "ATTITUDE", "HEARTBEAT")}
         parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}", self.health.summary()]
         for name in self.failed_sources():  # the STATUS line says why systemd will restart us
             st = self.supervisors[name].state
@@ -793,7 +831,7 @@ class Daemon:
             parts.append(f"sats={est.satellites if est.satellites is not None else '-'}")
         else:
             parts.append("fix=-")
-        parts.append(f"GPS_INPUT={rate['GPS_INPUT']}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
+        parts.append(f"{pos_msg}={rate[pos_msg]}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
         if est is not None:
             att = (f"{math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/"
                    f"{math.degrees(est.yaw_rad):+6.1f}deg" if est.attitude_valid else "-")
