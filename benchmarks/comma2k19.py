@@ -73,10 +73,10 @@ def thinned_fixes(t: np.ndarray, v: np.ndarray) -> list[GpsFix]:
     return fixes
 
 
-def run(nav, imu_t, acc, gyr, fixes, ref_t, origin) -> np.ndarray:
-    """Feed everything in time order; return (N, 2) NE estimates at the reference times
-    (NaN where the navigator has no estimate)."""
-    out = np.full((len(ref_t), 2), np.nan)
+def estimates_at(nav, imu_t, acc, gyr, fixes, ref_t):
+    """Feed the IMU samples and fixes in time order; yield (reference index, estimate or
+    None) at each reference time (the one replay loop of this benchmark and
+    ``benchmarks.consistency``)."""
     fi, ri = 0, 0
     ref_ns = np.round(ref_t * 1e9).astype(np.int64)
     for k in range(len(imu_t)):
@@ -86,11 +86,17 @@ def run(nav, imu_t, acc, gyr, fixes, ref_t, origin) -> np.ndarray:
             fi += 1
         nav.on_imu(t, acc[k], gyr[k])
         while ri < len(ref_ns) and ref_ns[ri] <= t:
-            e = nav.estimate()
-            if e is not None:
-                n, ea, _ = geodetic_to_ned(e.lat_deg, e.lon_deg, e.alt_msl_m, *origin)
-                out[ri] = (n, ea)
+            yield ri, nav.estimate()
             ri += 1
+
+
+def run(nav, imu_t, acc, gyr, fixes, ref_t, origin) -> np.ndarray:
+    """(N, 2) NE estimates at the reference times (NaN where the navigator has none)."""
+    out = np.full((len(ref_t), 2), np.nan)
+    for ri, e in estimates_at(nav, imu_t, acc, gyr, fixes, ref_t):
+        if e is not None:
+            n, ea, _ = geodetic_to_ned(e.lat_deg, e.lon_deg, e.alt_msl_m, *origin)
+            out[ri] = (n, ea)
     return out
 
 

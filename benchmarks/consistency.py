@@ -148,7 +148,7 @@ def comma_epochs(d: str, outage_s: float = 0.0, outage_start_s: float = 20.0,
                  settings: RobustSettings | None = None) -> Epochs:
     """The comma2k19 segment with the ``benchmarks.comma2k19`` robust settings; ``t`` is
     seconds since the first fix; every reference frame (20 Hz) is an epoch."""
-    from benchmarks.comma2k19 import _load, thinned_fixes
+    from benchmarks.comma2k19 import _load, estimates_at, thinned_fixes
 
     imu_t, acc = _load(d, "processed_log/IMU/accelerometer")
     _, gyr = _load(d, "processed_log/IMU/gyro")
@@ -170,22 +170,12 @@ def comma_epochs(d: str, outage_s: float = 0.0, outage_start_s: float = 20.0,
     fixes = [f for f in fixes_all if not (outage_s > 0 and o0 <= f.t_mono_ns * 1e-9 < o0 + outage_s)]
     nav = RobustNavigator(settings or comma_settings())
     ep = Epochs()
-    ref_ns = np.round(ref_t * 1e9).astype(np.int64)
-    fi = ri = 0
-    for k in range(len(imu_t)):
-        t = int(round(imu_t[k] * 1e9))
-        while fi < len(fixes) and fixes[fi].t_mono_ns <= t:
-            nav.on_gps(fixes[fi])
-            fi += 1
-        nav.on_imu(t, acc[k], gyr[k])
-        while ri < len(ref_ns) and ref_ns[ri] <= t:
-            est = nav.estimate()
-            if est is not None:
-                n, e, dd = geodetic_to_ned(est.lat_deg, est.lon_deg, est.alt_msl_m, *origin)
-                err = (n - ref_ned[ri, 0], e - ref_ned[ri, 1], dd - ref_ned[ri, 2] - d_off)
-                ev = np.subtract(est.vel_ned_m_s, ref_vned[ri])
-                ep.add(ref_t[ri] - t_first, err, est.h_acc_m, est.v_acc_m, ev, est.s_acc_m_s)
-            ri += 1
+    for ri, est in estimates_at(nav, imu_t, acc, gyr, fixes, ref_t):
+        if est is not None:
+            n, e, dd = geodetic_to_ned(est.lat_deg, est.lon_deg, est.alt_msl_m, *origin)
+            err = (n - ref_ned[ri, 0], e - ref_ned[ri, 1], dd - ref_ned[ri, 2] - d_off)
+            ev = np.subtract(est.vel_ned_m_s, ref_vned[ri])
+            ep.add(ref_t[ri] - t_first, err, est.h_acc_m, est.v_acc_m, ev, est.s_acc_m_s)
     return ep
 
 
