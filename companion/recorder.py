@@ -3,8 +3,16 @@
 Channels use JSON messages described by JSON Schemas (units in the descriptions), so the
 file opens in Foxglove and in any MCAP reader without custom decoders.
 
-* publish_time = the sample's own ``t_mono_ns`` (host monotonic clock at the source);
-  log_time = the host receive time given by the caller. Both ns on the monotonic clock.
+* Times: callers give monotonic instants (``t_mono_ns`` of the sample, the host receive
+  time); the file's log_time and publish_time are UTC nanoseconds since the Unix epoch (the
+  Foxglove and ROS convention), made as ``mono + clock_offset_ns``. The offset is fixed
+  when a file is opened (``clock_anchor=(wall_ns, mono_ns)``, recorded as metadata
+  ``companion.clock`` with ``event = "anchor"``) and stays fixed for the whole file, so log
+  time is as monotonic as the monotonic clock even if the wall clock steps; a step seen
+  meanwhile is recorded as a ``companion.clock`` entry with ``event = "step"`` and is
+  applied from the next file on (rotation, SIGHUP). Every payload keeps its monotonic
+  ``t_mono_ns``; ``t_mono = log_time - offset_ns`` of the file's anchor. Without an anchor
+  the offset is 0 (log time = monotonic, as logs before this change).
 * JSON is deterministic (fields in declaration order, compact separators); non-finite
   floats are written as ``null`` (NaN is not JSON), datetimes as ISO 8601 strings.
 * The file is written as ``NAME.mcap.tmp`` and renamed to ``NAME.mcap`` by ``close()``.
@@ -28,7 +36,10 @@ file opens in Foxglove and in any MCAP reader without custom decoders.
 * Rotation: :class:`RotatingRecorder` starts ``PREFIX-0001.mcap``, ``PREFIX-0002.mcap``...
   when a file reaches ``max_bytes`` on disk or spans ``max_duration_s`` of log time, or on
   ``reopen()`` (SIGHUP); the metadata is written again at the start of every file.
-* Nothing in the file depends on the wall clock: the same calls give the same bytes.
+* Nothing in the file depends on the wall clock except through the anchor the caller
+  gives: the same calls with the same anchor give the same bytes.
+* ``io_hook``: called (no arguments) before every write to the file, from the writing
+  thread: the ``disk_stall`` fault makes it block (``companion.sink``).
 """
 
 from __future__ import annotations
@@ -62,6 +73,7 @@ TOPIC_NAV_LOCATION = "/nav/location"  # foxglove.LocationFix of each estimate
 TOPIC_NAV_POSE = "/nav/pose"  # foxglove.PoseInFrame of each estimate
 POSE_FRAME_ID = "local_enu"
 POSE_ORIGIN_METADATA = "companion.pose_origin"
+CLOCK_METADATA = "companion.clock"  # the UTC <-> monotonic mapping (anchor, steps)
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -297,7 +309,8 @@ _FOX_TIME = {
         "sec": {"type": "integer", "minimum": 0},
         "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
     },
-    "description": "Timestamp of the message (host monotonic clock of the sample)",
+    "description": "Timestamp of the message: UTC of the sample (its host monotonic "
+                   "t_mono_ns + the file's clock offset, metadata companion.clock)",
 }
 _FOX_VEC3 = {
     "title": "foxglove.Vector3",
@@ -402,7 +415,7 @@ def _finite(v) -> bool:
     return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
 
 
-def gps_location_fix(fix) -> dict | None:
+def gps_location_fix(fix, clock_offset_ns: int = 0) -> dict | None:
     """``foxglove.LocationFix`` of a fix with a finite position, else None. Covariance:
     diag(h^2, h^2, v^2) from ``h_acc_m``/``v_acc_m`` (DIAGONAL_KNOWN; vertical (2 h)^2 and
     APPROXIMATED when only ``h_acc_m`` is known), all zero and UNKNOWN without ``h_acc_m``."""
@@ -418,12 +431,13 @@ def gps_location_fix(fix) -> dict | None:
         cov = [h * h, 0.0, 0.0, 0.0, h * h, 0.0, 0.0, 0.0, vv]
     else:
         kind, cov = COV_UNKNOWN, [0.0] * 9
-    return {"timestamp": _fox_time(fix.t_mono_ns), "frame_id": "gps", "latitude": lat,
+    return {"timestamp": _fox_time(fix.t_mono_ns + clock_offset_ns), "frame_id": "gps",
+            "latitude": lat,
             "longitude": lon, "altitude": alt if _finite(alt) else 0.0,
             "position_covariance": cov, "position_covariance_type": kind}
 
 
-def nav_location_fix(est) -> dict | None:
+def nav_location_fix(est, clock_offset_ns: int = 0) -> dict | None:
     """``foxglove.LocationFix`` of an estimate: covariance diag(e^2, n^2, d^2) of
     ``pos_std_ned_m`` (DIAGONAL_KNOWN)."""
     if not (_finite(est.lat_deg) and _finite(est.lon_deg)):
@@ -434,12 +448,13 @@ def nav_location_fix(est) -> dict | None:
     else:
         kind, cov = COV_UNKNOWN, [0.0] * 9
     alt = est.alt_msl_m
-    return {"timestamp": _fox_time(est.t_mono_ns), "frame_id": "nav", "latitude": est.lat_deg,
+    return {"timestamp": _fox_time(est.t_mono_ns + clock_offset_ns), "frame_id": "nav",
+            "latitude": est.lat_deg,
             "longitude": est.lon_deg, "altitude": alt if _finite(alt) else 0.0,
             "position_covariance": cov, "position_covariance_type": kind}
 
 
-def nav_pose(est, origin: tuple[float, float, float]) -> dict | None:
+def nav_pose(est, origin: tuple[float, float, float], clock_offset_ns: int = 0) -> dict | None:
     """``foxglove.PoseInFrame`` in ``local_enu`` about ``origin`` (lat, lon, alt MSL)."""
     from fusion.geodesy import geodetic_to_ned
 
@@ -448,7 +463,7 @@ def nav_pose(est, origin: tuple[float, float, float]) -> dict | None:
         return None
     n, e, d = geodetic_to_ned(est.lat_deg, est.lon_deg, est.alt_msl_m, *origin)
     w, x, y, z = quat_frd_ned_to_flu_enu(est.quat_wxyz)
-    return {"timestamp": _fox_time(est.t_mono_ns), "frame_id": POSE_FRAME_ID,
+    return {"timestamp": _fox_time(est.t_mono_ns + clock_offset_ns), "frame_id": POSE_FRAME_ID,
             "pose": {"position": {"x": e, "y": n, "z": -d},
                      "orientation": {"x": x, "y": y, "z": z, "w": w}}}
 
@@ -565,8 +580,126 @@ def encode_mag(sample) -> bytes:
             f'"flags":{fl}}}').encode()
 
 
+class _HookedFile:
+    """A binary file whose ``write`` calls ``hook()`` first (``McapRecorder(io_hook=)``)."""
+
+    def __init__(self, f, hook) -> None:
+        self._f = f
+        self._hook = hook
+
+    def write(self, data) -> int:
+        self._hook()
+        return self._f.write(data)
+
+    def flush(self) -> None:
+        self._hook()
+        self._f.flush()
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+# --- the channels, whatever carries them -------------------------------------------------
+class ChannelEncoder:
+    """The channels' ``write_*`` methods, on top of ``_write(topic, payload, log_time_ns,
+    publish_time_ns, encoder)`` and ``write_metadata``: :class:`McapRecorder` (the file)
+    and ``companion.live.LiveChannels`` (the Foxglove WebSocket view) share them, so both
+    carry the same channels, payloads and derived Foxglove messages. Times given are
+    monotonic ns; the subclass maps them with ``clock_offset_ns``."""
+
+    foxglove: bool = True
+    pose_origin: tuple[float, float, float] | None = None
+    clock_offset_ns: int = 0
+
+    def _write(self, topic: str, payload, log_time_ns: int, publish_time_ns: int,
+               encoder=None) -> bool:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def write_metadata(self, name: str, data: dict[str, str]) -> bool:  # pragma: no cover
+        raise NotImplementedError
+
+    def write_imu(self, sample, log_time_ns: int) -> bool:
+        return self._write(TOPIC_IMU, sample, log_time_ns, sample.t_mono_ns, encode_imu)
+
+    def write_mag(self, sample, log_time_ns: int) -> bool:
+        return self._write(TOPIC_MAG, sample, log_time_ns, sample.t_mono_ns, encode_mag)
+
+    def write_gps(self, fix, log_time_ns: int) -> bool:
+        """``/gps/fix``, and ``/gps/location`` when the fix has a finite position."""
+        ok = self._write(TOPIC_GPS, _fields_of(fix), log_time_ns, fix.t_mono_ns)
+        if ok and self.foxglove:
+            loc = gps_location_fix(fix, self.clock_offset_ns)
+            if loc is not None:
+                self._write(TOPIC_GPS_LOCATION, loc, log_time_ns, fix.t_mono_ns)
+        return ok
+
+    @staticmethod
+    def state_payload(est) -> dict:
+        """The ``/nav/state`` message of an estimate (its fields + derived accuracies)."""
+        payload = _fields_of(est)
+        payload.update(h_acc_m=est.h_acc_m, v_acc_m=est.v_acc_m, s_acc_m_s=est.s_acc_m_s)
+        return payload
+
+    def write_encoded(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> bool:
+        """A payload already encoded (``companion replay`` copies or re-uses the bytes)."""
+        return self._write(topic, data, log_time_ns, publish_time_ns, _as_is)
+
+    def write_state(self, est, log_time_ns: int, encoded: bytes | None = None) -> bool:
+        """``/nav/state``, then ``/nav/location`` and ``/nav/pose`` (Foxglove).
+        ``encoded``: ``encode_json(state_payload(est))``, when the caller has it already."""
+        if encoded is None:
+            ok = self._write(TOPIC_NAV, self.state_payload(est), log_time_ns, est.t_mono_ns)
+        else:
+            ok = self._write(TOPIC_NAV, encoded, log_time_ns, est.t_mono_ns, _as_is)
+        if ok and self.foxglove:
+            loc = nav_location_fix(est, self.clock_offset_ns)
+            if loc is not None:
+                self._write(TOPIC_NAV_LOCATION, loc, log_time_ns, est.t_mono_ns)
+                if self.pose_origin is None:
+                    alt = est.alt_msl_m if _finite(est.alt_msl_m) else 0.0
+                    self.pose_origin = (float(est.lat_deg), float(est.lon_deg), float(alt))
+                    self.write_pose_origin()
+                pose = nav_pose(est, self.pose_origin, self.clock_offset_ns)
+                if pose is not None:
+                    self._write(TOPIC_NAV_POSE, pose, log_time_ns, est.t_mono_ns)
+        return ok
+
+    def write_no_state(self, log_time_ns: int, phase: str = "") -> bool:
+        """``/nav/none``: ``estimate()`` was computed and returned None."""
+        return self._write(TOPIC_NAV_NONE, {"phase": str(phase)}, log_time_ns, log_time_ns)
+
+    def write_pose_origin(self) -> bool:
+        """Metadata ``companion.pose_origin``: the geodetic origin of ``local_enu``."""
+        if self.pose_origin is None:
+            return False
+        lat, lon, alt = self.pose_origin
+        return self.write_metadata(POSE_ORIGIN_METADATA, {
+            "frame_id": POSE_FRAME_ID, "lat_deg": repr(float(lat)),
+            "lon_deg": repr(float(lon)), "alt_msl_m": repr(float(alt)),
+            "axes": "x east, y north, z up [m]; orientation body FLU -> ENU"})
+
+    def write_mavlink(
+        self, name: str, fields: dict, log_time_ns: int, endpoints: int | None = None
+    ) -> bool:
+        payload = {"name": name, "fields": fields, "endpoints": endpoints}
+        return self._write(TOPIC_MAVLINK, payload, log_time_ns, log_time_ns)
+
+    def write_truth(self, truth: dict, log_time_ns: int) -> bool:
+        publish = truth.get("t_mono_ns", log_time_ns)
+        return self._write(TOPIC_TRUTH, dict(truth), log_time_ns, publish)
+
+    def write_health(self, health: dict, log_time_ns: int) -> bool:
+        """``/nav/health``: {"status": ..., "flags": ..., "sources": ...}."""
+        return self._write(TOPIC_NAV_HEALTH, health, log_time_ns, log_time_ns)
+
+    def write_log(self, level: str, text: str, log_time_ns: int) -> bool:
+        return self._write(TOPIC_LOG, {"level": str(level), "text": str(text)}, log_time_ns,
+                           log_time_ns)
+
+
+
 # --- recorder ------------------------------------------------------------------------------
-class McapRecorder:
+class McapRecorder(ChannelEncoder):
     """Writes the channels above to ``NAME.mcap.tmp``; ``close()`` renames to ``NAME.mcap``."""
 
     def __init__(
@@ -580,8 +713,12 @@ class McapRecorder:
         max_duration_s: float | None = None,
         foxglove: bool = True,
         pose_origin: tuple[float, float, float] | None = None,
+        clock_anchor: tuple[int, int] | None = None,
+        io_hook=None,
     ) -> None:
-        """``flush_interval_s``: end the chunk once it spans this much log time (None: only
+        """``clock_anchor``: (wall_ns, mono_ns) read together; log and publish times are
+        ``mono + wall_ns - mono_ns`` (module doc; None: offset 0). ``io_hook``: called
+        before every file write. ``flush_interval_s``: end the chunk once it spans this much log time (None: only
         by ``chunk_size``). ``max_bytes`` / ``max_duration_s``: limits after which
         ``rotation_due`` turns true (this class only reports it; :class:`RotatingRecorder`
         acts on it). ``pose_origin``: (lat, lon, alt MSL) of ``/nav/pose``'s frame, default
@@ -615,8 +752,11 @@ class McapRecorder:
         self._file = None
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
+        self.io_hook = io_hook
         try:
             self._file = open(self.tmp_path, "wb")
+            if io_hook is not None:
+                self._file = _HookedFile(self._file, io_hook)
             self._writer = Writer(
                 self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression]
             )
@@ -633,6 +773,27 @@ class McapRecorder:
                 )
         except OSError as e:
             self._fail(e)
+        if clock_anchor is not None:
+            self.set_clock_anchor(*clock_anchor)
+
+    # -- the clock ----------------------------------------------------------------------
+    def set_clock_anchor(self, wall_ns: int, mono_ns: int, reason: str = "file opened") -> bool:
+        """Log time from now on = monotonic + ``wall_ns - mono_ns``; recorded as metadata
+        ``companion.clock`` (event "anchor"). Called once per file (``companion replay``
+        again at each segment's anchor)."""
+        self.clock_offset_ns = int(wall_ns) - int(mono_ns)
+        return self.write_metadata(CLOCK_METADATA, {
+            "event": "anchor", "wall_ns": str(int(wall_ns)), "mono_ns": str(int(mono_ns)),
+            "offset_ns": str(self.clock_offset_ns), "reason": reason,
+            "meaning": "log_time = publish_time clock = t_mono_ns + offset_ns (UTC ns)"})
+
+    def note_clock_step(self, wall_ns: int, mono_ns: int, step_ns: int) -> bool:
+        """A wall-clock step seen while this file is open: recorded (event "step"), not
+        applied (log time stays monotonic; the next file is anchored on the new clock)."""
+        return self.write_metadata(CLOCK_METADATA, {
+            "event": "step", "wall_ns": str(int(wall_ns)), "mono_ns": str(int(mono_ns)),
+            "step_ns": str(int(step_ns)), "offset_ns": str(self.clock_offset_ns),
+            "applied": "from the next file"})
 
     # -- failure ------------------------------------------------------------------------
     def _fail(self, exc: BaseException) -> None:
@@ -672,10 +833,11 @@ class McapRecorder:
                 return False
             try:
                 data = encode_json(payload) if encoder is None else encoder(payload)
+                off = self.clock_offset_ns
                 self._writer.add_message(
                     channel_id=self._channels[topic],
-                    log_time=int(log_time_ns),
-                    publish_time=int(publish_time_ns),
+                    log_time=int(log_time_ns) + off,
+                    publish_time=int(publish_time_ns) + off,
                     data=data,
                     sequence=self.counts[topic] & 0xFFFFFFFF,
                 )
@@ -738,84 +900,6 @@ class McapRecorder:
     def rotation_due(self) -> bool:
         """``max_bytes`` on disk or ``max_duration_s`` of log time reached."""
         return self.size_due or self.duration_due
-
-    def write_imu(self, sample, log_time_ns: int) -> bool:
-        return self._write(TOPIC_IMU, sample, log_time_ns, sample.t_mono_ns, encode_imu)
-
-    def write_mag(self, sample, log_time_ns: int) -> bool:
-        return self._write(TOPIC_MAG, sample, log_time_ns, sample.t_mono_ns, encode_mag)
-
-    def write_gps(self, fix, log_time_ns: int) -> bool:
-        """``/gps/fix``, and ``/gps/location`` when the fix has a finite position."""
-        ok = self._write(TOPIC_GPS, _fields_of(fix), log_time_ns, fix.t_mono_ns)
-        if ok and self.foxglove:
-            loc = gps_location_fix(fix)
-            if loc is not None:
-                self._write(TOPIC_GPS_LOCATION, loc, log_time_ns, fix.t_mono_ns)
-        return ok
-
-    @staticmethod
-    def state_payload(est) -> dict:
-        """The ``/nav/state`` message of an estimate (its fields + derived accuracies)."""
-        payload = _fields_of(est)
-        payload.update(h_acc_m=est.h_acc_m, v_acc_m=est.v_acc_m, s_acc_m_s=est.s_acc_m_s)
-        return payload
-
-    def write_encoded(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> bool:
-        """A payload already encoded (``companion replay`` copies or re-uses the bytes)."""
-        return self._write(topic, data, log_time_ns, publish_time_ns, _as_is)
-
-    def write_state(self, est, log_time_ns: int, encoded: bytes | None = None) -> bool:
-        """``/nav/state``, then ``/nav/location`` and ``/nav/pose`` (Foxglove).
-        ``encoded``: ``encode_json(state_payload(est))``, when the caller has it already."""
-        if encoded is None:
-            ok = self._write(TOPIC_NAV, self.state_payload(est), log_time_ns, est.t_mono_ns)
-        else:
-            ok = self._write(TOPIC_NAV, encoded, log_time_ns, est.t_mono_ns, _as_is)
-        if ok and self.foxglove:
-            loc = nav_location_fix(est)
-            if loc is not None:
-                self._write(TOPIC_NAV_LOCATION, loc, log_time_ns, est.t_mono_ns)
-                if self.pose_origin is None:
-                    alt = est.alt_msl_m if _finite(est.alt_msl_m) else 0.0
-                    self.pose_origin = (float(est.lat_deg), float(est.lon_deg), float(alt))
-                    self.write_pose_origin()
-                pose = nav_pose(est, self.pose_origin)
-                if pose is not None:
-                    self._write(TOPIC_NAV_POSE, pose, log_time_ns, est.t_mono_ns)
-        return ok
-
-    def write_no_state(self, log_time_ns: int, phase: str = "") -> bool:
-        """``/nav/none``: ``estimate()`` was computed and returned None."""
-        return self._write(TOPIC_NAV_NONE, {"phase": str(phase)}, log_time_ns, log_time_ns)
-
-    def write_pose_origin(self) -> bool:
-        """Metadata ``companion.pose_origin``: the geodetic origin of ``local_enu``."""
-        if self.pose_origin is None:
-            return False
-        lat, lon, alt = self.pose_origin
-        return self.write_metadata(POSE_ORIGIN_METADATA, {
-            "frame_id": POSE_FRAME_ID, "lat_deg": repr(float(lat)),
-            "lon_deg": repr(float(lon)), "alt_msl_m": repr(float(alt)),
-            "axes": "x east, y north, z up [m]; orientation body FLU -> ENU"})
-
-    def write_mavlink(
-        self, name: str, fields: dict, log_time_ns: int, endpoints: int | None = None
-    ) -> bool:
-        payload = {"name": name, "fields": fields, "endpoints": endpoints}
-        return self._write(TOPIC_MAVLINK, payload, log_time_ns, log_time_ns)
-
-    def write_truth(self, truth: dict, log_time_ns: int) -> bool:
-        publish = truth.get("t_mono_ns", log_time_ns)
-        return self._write(TOPIC_TRUTH, dict(truth), log_time_ns, publish)
-
-    def write_health(self, health: dict, log_time_ns: int) -> bool:
-        """``/nav/health``: {"status": ..., "flags": ..., "sources": ...}."""
-        return self._write(TOPIC_NAV_HEALTH, health, log_time_ns, log_time_ns)
-
-    def write_log(self, level: str, text: str, log_time_ns: int) -> bool:
-        return self._write(TOPIC_LOG, {"level": str(level), "text": str(text)}, log_time_ns,
-                           log_time_ns)
 
     def flush(self) -> bool:
         """End the current chunk and flush it to the OS (bounds the loss on power cut)."""
@@ -894,8 +978,12 @@ class RotatingRecorder:
         *,
         max_bytes: int | None = None,
         max_duration_s: float | None = None,
+        clock=None,
         **recorder_kwargs: Any,
     ) -> None:
+        """``clock``: a function giving (wall_ns, mono_ns) read together: each file is
+        anchored on it when opened (None: offset 0)."""
+        self.clock = clock
         self.directory = Path(directory)
         self.prefix = prefix
         self.max_bytes = max_bytes
@@ -916,10 +1004,16 @@ class RotatingRecorder:
         self.seq += 1
         rec = McapRecorder(self.path_for(self.seq), max_bytes=self.max_bytes,
                            max_duration_s=self.max_duration_s, pose_origin=pose_origin,
+                           clock_anchor=None if self.clock is None else self.clock(),
                            **self._kwargs)
         for name, data in metadata:
-            rec.write_metadata(name, data)
+            if name != CLOCK_METADATA:  # each file has its own anchor
+                rec.write_metadata(name, data)
         return rec
+
+    def note_clock_step(self, wall_ns: int, mono_ns: int, step_ns: int) -> bool:
+        with self._lock:
+            return self.current.note_clock_step(wall_ns, mono_ns, step_ns)
 
     def _rotate(self) -> None:
         old = self.current
