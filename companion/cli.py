@@ -18,6 +18,7 @@ from companion.config import (
     ConfigError,
     GpsConfig,
     ImuConfig,
+    LiveConfig,
     LogConfig,
     MavlinkConfig,
     SimConfig,
@@ -49,6 +50,14 @@ def _config_range(key: str, unit: str = ""):
 
     lo, hi = _RANGES[key]
     return argtypes.number(lo, hi, unit=unit)
+
+
+def _config_int(key: str):
+    """As ``_config_range``, for an integer key."""
+    from companion.config import _RANGES
+
+    lo, hi = _RANGES[key]
+    return argtypes.number(lo, hi, integer=True)
 
 
 def _imu_rate(text: str) -> float:
@@ -106,6 +115,12 @@ def _build_parser() -> argparse.ArgumentParser:
                         "tcp:HOST:PORT, tcpin:HOST:PORT, /dev/DEVICE,BAUD")
     d.add_argument("--log-dir", default="./logs", help="where the MCAP log goes (default ./logs)")
     d.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
+    d.add_argument("--log-queue", type=_config_int("log.queue_max_records"), default=None,
+                   metavar="RECORDS", help="records queued for the log's writer thread at most "
+                   "(log.queue_max_records, default 8192); beyond, records are dropped and counted")
+    d.add_argument("--live-port", type=_config_int("live.port"), default=0, metavar="PORT",
+                   help="serve a Foxglove WebSocket live view on 127.0.0.1:PORT (0: off, the "
+                        "default; needs the 'live' extra: pip install 'gps-ins-companion[live]')")
     d.add_argument("--seed", type=argtypes.seed, default=0, help="simulator random seed")
     d.add_argument("--profile", choices=("paper", "robust"), default="robust",
                    help="fusion profile (default robust)")
@@ -153,7 +168,9 @@ def _demo_config(args) -> Config:
         fusion=dataclasses.replace(base.fusion, profile=args.profile, gps_latency_s=0.0,
                                    declination_source="wmm" if args.wmm else "configured"),
         mavlink=dataclasses.replace(MavlinkConfig(), endpoints=args.endpoint or ["udpout:127.0.0.1:14550"]),
-        log=LogConfig(enabled=not args.no_log, dir=args.log_dir),
+        log=LogConfig(enabled=not args.no_log, dir=args.log_dir,
+                      **({} if args.log_queue is None else {"queue_max_records": args.log_queue})),
+        live=dataclasses.replace(LiveConfig(), port=args.live_port),
         sim=SimConfig(scenario=args.scenario, origin=origin, seed=args.seed, gps_rate_hz=args.gps_rate),
     )
 
@@ -261,6 +278,7 @@ def _run_daemon(cfg: Config, duration, sim=None, script=None) -> int:
     daemon = Daemon(cfg, sim_vehicle=sim, status_out=_print_status)
     if script is not None:
         script.nav_fault = daemon.inject_nav_fault
+        script.disk_stall = daemon.inject_disk_stall
         script.start()
     _install_signals(daemon)
     summary = daemon.run(duration_s=duration)

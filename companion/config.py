@@ -97,6 +97,16 @@ class LogConfig:
     dir: str = "/var/lib/gps-ins-companion/logs"
     max_bytes: int = 256 * 1024 * 1024  # a new file after this size
     max_duration_s: float = 3600.0  # or after this long
+    # records queued for the log's writer thread at most; beyond, new ones are dropped
+    # and counted (the navigation never waits for the disk): companion.sink
+    queue_max_records: int = 8192
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """The Foxglove WebSocket live view (``companion.live``; the optional extra ``live``)."""
+    port: int = 0  # 0: off; e.g. 8765 (Foxglove's default)
+    host: str = "127.0.0.1"  # no authentication: anyone reaching host:port sees the vehicle
 
 
 @dataclass(frozen=True)
@@ -116,6 +126,7 @@ class Config:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     log: LogConfig = field(default_factory=LogConfig)
     health: HealthConfig = field(default_factory=HealthConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
 
@@ -151,6 +162,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "sim.gps_rate_hz": (1.0, 10.0),
     "log.max_bytes": (1024 * 1024, 1 << 40),
     "log.max_duration_s": (10.0, 7 * 86400.0),
+    "log.queue_max_records": (16, 10_000_000),
+    "live.port": (0, 65535),
 }
 
 
@@ -268,6 +281,8 @@ def _check_semantics(cfg: Config) -> None:
         raise ConfigError("mavlink.system_id", f"expected 1..255 or \"auto\", got {sid!r}")
     if isinstance(sid, int) and not 1 <= sid <= 255:
         raise ConfigError("mavlink.system_id", f"{sid!r} is outside [1, 255]")
+    if cfg.live.port and not cfg.live.host.strip():
+        raise ConfigError("live.host", "expected an address to bind, e.g. \"127.0.0.1\"")
     if cfg.mavlink.require_signed and not cfg.mavlink.signing_key:
         raise ConfigError("mavlink.require_signed", "needs mavlink.signing_key")
 

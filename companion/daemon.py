@@ -59,6 +59,7 @@ class RunSummary:
     mag_samples: int = 0
     gps_fixes: int = 0
     dropped_samples: int = 0
+    log_dropped: int = 0  # records the log's queue dropped (disk too slow)
     sent: dict[str, int] = field(default_factory=dict)
     log_path: Path | None = None
     log_counts: dict[str, int] = field(default_factory=dict)
@@ -247,6 +248,7 @@ class Daemon:
         self.stop_event = threading.Event()
         self.reopen_requested = False  # SIGHUP: start a new log file from the loop
         self._nav_faults: collections.deque = collections.deque()  # test hook (demo --fault)
+        self.log_sink = None  # the log's SinkThread (companion.sink), once running
         # Sources append, the fusion loop pops: deque.append/popleft are atomic, and the
         # event wakes the loop (cleared before each drain, so no wake-up is lost). Cheaper
         # than queue.Queue's lock + condition per item at 1 kHz.
@@ -326,8 +328,37 @@ class Daemon:
         )
 
     def _make_recorder(self):
-        if not self.cfg.log.enabled:
+        """The sinks (``companion.sink``): the MCAP log and the live view, each on its own
+        thread behind a bounded queue; None when neither is configured."""
+        from companion.sink import Sinks, SinkThread
+
+        log_sink = live_sink = None
+        if self.cfg.log.enabled:
+            log_sink = SinkThread(self._make_log_file(), name="log-writer",
+                                  max_records=self.cfg.log.queue_max_records,
+                                  clock_ns=self.clock_ns)
+        if self.cfg.live.port:
+            from companion.live import LIVE_QUEUE_MAX_RECORDS, start_live
+
+            live = start_live(self.cfg.live, clock_anchor=self._clock_anchor())
+            if live is not None:
+                live_sink = SinkThread(live, name="live-view", max_records=LIVE_QUEUE_MAX_RECORDS,
+                                       gap_records=False, clock_ns=self.clock_ns)
+        self.log_sink = log_sink
+        if log_sink is None and live_sink is None:
             return None
+        return Sinks(log_sink, live_sink)
+
+    def _clock_anchor(self) -> tuple[int, int]:
+        """(wall, monotonic) read together: the log's UTC = monotonic + wall - monotonic."""
+        return time.time_ns(), self.clock_ns()
+
+    def _log_io_hook(self) -> None:
+        sink = self.log_sink
+        if sink is not None:
+            sink.io_hook()
+
+    def _make_log_file(self):
         from companion.recorder import RotatingRecorder
 
         lc = self.cfg.log
@@ -338,7 +369,8 @@ class Daemon:
             log.error("cannot create log directory %s: %s", d, exc)
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
         return RotatingRecorder(d, f"companion-{stamp}", max_bytes=lc.max_bytes,
-                                max_duration_s=lc.max_duration_s)
+                                max_duration_s=lc.max_duration_s, clock=self._clock_anchor,
+                                io_hook=self._log_io_hook)
 
     # -- plumbing -----------------------------------------------------------------------
     def _emit(self, sample) -> None:
@@ -407,6 +439,7 @@ class Daemon:
         links = self.links = EndpointHealth()
         s.endpoints = [ep.name for ep in bridge.endpoints]
         next_health = t_start
+        log_dropped_seen = 0  # the log queue's drop count at the last health check
         if self.calibration is None:
             log.warning("calibration missing: %s", self.calibration_error)
             bridge.health_event("calibration_missing", t_start)
@@ -527,16 +560,24 @@ class Daemon:
                 if now >= next_health:
                     next_health = now + HEALTH_PERIOD_NS
                     nav_health = getattr(nav, "health", None)
+                    wall_ns = time.time_ns()  # (only to notice a wall-clock step)
                     for event in health.check(
                         now,
                         mag_disturbed=bool(getattr(nav_health, "mag_disturbed", False)),
                         logging_ok=rec is None or not rec.failed,
                         filter_resets=nav.status.resets,
-                        wall_ns=time.time_ns(),  # (only to notice a wall-clock step)
+                        wall_ns=wall_ns,
                         mag_inconsistent=bool(getattr(nav_health, "mag_inconsistent", False)),
                         counters=nav_event_counters(nav_health),
+                        # dropping now, or dropped since the last check (a short stall)
+                        log_dropping=rec is not None and (
+                            rec.dropping or rec.dropped_total != log_dropped_seen),
                     ):
                         self._report_event(event, now, bridge, rec)
+                        if event == "clock_stepped" and rec is not None:  # noted, not applied
+                            rec.note_clock_step(wall_ns, now,
+                                                round(health.last_clock_step_s * 1e9))
+                    log_dropped_seen = 0 if rec is None else rec.dropped_total
                     for name, reason in links.update(bridge.endpoint_problems):
                         self._report_endpoint(name, reason, now, rec)
 
@@ -545,12 +586,13 @@ class Daemon:
 
                 if self.reopen_requested and rec is not None:
                     self.reopen_requested = False
-                    log.info("SIGHUP: log continues in %s", rec.reopen())
+                    rec.reopen()  # the writer thread closes this file, opens the next
 
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
                     if rec is not None:
-                        rec.write_health(self._health_record(nav, health, links), now)
+                        rec.write_health(self._health_record(nav, health, links,
+                                                             rec.dropped_total), now)
                         rec.flush()  # a quiet second still reaches the disk
                     line = self._status_line(now, t_start, last_est[0], nav, s, last_sent,
                                              None if score is None else score.last)
@@ -576,8 +618,10 @@ class Daemon:
             for ep in bridge.endpoints:
                 ep.close()
             if rec is not None:
+                s.log_dropped = rec.dropped_total
                 rec.write_log("info", self._summary_text(), self.clock_ns())  # the run's summary, in the log too
-                closed = rec.close()
+                closed = rec.close()  # drains the queue (bounded: companion.sink)
+            if rec is not None and closed is not None:
                 s.log_path = Path(closed["path"])
                 if closed["complete"]:
                     s.log_counts = dict(closed["counts"])
@@ -593,15 +637,18 @@ class Daemon:
         text = (f"summary: {s.duration_s:.1f} s, phase {s.nav_phase}, imu {s.imu_samples} "
                 f"({s.imu_rejected} not fused), mag {s.mag_samples}, gps {s.gps_fixes}, "
                 f"dropped {s.dropped_samples}; sent {sent}")
+        if s.log_dropped:
+            text += f"; log records dropped {s.log_dropped} (disk too slow)"
         for name, (reason, _) in s.endpoint_problems.items():
             text += f"; MAVLink endpoint {name} down: {reason}"
         return text
 
     @staticmethod
-    def _health_record(nav, health, links=None) -> dict:
+    def _health_record(nav, health, links=None, log_dropped: int = 0) -> dict:
         flags = getattr(nav, "health", None)
         sources = {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
-                   "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok}
+                   "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok,
+                   "log_dropped": int(log_dropped)}
         if links is not None:  # MAVLink endpoints: all working, else name -> why not
             sources["mavlink_ok"] = links.ok
             sources["mavlink_down"] = dict(links.problems)
@@ -642,6 +689,13 @@ class Daemon:
         log.info(text)
         if rec is not None:
             rec.write_log("info", text, now_ns)
+
+    def inject_disk_stall(self, seconds: float) -> None:
+        """Test hook (``demo --fault disk_stall@T+D``, from the fault thread): the log's
+        file writes block for ``seconds``, in its writer thread (``companion.sink``)."""
+        sink = self.log_sink
+        if sink is not None:
+            sink.stall_writes(seconds)
 
     def inject_nav_fault(self, kind: str) -> None:
         """Test hook (``demo --fault yaw_error_90@T``, from the fault thread): the fusion

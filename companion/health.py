@@ -21,7 +21,7 @@ class HealthMonitor:
     (``mavlink_bridge.link.HEALTH_TEXTS``): ``imu_lost``/``imu_regained``,
     ``gps_lost``/``gps_regained``, ``magnetic_disturbance``, ``logging_stopped``,
     ``filter_reset``, ``yaw_reset_gps``/``yaw_reset_mag``, ``mag_inconsistent``,
-    ``clock_stepped``."""
+    ``clock_stepped``, ``log_dropping`` (the log's queue is full: records dropped)."""
 
     def __init__(self, imu_stale_s: float, gps_stale_s: float, t_start_ns: int,
                  clock_step_s: float = CLOCK_STEP_S):
@@ -40,6 +40,7 @@ class HealthMonitor:
         self.mag_disturbed = False
         self.mag_inconsistent = False  # the magnetometer's heading disagrees with GPS's
         self.logging_ok = True
+        self.log_dropping = False
         self.events: dict[str, int] = {}  # event key -> times raised
 
     def on_imu(self, t_recv_ns: int) -> None:
@@ -52,7 +53,8 @@ class HealthMonitor:
     def check(self, now_ns: int, *, mag_disturbed: bool = False, logging_ok: bool = True,
               filter_resets: int = 0, wall_ns: int | None = None,
               mag_inconsistent: bool = False,
-              counters: dict[str, int] | None = None) -> list[str]:
+              counters: dict[str, int] | None = None,
+              log_dropping: bool = False) -> list[str]:
         """Events raised since the last check, in a stable order. A source that never
         delivered is reported lost once its staleness limit has passed since start.
         ``wall_ns``: the wall clock (``time.time_ns()``) read together with ``now_ns``
@@ -77,6 +79,9 @@ class HealthMonitor:
         self.mag_disturbed = mag_disturbed
         if not logging_ok and self.logging_ok:
             out.append("logging_stopped")
+        if log_dropping and not self.log_dropping:  # each stall once, when it starts
+            out.append("log_dropping")
+        self.log_dropping = log_dropping
         if mag_inconsistent and not self.mag_inconsistent:
             out.append("mag_inconsistent")
         self.mag_inconsistent = mag_inconsistent
@@ -106,6 +111,8 @@ class HealthMonitor:
             parts.append("mag=INCONSISTENT")
         if not self.logging_ok:
             parts.append("log=STOPPED")
+        elif self.log_dropping:
+            parts.append("log=DROPPING")
         return " ".join(parts)
 
 

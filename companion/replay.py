@@ -19,7 +19,9 @@ The configuration is the recorded one (MCAP metadata ``companion.config``), or
 ``--config FILE``; ``--profile`` overrides the fusion profile. With the recorded profile
 and configuration, every replayed ``/nav/state`` payload must equal the recorded one
 byte for byte: the report says whether it did. The output is deterministic: the same
-inputs and configuration give the same bytes (no wall-clock time anywhere in the file).
+inputs and configuration give the same bytes (no wall-clock time read). Log and publish
+times are the recorded ones: the output is anchored on the recorded ``companion.clock``
+anchor (UTC = monotonic + offset), each segment of a rotated run on its own.
 
 A truncated or unclosed log (``.mcap.tmp``) replays what it has: every whole chunk.
 Several files (the segments of a rotated run, in order) replay as one run.
@@ -54,6 +56,7 @@ from companion.recorder import (
     TOPIC_NAV,
     TOPIC_NAV_NONE,
     TOPIC_TRUTH,
+    CLOCK_METADATA,
     McapRecorder,
     encode_imu,
     encode_json,
@@ -275,6 +278,10 @@ def replay(
     recorded_json: str | None = None
     nav = feed = rec = None
     calibration = None  # the recorded installation calibration (metadata), if any
+    # the recorded clock anchor (metadata companion.clock): the output is anchored the same
+    # way, so it has the recorded log and publish times (UTC); 0 for logs before anchors
+    anchor: tuple[int, int] | None = None
+    off = 0  # recorded log_time - monotonic
 
     def start() -> None:
         nonlocal nav, feed, rec
@@ -294,7 +301,7 @@ def replay(
         nav = make_navigator(cfg)
         feed = NavigatorFeed.for_config(
             nav, sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), calibration), cfg)
-        rec = McapRecorder(out_final)
+        rec = McapRecorder(out_final, clock_anchor=anchor)
         if rec.failed:
             raise ReplayError(f"{out_final}: {rec.failure_reason}")
         from companion import __version__
@@ -311,6 +318,12 @@ def replay(
     try:
         for kind, payload in _records(logs, report):
             if kind == "metadata":
+                if payload.name == CLOCK_METADATA and payload.metadata.get("event") == "anchor":
+                    md = payload.metadata
+                    anchor = (int(md["wall_ns"]), int(md["mono_ns"]))
+                    off = anchor[0] - anchor[1]
+                    if rec is not None and rec.clock_offset_ns != off:  # a later segment's
+                        rec.set_clock_anchor(*anchor, reason=md.get("reason", "segment"))
                 if payload.name == CALIBRATION_METADATA and nav is None:
                     text = payload.metadata.get("calibration_json", "")
                     calibration = CalibrationSet.from_dict(json.loads(text)) if text else None
@@ -323,6 +336,7 @@ def replay(
                             raise ReplayError(f"recorded config unreadable: {e}") from e
                 continue
             topic, msg = payload
+            lt = msg.log_time - off  # the monotonic receive time
             if topic not in _REBUILD and topic not in (TOPIC_NAV, TOPIC_NAV_NONE,
                                                        TOPIC_TRUTH):
                 continue
@@ -341,11 +355,11 @@ def replay(
                 # Encoded once, by the recorder's own encoder, checked against the
                 # recorded bytes and written as they are.
                 if topic == TOPIC_GPS:
-                    ok = rec.write_gps(item, msg.log_time)  # (+ the derived /gps/location)
+                    ok = rec.write_gps(item, lt)  # (+ the derived /gps/location)
                     data = _reencode(topic, item)
                 else:
                     data = (encode_imu if topic == TOPIC_IMU else encode_mag)(item)
-                    ok = rec.write_encoded(topic, data, msg.log_time, item.t_mono_ns)
+                    ok = rec.write_encoded(topic, data, lt, item.t_mono_ns)
                 if not ok:  # pragma: no cover - writer refused
                     report.undecodable += 1
                 if data != msg.data:
@@ -359,7 +373,7 @@ def replay(
                 if recorded.get("profile") == GPS_ONLY_PROFILE:
                     # IMU lost live: the daemon did not call estimate() but passed the GPS
                     # through; copied as recorded (IMU health is not in the log).
-                    rec.write_state(state_from_json(recorded), msg.log_time)
+                    rec.write_state(state_from_json(recorded), lt)
                     report.states_passthrough += 1
                     report.states_written += 1
                     report.states_equal += 1
@@ -373,7 +387,7 @@ def replay(
                                                    f"(log_time {msg.log_time}): replayed None")
                     continue
                 data = encode_json(McapRecorder.state_payload(est))
-                rec.write_state(est, msg.log_time, encoded=data)
+                rec.write_state(est, lt, encoded=data)
                 report.states_written += 1
                 if data == msg.data:
                     report.states_equal += 1
@@ -387,14 +401,14 @@ def replay(
                 report.nones_recorded += 1
                 est = nav.estimate()
                 if est is None:
-                    rec.write_no_state(msg.log_time, nav.status.phase)
+                    rec.write_no_state(lt, nav.status.phase)
                 else:
                     report.nones_different += 1
                     if report.first_difference is None:
                         report.first_difference = (f"/nav/none (log_time {msg.log_time}): "
                                                    "replayed an estimate")
             else:  # /sim/truth, copied as recorded (the bytes, not decoded)
-                rec.write_encoded(TOPIC_TRUTH, msg.data, msg.log_time, msg.publish_time)
+                rec.write_encoded(TOPIC_TRUTH, msg.data, lt, msg.publish_time - off)
         if nav is None:
             start()  # no message at all: an empty output, still a valid MCAP
     finally:

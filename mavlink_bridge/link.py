@@ -695,6 +695,7 @@ HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "yaw_reset_mag": ("yaw reset from magnetometer", MavSeverity.WARNING),
     "mag_inconsistent": ("magnetometer heading disagrees with GPS: not used", MavSeverity.WARNING),
     "clock_stepped": ("system clock stepped; timing is monotonic", MavSeverity.WARNING),
+    "log_dropping": ("log dropping records: disk too slow", MavSeverity.WARNING),
 }
 
 _OPPOSITE_EVENTS = {"gps_lost": "gps_regained", "gps_regained": "gps_lost",

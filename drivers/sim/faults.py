@@ -18,6 +18,11 @@ the daemon rotates the navigator's attitude about the vertical by 90 or 180 degr
 (its covariance untouched: a corrupted state the filter does not know about), to test
 that every estimate recovers from its own wrong state (``NAV_FAULTS``).
 
+``disk_stall@START+DUR``: a hook on the daemon, not the vehicle: the log's file writes
+block for DUR seconds in its writer thread, as a slow SD card's do (``companion.sink``;
+the daemon sets ``FaultScript.disk_stall``). Navigation and MAVLink must not notice; the
+log drops what its queue cannot hold and says so.
+
 ``gps_baud@START+DUR``: the receiver's UART is reconfigured from its rate to another
 (``GPS_BAUD_FAULT_TO``: 9600 -> 38400; a receiver already at 38400 goes to 9600) and back
 at the end. A reader at a fixed rate sees framing garbage meanwhile; one in auto-baud mode
@@ -93,8 +98,9 @@ def _set_mag_offset(bus, offset_ut) -> None:
         bus.mag.fault_hard_iron_ut = np.asarray(offset_ut, dtype=float)
 
 
+DAEMON_FAULTS = ("disk_stall",)  # hooks on the daemon itself, given the duration
 FAULT_KINDS = ("gps_unplug", "gps_garbage", "gps_freeze", "gps_jump", "gps_baud", "i2c_eio",
-               "imu_unresponsive", "imu_saturate", "mag_hard_iron", *NAV_FAULTS)
+               "imu_unresponsive", "imu_saturate", "mag_hard_iron", *NAV_FAULTS, *DAEMON_FAULTS)
 _SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)@(?P<start>\d+(\.\d+)?)(\+(?P<dur>\d+(\.\d+)?))?$")
 
 
@@ -117,17 +123,24 @@ class FaultScript:
     """Applies faults at their times on the vehicle's clock, from one background thread."""
 
     def __init__(self, vehicle, faults: list[Fault], sleep: Callable[[float], None] | None = None,
-                 nav_fault: Callable[[str], None] | None = None):
-        """``nav_fault(kind)`` applies a ``NAV_FAULTS`` kind (the daemon's hook; set it
-        before ``start``, or faults of those kinds are skipped)."""
+                 nav_fault: Callable[[str], None] | None = None,
+                 disk_stall: Callable[[float], None] | None = None):
+        """``nav_fault(kind)`` applies a ``NAV_FAULTS`` kind, ``disk_stall(seconds)`` a
+        ``disk_stall`` (the daemon's hooks; set them before ``start``, or faults of those
+        kinds are skipped)."""
         self.vehicle = vehicle
         self.nav_fault = nav_fault
+        self.disk_stall = disk_stall
         self.applied: list[tuple[str, str]] = []  # (kind, "apply"|"undo") in order
         actions = _faults(vehicle)
         steps = []
         for f in faults:
             if f.kind in NAV_FAULTS:
                 steps.append((f.start_s, f.kind, "apply", lambda k=f.kind: self._nav(k)))
+                continue
+            if f.kind == "disk_stall":  # one call: the hook blocks the writes for DUR
+                steps.append((f.start_s, f.kind, "apply",
+                              lambda d=f.duration_s: self._disk_stall(d)))
                 continue
             apply, undo = actions[f.kind]
             steps.append((f.start_s, f.kind, "apply", apply))
@@ -140,6 +153,10 @@ class FaultScript:
     def _nav(self, kind: str) -> None:
         if self.nav_fault is not None:
             self.nav_fault(kind)
+
+    def _disk_stall(self, seconds: float) -> None:
+        if self.disk_stall is not None:
+            self.disk_stall(seconds)
 
     def start(self) -> None:
         if self._steps:
