@@ -224,3 +224,29 @@ def test_gps_only_states_copied_and_flagged_imu_not_fed(tmp_path):
         assert rep.not_fused == 1 and rep.fed["/imu/raw"] == 0
     assert [m.data for m in by_topic(tmp_path / "gpsonly-replayed.mcap")["/nav/state"]] == \
            [m.data for m in by_topic(log)["/nav/state"]]
+
+
+def test_log_time_is_utc_and_replay_keeps_every_recorded_time(demo_log, tmp_path):
+    """Log and publish times are UTC ns (issue 13 item 4) on the recorded anchor
+    (``companion.clock``); the payloads keep the monotonic ``t_mono_ns``; the replay has
+    the recorded log and publish times on every channel it writes, Foxglove ones too."""
+    import time
+
+    with open(demo_log, "rb") as f:
+        clock = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "companion.clock"]
+    assert [c["event"] for c in clock] == ["anchor"]
+    off = int(clock[0]["offset_ns"])
+    assert off == int(clock[0]["wall_ns"]) - int(clock[0]["mono_ns"])
+    live = by_topic(demo_log)
+    for m in live["/imu/raw"] + live["/nav/state"]:
+        assert m.publish_time == json.loads(m.data)["t_mono_ns"] + off
+    assert abs(live["/imu/raw"][0].log_time / 1e9 - time.time()) < 3600  # today, not 1970
+    pose = json.loads(live["/nav/pose"][0].data)["timestamp"]
+    assert pose["sec"] * 10**9 + pose["nsec"] == live["/nav/pose"][0].publish_time
+    out = tmp_path / "replayed.mcap"
+    replay(demo_log, out)
+    again = by_topic(out)
+    for topic in ("/imu/raw", "/mag/raw", "/gps/fix", "/gps/location", "/nav/state",
+                  "/nav/location", "/nav/pose", "/nav/none", "/sim/truth"):
+        assert [(m.log_time, m.publish_time, m.data) for m in again.get(topic, [])] == \
+               [(m.log_time, m.publish_time, m.data) for m in live.get(topic, [])], topic
