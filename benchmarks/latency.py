@@ -106,8 +106,9 @@ class Listener:
 def read_log(path: Path) -> tuple[dict, dict, list, list]:
     """(ATTITUDE by time_boot_ms, GPS_INPUT by (week, week_ms)) -> tick ns, and the
     /nav/state records as sorted (log_time, publish_time, roll_rad)."""
-    from companion.logtools import iter_messages_robust
+    from companion.logtools import clock_offset_ns, iter_messages_robust
 
+    off = clock_offset_ns(path)  # log times are UTC: back to the monotonic clock
     att: dict[int, int] = {}
     gin: dict[tuple[int, int], int] = {}
     nav: list[tuple[int, int, float]] = []
@@ -116,13 +117,14 @@ def read_log(path: Path) -> tuple[dict, dict, list, list]:
             d = json.loads(msg.data)
             f = d.get("fields", {})
             if d.get("name") == "ATTITUDE":
-                att.setdefault(int(f["time_boot_ms"]), msg.log_time)
+                att.setdefault(int(f["time_boot_ms"]), msg.log_time - off)
             elif d.get("name") == "GPS_INPUT":
-                gin.setdefault((int(f["time_week"]), int(f["time_week_ms"])), msg.log_time)
+                gin.setdefault((int(f["time_week"]), int(f["time_week_ms"])), msg.log_time - off)
         elif ch.topic == "/nav/state":
             d = json.loads(msg.data)
             roll = d.get("roll_rad")
-            nav.append((msg.log_time, msg.publish_time, float(roll) if roll is not None else math.nan))
+            nav.append((msg.log_time - off, msg.publish_time - off,
+                        float(roll) if roll is not None else math.nan))
     nav.sort()
     return att, gin, nav, [n[0] for n in nav]
 

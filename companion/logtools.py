@@ -123,6 +123,23 @@ def iter_messages_robust(
                     yield ch, record
 
 
+CLOCK_METADATA = "companion.clock"  # (companion.recorder writes it; here to read it)
+
+
+def clock_offset_ns(path: Path) -> int:
+    """``log_time - monotonic`` of a log: the ``offset_ns`` of its first ``companion.clock``
+    anchor (UTC log time, README "Log time"), 0 for a log without one (monotonic log
+    time). Read sequentially: works on truncated logs; the anchor is near the start."""
+    with open(path, "rb") as f:
+        for record in walk_records(f, WalkResult()):
+            if isinstance(record, Metadata) and record.name == CLOCK_METADATA \
+                    and record.metadata.get("event") == "anchor":
+                return int(record.metadata["offset_ns"])
+            if isinstance(record, Message):  # the anchor comes before any message
+                return 0
+    return 0
+
+
 # --- salvage -------------------------------------------------------------------------------
 @dataclass
 class SalvageReport:

@@ -197,7 +197,7 @@ def test_saturation_is_flagged_in_the_samples(fault_run):
 
 
 def _log_to_listener(run):
-    """daemon log time (ns, its monotonic clock) -> listener time (s), from the GPS_INPUT
+    """daemon log time (ns, UTC on the monotonic clock) -> listener time (s), from the GPS_INPUT
     messages both on the wire and in ``/mavlink/out`` (matched by ``time_usec``)."""
     wire = {m.time_usec: t for t, m in run["msgs"] if m.get_type() == "GPS_INPUT"}
     offsets = [wire[d["fields"]["time_usec"]] - lt / 1e9 for lt, d in run["log"]["/mavlink/out"]
