@@ -233,7 +233,8 @@ def _print_summary(s) -> None:
     print("--- summary ---")
     print(f"ran {s.duration_s:.1f} s; navigator phase at end: {s.nav_phase}")
     print(f"samples: imu {s.imu_samples} ({s.imu_rejected} flagged saturated/stuck, not fused), "
-          f"mag {s.mag_samples}, gps fixes {s.gps_fixes}, dropped {s.dropped_samples}")
+          f"mag {s.mag_samples}, gps fixes {s.gps_fixes}, dropped {s.dropped_samples}"
+          + (f"; log records dropped {s.log_dropped} (disk too slow)" if s.log_dropped else ""))
     if s.duration_s > 0:
         rates = ", ".join(f"{k} {v} ({v / s.duration_s:.1f} Hz)" for k, v in sorted(s.sent.items()))
         print(f"MAVLink sent: {rates or 'nothing (no endpoint reached)'}")

@@ -4,7 +4,9 @@ Threads: one per sensor source (the driver's own ``run`` loop) pushing typed sam
 one queue (the IMU driver: one list per FIFO read); the fusion loop (the caller's thread)
 drains it in arrival order, feeds the navigator (``NavigatorFeed``: IMU samples integrated
 to ``fusion.update_rate_hz``), ticks the bridge, then records everything (in the order fed,
-so replay makes the same calls). The IMU driver
+so replay makes the same calls): recording only queues each record for the log's writer
+thread and the live view's (``companion.sink``), so the loop never waits for the disk or
+a viewer. The IMU driver
 reads its FIFO just after each group's last sample, so the estimate sent is at most about
 a read's margin older than the newest sample; a message carrying the estimate that falls
 due between reads waits for the next one (``HOLD_FOR_IMU_MAX_NS``) rather than going out

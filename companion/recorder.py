@@ -35,7 +35,8 @@ file opens in Foxglove and in any MCAP reader without custom decoders.
   ``foxglove=False`` leaves them out.
 * Rotation: :class:`RotatingRecorder` starts ``PREFIX-0001.mcap``, ``PREFIX-0002.mcap``...
   when a file reaches ``max_bytes`` on disk or spans ``max_duration_s`` of log time, or on
-  ``reopen()`` (SIGHUP); the metadata is written again at the start of every file.
+  ``reopen()`` (SIGHUP); the metadata is written again at the start of every file, and
+  each file gets its own clock anchor (``RotatingRecorder(clock=)``).
 * Nothing in the file depends on the wall clock except through the anchor the caller
   gives: the same calls with the same anchor give the same bytes.
 * ``io_hook``: called (no arguments) before every write to the file, from the writing
