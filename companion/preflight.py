@@ -129,7 +129,7 @@ class Preflight:
     def run(self) -> list[CheckItem]:
         self._add(OK, "config", f"{self.config_path} (version {self.cfg.version})")
         for check in (self.check_imu, self.check_gps, self.check_endpoints, self.check_log_dir,
-                      self.check_calibration, self.check_signing):
+                      self.check_calibration, self.check_signing, self.check_live):
             try:
                 check()
             except ConfigError as exc:
@@ -303,6 +303,30 @@ class Preflight:
                                               "will stop when it is full)")
         else:
             self._add(OK, "log.dir", text)
+
+    # -- live view -----------------------------------------------------------------------
+    def check_live(self) -> None:
+        """``[live]``: foxglove-sdk importable and ``host:port`` bindable (companion.live)."""
+        lc = self.cfg.live
+        if not lc.port:
+            self._add(SKIP, "live.port", "live view off (live.port = 0)")
+            return
+        import importlib.util
+        import socket
+
+        if importlib.util.find_spec("foxglove") is None:
+            raise ConfigError("live.port", "the foxglove-sdk package is not installed "
+                                           "(pip install 'gps-ins-companion[live]')")
+        try:
+            with socket.create_server((lc.host, lc.port)):
+                pass
+        except OSError as exc:
+            raise ConfigError("live.port", f"cannot listen on {lc.host}:{lc.port}: "
+                                           f"{_oserr(exc)}") from None
+        exposed = "" if lc.host in ("127.0.0.1", "::1", "localhost") else \
+            " (reachable from the network: no authentication)"
+        self._add(WARN if exposed else OK, "live.port",
+                  f"ws://{lc.host}:{lc.port} can listen{exposed}")
 
     # -- calibration ---------------------------------------------------------------------
     def check_calibration(self) -> None:

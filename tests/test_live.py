@@ -202,3 +202,28 @@ def test_demo_live_port_is_range_checked():
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "--live-port" in r.stderr
     assert sys.executable
+
+
+def test_run_check_probes_the_live_port():
+    import dataclasses
+
+    from companion.config import LiveConfig
+    from companion.preflight import FAIL, OK, SKIP, WARN, Preflight
+
+    def check(live):
+        pf = Preflight(dataclasses.replace(Config(), live=live), "cfg.toml")
+        try:
+            pf.check_live()
+        except ConfigError as exc:
+            return FAIL, exc.key, exc.reason
+        (item,) = pf.items
+        return item.status, item.key, item.text
+
+    assert check(LiveConfig())[:2] == (SKIP, "live.port")
+    port = free_tcp_port()
+    assert check(LiveConfig(port=port))[:2] == (OK, "live.port")
+    status, _, text = check(LiveConfig(port=port, host="0.0.0.0"))
+    assert status == WARN and "no authentication" in text
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        status, key, reason = check(LiveConfig(port=busy.getsockname()[1]))
+    assert (status, key) == (FAIL, "live.port") and "cannot listen" in reason
