@@ -297,7 +297,9 @@ def replay(
         report.profile = cfg.fusion.profile
         report.recorded_profile = recorded_cfg.fusion.profile if recorded_cfg else None
         used_json = _config_json(cfg)
-        report.config_changed = recorded_json is None or used_json != recorded_json
+        # compared as parsed (defaults filled in): a log from before a config key existed
+        # (e.g. [live]) is not "changed" because its JSON lacks the key
+        report.config_changed = recorded_cfg is None or used_json != _config_json(recorded_cfg)
         nav = make_navigator(cfg)
         feed = NavigatorFeed.for_config(
             nav, sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), calibration), cfg)

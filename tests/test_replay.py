@@ -250,3 +250,29 @@ def test_log_time_is_utc_and_replay_keeps_every_recorded_time(demo_log, tmp_path
                   "/nav/location", "/nav/pose", "/nav/none", "/sim/truth"):
         assert [(m.log_time, m.publish_time, m.data) for m in again.get(topic, [])] == \
                [(m.log_time, m.publish_time, m.data) for m in live.get(topic, [])], topic
+
+
+def test_a_log_from_before_the_live_and_queue_keys_is_still_comparable(demo_log, tmp_path):
+    """A recorded config without keys added since ([live], log.queue_max_records) parses
+    with their defaults and is the config in force: replay --check still passes."""
+    from companion.recorder import McapRecorder
+
+    old = tmp_path / "old.mcap"
+    rec = McapRecorder(old)  # no clock anchor: monotonic times, as such a log had
+    with open(demo_log, "rb") as f:
+        r = make_reader(f)
+        md = [(x.name, dict(x.metadata)) for x in r.iter_metadata()]
+    for name, data in md:
+        if name == "companion.config":
+            cfg = json.loads(data["config_json"])
+            cfg.pop("live")
+            cfg["log"].pop("queue_max_records")
+            data = dict(data, config_json=json.dumps(cfg, sort_keys=True))
+        if name != "companion.clock":
+            rec.write_metadata(name, data)
+    for ch, m in iter_messages_robust(demo_log):
+        rec.write_encoded(ch.topic, m.data, m.log_time, m.publish_time)
+    rec.close()
+    rep = replay(old, tmp_path / "out.mcap")
+    assert rep.config_source == "recorded" and not rep.config_changed and rep.comparable
+    assert rep.identical
