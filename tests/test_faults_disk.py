@@ -116,3 +116,29 @@ def test_log_is_whole_continues_after_the_stall_and_accounts_for_the_gap(stall_r
     imu = [lt for topic, lt, _ in msgs if topic == "/imu/raw"]
     assert all(b >= a for a, b in zip(imu, imu[1:]))
     assert abs(imu[-1] / 1e9 - time.time()) < 600
+
+
+def test_sigterm_while_the_disk_is_stuck_exits_within_the_close_bound(tmp_path):
+    """SIGTERM during a stall that outlasts it: the daemon drains for at most
+    SINK_CLOSE_TIMEOUT_S, exits, and leaves the ``.mcap.tmp`` whose whole chunks
+    (everything before the stall) salvage reads."""
+    from companion.logtools import salvage
+    from companion.sink import SINK_CLOSE_TIMEOUT_S
+
+    port = free_udp_port()
+    proc = subprocess.Popen(
+        companion_cmd("demo", "--duration", "600", "--endpoint", f"udpout:127.0.0.1:{port}",
+                      "--log-dir", str(tmp_path), "--fault", "disk_stall@4+120"),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(8.0)
+    assert proc.poll() is None, proc.stderr.read()
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    took = time.monotonic() - t0
+    assert proc.returncode == 0, err
+    assert took < SINK_CLOSE_TIMEOUT_S + 5.0, took
+    assert "not closed within" in err
+    (tmp,) = tmp_path.glob("*.mcap.tmp")
+    rep = salvage(tmp, tmp_path / "rescued.mcap")
+    assert rep.messages.get("/imu/raw", 0) > 100 * 2  # the seconds before the stall
