@@ -593,8 +593,10 @@ class Daemon:
                 if now >= next_status:
                     next_status += STATUS_PERIOD_NS
                     if rec is not None:
-                        rec.write_health(self._health_record(nav, health, links,
-                                                             rec.dropped_total), now)
+                        hrec = self._health_record(nav, health, links, rec.dropped_total)
+                        if rec.live is not None:
+                            hrec["sources"]["live_dropped"] = rec.live.dropped_total
+                        rec.write_health(hrec, now)
                         rec.flush()  # a quiet second still reaches the disk
                     line = self._status_line(now, t_start, last_est[0], nav, s, last_sent,
                                              None if score is None else score.last)

@@ -293,6 +293,8 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
                 "status": {"type": "object", "description": "fusion.navigator.NavStatus fields"},
                 "flags": {"type": ["object", "null"], "description": "RobustHealth fields, null for paper"},
                 "sources": {"type": "object", "description": "imu_ok, gps_ok, mag_disturbed, logging_ok, "
+                            "log_dropped (records the log's queue dropped: disk too slow), "
+                            "live_dropped (the live view's, with it on), "
                             "mavlink_ok, mavlink_down (endpoint name -> why it is down)"},
             },
         ),

@@ -158,6 +158,8 @@ def test_messages_decode_with_utc_log_time(live_run):
     lt = [t for t, _ in msgs["/imu/raw"]]
     assert all(b >= a for a, b in zip(lt, lt[1:]))
     assert abs(lt[-1] / 1e9 - time.time()) < 600  # UTC ns, as in the log
+    sources = msgs["/nav/health"][-1][1]["sources"]
+    assert sources["log_dropped"] == 0 and isinstance(sources["live_dropped"], int)
 
 
 def test_a_dead_viewer_never_slows_navigation(live_run):
