@@ -52,6 +52,7 @@ from companion.logtools import WalkResult, run_subcommand, walk_records
 from companion.recorder import (
     TOPIC_GPS,
     TOPIC_IMU,
+    TOPIC_LOG,
     TOPIC_MAG,
     TOPIC_NAV,
     TOPIC_NAV_NONE,
@@ -74,6 +75,7 @@ from fusion.calibration_fit import CalibrationSet
 from fusion.frames import mounting_matrix
 
 REPLAY_METADATA = "companion.replay"
+GAP_MARK = b" records dropped between "  # companion.sink's gap /log record
 RAW_TOPICS = (TOPIC_IMU, TOPIC_MAG, TOPIC_GPS)
 PROFILES = ("paper", "robust")
 
@@ -105,6 +107,9 @@ class ReplayReport:
     undecodable: int = 0  # raw/state records whose JSON could not be rebuilt (skipped)
     complete: bool = True  # every input had its footer
     stop_reasons: list[str] = field(default_factory=list)  # why a truncated input ended
+    # "N records dropped between ..." /log records: the live log's queue overflowed
+    # (companion.sink), samples are missing and states after it need not match
+    log_gaps: list[str] = field(default_factory=list)
 
     @property
     def comparable(self) -> bool:
@@ -128,6 +133,8 @@ class ReplayReport:
         out.append("fed: " + ", ".join(f"{t} {self.fed.get(t, 0)}" for t in RAW_TOPICS)
                    + (f" ({self.not_fused} IMU samples not fused: flagged)"
                       if self.not_fused else ""))
+        for gap in self.log_gaps:
+            out.append(f"log gap (states after it need not match): {gap}")
         if self.states_passthrough:
             out.append(f"{self.states_passthrough} gps-only states (IMU lost live) copied")
         out.append(f"states: {self.states_written} written at {self.states_recorded} recorded "
@@ -341,6 +348,11 @@ def replay(
             lt = msg.log_time - off  # the monotonic receive time
             if topic not in _REBUILD and topic not in (TOPIC_NAV, TOPIC_NAV_NONE,
                                                        TOPIC_TRUTH):
+                if topic == TOPIC_LOG and GAP_MARK in msg.data:
+                    try:
+                        report.log_gaps.append(json.loads(msg.data)["text"])
+                    except (ValueError, KeyError, TypeError):
+                        report.log_gaps.append("(unreadable)")
                 continue
             if nav is None:
                 start()

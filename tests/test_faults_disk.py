@@ -142,3 +142,13 @@ def test_sigterm_while_the_disk_is_stuck_exits_within_the_close_bound(tmp_path):
     (tmp,) = tmp_path.glob("*.mcap.tmp")
     rep = salvage(tmp, tmp_path / "rescued.mcap")
     assert rep.messages.get("/imu/raw", 0) > 100 * 2  # the seconds before the stall
+
+
+def test_replay_of_the_stalled_log_says_where_the_gap_is(stall_run):
+    from companion.replay import replay
+
+    (path,) = stall_run["paths"]
+    rep = replay(path, path.with_name("replayed.mcap"))
+    assert len(rep.log_gaps) == 1 and "records dropped between" in rep.log_gaps[0]
+    assert any(line.startswith("log gap") for line in rep.lines())
+    assert rep.complete and rep.states_written > 50
