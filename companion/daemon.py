@@ -251,6 +251,7 @@ class Daemon:
         self.reopen_requested = False  # SIGHUP: start a new log file from the loop
         self._nav_faults: collections.deque = collections.deque()  # test hook (demo --fault)
         self.log_sink = None  # the log's SinkThread (companion.sink), once running
+        self.live_problem: str | None = None  # why the configured live view is not running
         # Sources append, the fusion loop pops: deque.append/popleft are atomic, and the
         # event wakes the loop (cleared before each drain, so no wake-up is lost). Cheaper
         # than queue.Queue's lock + condition per item at 1 kHz.
@@ -340,10 +341,14 @@ class Daemon:
                                   max_records=self.cfg.log.queue_max_records,
                                   clock_ns=self.clock_ns)
         if self.cfg.live.port:
-            from companion.live import LIVE_QUEUE_MAX_RECORDS, start_live
+            from companion.live import LIVE_QUEUE_MAX_RECORDS, LiveUnavailable, start_live
 
-            live = start_live(self.cfg.live, clock_anchor=self._clock_anchor())
-            if live is not None:
+            try:
+                live = start_live(self.cfg.live, clock_anchor=self._clock_anchor())
+            except LiveUnavailable as exc:  # navigation never depends on it
+                self.live_problem = f"live view off: {exc}"
+                log.error("%s", self.live_problem)
+            else:
                 live_sink = SinkThread(live, name="live-view", max_records=LIVE_QUEUE_MAX_RECORDS,
                                        gap_records=False, clock_ns=self.clock_ns)
         self.log_sink = log_sink
@@ -420,6 +425,8 @@ class Daemon:
                 "missing_reason": self.calibration_error or "",
             })
         self.summary.log_path = rec.final_path if rec is not None else None
+        if rec is not None and self.live_problem:
+            rec.write_log("error", self.live_problem, self.clock_ns())
 
         t_start = self.clock_ns()
         t_end = None if duration_s is None else t_start + int(duration_s * 1e9)

@@ -36,6 +36,10 @@ LIVE_CLIENT_BACKLOG = 1024  # messages the SDK buffers per client (oldest droppe
 LIVE_SERVER_NAME = "gps-ins-companion"
 
 
+class LiveUnavailable(Exception):
+    """The live view cannot start (package missing, port in use): the reason."""
+
+
 class LiveChannels(ChannelEncoder):
     """The recorder's channels on a foxglove-sdk ``Context`` served over WebSocket."""
 
@@ -75,16 +79,15 @@ class LiveChannels(ChannelEncoder):
         return {}
 
 
-def start_live(cfg, clock_anchor: tuple[int, int] = (0, 0)) -> LiveChannels | None:
+def start_live(cfg, clock_anchor: tuple[int, int] = (0, 0)) -> LiveChannels:
     """The server on ``cfg.host:cfg.port`` (``companion.config.LiveConfig``) with every
-    channel of the log advertised; None (said on stderr) when foxglove-sdk is missing or
-    the port cannot be bound."""
+    channel of the log advertised; ``LiveUnavailable`` when foxglove-sdk is missing or
+    the port cannot be bound (the daemon says so and runs without it)."""
     try:
         import foxglove
     except ImportError:
-        log.error("live view off: the foxglove-sdk package is not installed "
-                  "(pip install 'gps-ins-companion[live]')")
-        return None
+        raise LiveUnavailable("the foxglove-sdk package is not installed "
+                              "(pip install 'gps-ins-companion[live]')") from None
     ctx = foxglove.Context()
     schemas: dict[str, object] = {}
     channels = {}
@@ -99,8 +102,7 @@ def start_live(cfg, clock_anchor: tuple[int, int] = (0, 0)) -> LiveChannels | No
         server = foxglove.start_server(name=LIVE_SERVER_NAME, host=cfg.host, port=cfg.port,
                                        context=ctx, message_backlog_size=LIVE_CLIENT_BACKLOG)
     except Exception as exc:  # noqa: BLE001 - port in use, bad address: run without it
-        log.error("live view off: cannot serve on %s:%s: %s", cfg.host, cfg.port, exc)
-        return None
+        raise LiveUnavailable(f"cannot serve on {cfg.host}:{cfg.port}: {exc}") from None
     wall_ns, mono_ns = clock_anchor
     log.info("live view: Foxglove WebSocket on ws://%s:%d (no authentication)", cfg.host,
              server.port)

@@ -229,3 +229,19 @@ def test_run_check_probes_the_live_port():
     with socket.create_server(("127.0.0.1", 0)) as busy:
         status, key, reason = check(LiveConfig(port=busy.getsockname()[1]))
     assert (status, key) == (FAIL, "live.port") and "cannot listen" in reason
+
+
+def test_a_port_in_use_is_said_and_the_daemon_runs_without_the_live_view(tmp_path):
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        port = busy.getsockname()[1]
+        r = subprocess.run(companion_cmd("demo", "--duration", "3", "--live-port", str(port),
+                                         "--endpoint", f"udpout:127.0.0.1:{free_udp_port()}",
+                                         "--log-dir", str(tmp_path)),
+                           cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert f"live view off: cannot serve on 127.0.0.1:{port}" in r.stderr
+    from companion.logtools import iter_messages_robust
+
+    (path,) = tmp_path.glob("*.mcap")
+    texts = [json.loads(m.data)["text"] for ch, m in iter_messages_robust(path) if ch.topic == "/log"]
+    assert any(t.startswith("live view off: cannot serve") for t in texts), texts
