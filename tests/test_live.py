@@ -17,7 +17,6 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import time
 import tomllib
 
@@ -203,7 +202,6 @@ def test_demo_live_port_is_range_checked():
     r = subprocess.run(companion_cmd("demo", "--live-port", "99999"), cwd=REPO,
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "--live-port" in r.stderr
-    assert sys.executable
 
 
 def test_run_check_probes_the_live_port():
