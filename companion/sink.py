@@ -5,7 +5,9 @@ The fusion loop must never wait for the disk: ArduPilot calls the GPS unhealthy 
 appends each record (the ``write_*`` call and its arguments, not yet encoded) to a
 :class:`SinkThread`'s queue; the sink's own thread encodes and writes them, in the order
 they were put (one FIFO: the file order stays the feed order that ``companion replay``
-follows), and owns the file: rotation, ``reopen()`` (SIGHUP), ``flush()`` (each second)
+follows), and owns the file (what is queued is encoded later, on that thread: the samples,
+estimates and fixes are frozen dataclasses of tuples, and the daemon builds a fresh dict
+for each health, truth and MAVLink record, so nothing queued changes under it): rotation, ``reopen()`` (SIGHUP), ``flush()`` (each second)
 and ``close()`` run there too, as queued commands.
 
 The queue is bounded (``SINK_QUEUE_MAX_RECORDS``, or ``log.queue_max_records``). When it
