@@ -24,7 +24,7 @@ demo: $(STAMP)
 	$(VENV)/bin/companion demo --duration $(DURATION) --endpoint udpout:127.0.0.1:14550 --log-dir ./logs
 
 test: $(DEVSTAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=25
 
 # Speed, latency and accuracy benchmarks beside their peers (imufusion, ahrs, VQF): one
 # table, JSON in benchmarks/results/latest.json. Not part of `make test`.

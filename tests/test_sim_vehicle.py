@@ -53,7 +53,11 @@ def test_vehicle_drives_both_real_drivers():
         stop.set()
         for th in threads:
             th.join(timeout=5)
-    assert len(fixes) >= 8 and all(f.fix_type == GpsFixType.FIX_3D for f in fixes)
+    # the reader may open the port mid-epoch: a first fix assembled without its GGA has no
+    # altitude and is honestly 2D (drivers.plausible); every whole epoch after it is 3D
+    assert len(fixes) >= 8 and all(f.fix_type == GpsFixType.FIX_3D for f in fixes[1:])
+    assert fixes[0].fix_type == GpsFixType.FIX_3D or fixes[0].alt_msl_m is None
+    fixes = [f for f in fixes if f.alt_msl_m is not None]
     for f in fixes:
         truth = v.truth_at(f.t_mono_ns)
         assert abs(f.lat_deg - truth.lat_deg) * 111_000 < 8.0
