@@ -25,7 +25,6 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
@@ -34,92 +33,34 @@ import numpy as np
 
 from companion import __version__
 from companion.config import Config
-from companion.health import EndpointHealth, HealthMonitor
-from drivers.gps_time import utc_to_gps_week_ms
-from drivers.samples import GpsFix, GpsFixType, ImuFlags, ImuSample, MagSample
+from companion.health import HealthMonitor
+from companion.session import (  # noqa: F401 - re-exported: the daemon's names before the session
+    HEALTH_PERIOD_NS,
+    HOLD_FOR_IMU_MAX_NS,
+    STATUS_PERIOD_NS,
+    TRUTH_PERIOD_NS,
+    NavSession,
+    PassThroughEstimate,
+    RunSummary,
+    TruthScore,
+    gps_only_estimate,
+    horizontal_error_m,
+    nav_event_counters,
+    quat_angle_deg,
+)
+from drivers.samples import GpsFix, ImuFlags, ImuSample, MagSample
 from fusion.frames import mounting_matrix
-from fusion.estimate import NavEstimate
-from fusion.gps_input import FixMeta, estimate_from_fix, gps_velocity_ned
 from fusion.imu_integrator import ImuIntegrator, group_size
 
 log = logging.getLogger("companion")
 
 QUEUE_MAX_SAMPLES = 20_000  # items (a sample, or an IMU FIFO read): the loop never falls that far behind
 LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge anyway
-HOLD_FOR_IMU_MAX_NS = 25_000_000  # estimate messages wait at most this for a fresh IMU step
-STATUS_PERIOD_NS = 1_000_000_000
-TRUTH_PERIOD_NS = 50_000_000
-HEALTH_PERIOD_NS = 100_000_000  # staleness checked at 10 Hz
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
-# estimate_from_fix's defaults for accuracies the fix lacks: zero = unknown (ignore bits)
-GPS_ONLY_UNKNOWN_ACCURACY = {"default_h_std_m": 0.0, "default_v_std_m": 0.0, "default_s_std_m_s": 0.0}
 
 
-@dataclass(frozen=True, slots=True)
-class PassThroughEstimate(NavEstimate):
-    """The GPS-only estimate (IMU lost or ``imu.backend = "none"``) when the receiver gave
-    no vertical velocity (NMEA never does): ``vd_known`` False makes the bridge set
-    GPS_INPUT's VEL_VERT ignore bit instead of sending the placeholder 0 m/s as measured."""
-
-    vd_known: bool = True
-
-
-def gps_only_estimate(fix: GpsFix, t_mono_ns: int, meta: FixMeta, stale_s: float | None = None):
-    """``fusion.gps_input.estimate_from_fix`` with unknown accuracies left unknown and an
-    unknown vertical velocity marked so (``PassThroughEstimate``); None without a position.
-    ``stale_s``: a fix older than this is held with NO_FIX, 0 satellites, unknown DOPs."""
-    est = estimate_from_fix(fix, t_mono_ns, meta, **GPS_ONLY_UNKNOWN_ACCURACY, stale_s=stale_s)
-    if est is None or gps_velocity_ned(fix)[1] is not None:
-        return est
-    return PassThroughEstimate(**{f.name: getattr(est, f.name) for f in dataclasses.fields(est)},
-                               vd_known=False)
 CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)
-CALIBRATION_METADATA = "companion.calibration"  # the installation calibration in force  # simulator truth recorded at 20 Hz (demo only)
-
-
-@dataclass
-class RunSummary:
-    duration_s: float = 0.0
-    imu_samples: int = 0
-    imu_rejected: int = 0  # flagged saturated or stuck: recorded, not fused
-    mag_samples: int = 0
-    gps_fixes: int = 0
-    dropped_samples: int = 0
-    log_dropped: int = 0  # records the log's queue dropped (disk too slow)
-    sent: dict[str, int] = field(default_factory=dict)
-    log_path: Path | None = None
-    log_counts: dict[str, int] = field(default_factory=dict)
-    max_pos_err_m: float | None = None
-    rms_pos_err_m: float | None = None
-    max_att_err_deg: float | None = None
-    rms_att_err_deg: float | None = None
-    nav_phase: str = ""
-    endpoints: list[str] = field(default_factory=list)  # MAVLink endpoint names
-    # endpoint name -> (why it was down at the end, failed open attempts)
-    endpoint_problems: dict[str, tuple[str, int]] = field(default_factory=dict)
-
-
-def quat_angle_deg(q1, q2) -> float:
-    """Angle of the rotation between two unit quaternions, degrees."""
-    d = abs(float(np.dot(np.asarray(q1, float), np.asarray(q2, float))))
-    return math.degrees(2.0 * math.acos(min(1.0, d)))
-
-
-def nav_event_counters(nav_health) -> dict[str, int]:
-    """The navigator counters that are health events (``HealthMonitor.check``): yaw resets
-    by source and tilt re-levels (the robust profile's; the paper profile has none)."""
-    if nav_health is None:
-        return {}
-    return {"yaw_reset_gps": int(getattr(nav_health, "yaw_resets_gps", 0)),
-            "yaw_reset_mag": int(getattr(nav_health, "yaw_resets_mag", 0)),
-            "tilt_reset": int(getattr(nav_health, "tilt_resets", 0))}
-
-
-def horizontal_error_m(lat_deg, lon_deg, lat_ref_deg, lon_ref_deg) -> float:
-    from fusion.geodesy import geodetic_to_ned
-
-    n, e, _ = geodetic_to_ned(lat_deg, lon_deg, 0.0, lat_ref_deg, lon_ref_deg, 0.0)
-    return math.hypot(n, e)
+CALIBRATION_METADATA = "companion.calibration"  # the installation calibration in force
 
 
 def make_navigator(cfg: Config):
@@ -236,32 +177,18 @@ def sensor_to_body_maps(mount: np.ndarray, cal):
             (mag_A, mag_A @ np.asarray(cal.mag_hard_iron_ut, float)))
 
 
-class TruthScore:
-    """Estimate errors against the simulator's truth at the estimate's own time (demo)."""
-
-    def __init__(self) -> None:
-        self.last: tuple[float, float] | None = None  # (horizontal m, attitude deg)
-        self.pos_err_sq = 0.0
-        self.att_err_sq = 0.0
-        self.n = 0
-        self.n_att = 0
-        self.max_pos_m = 0.0
-        self.max_att_deg = 0.0
-
-    def add(self, est, truth, navigating: bool) -> None:
-        """Attitude scored only while the estimate says it is valid (the GPS-only estimate
-        of an IMU outage carries a placeholder attitude)."""
-        perr = horizontal_error_m(est.lat_deg, est.lon_deg, truth.lat_deg, truth.lon_deg)
-        aerr = quat_angle_deg(est.quat_wxyz, truth.quat_wxyz) if est.attitude_valid else None
-        self.last = (perr, math.nan if aerr is None else aerr)
-        if navigating:
-            self.pos_err_sq += perr * perr
-            self.n += 1
-            self.max_pos_m = max(self.max_pos_m, perr)
-            if aerr is not None:
-                self.att_err_sq += aerr * aerr
-                self.n_att += 1
-                self.max_att_deg = max(self.max_att_deg, aerr)
+def write_run_metadata(rec, cfg: Config, calibration, missing_reason: str) -> None:
+    """The metadata a run's log starts with, which ``companion replay`` reads: the
+    configuration and the installation calibration in force (or why there is none)."""
+    rec.write_metadata(CONFIG_METADATA, {
+        "config_json": json.dumps(dataclasses.asdict(cfg), sort_keys=True),
+        "companion_version": __version__,
+    })
+    rec.write_metadata(CALIBRATION_METADATA, {
+        "calibration_json": "" if calibration is None else json.dumps(
+            calibration.to_dict(), sort_keys=True),
+        "missing_reason": missing_reason,
+    })
 
 
 class Daemon:
@@ -282,6 +209,7 @@ class Daemon:
         self.status_out = status_out
         self.stop_event = threading.Event()
         self.reopen_requested = False  # SIGHUP: start a new log file from the loop
+        self.session = None  # the run's NavSession (companion.session), once running
         self._nav_faults: collections.deque = collections.deque()  # test hook (demo --fault)
         self.supervisors: dict = {}  # source name -> companion.supervisor.SourceSupervisor
         self._source_events: collections.deque = collections.deque()  # (kind, name), from threads
@@ -493,9 +421,15 @@ class Daemon:
     def request_reopen(self) -> None:
         """Signal-safe: the fusion loop closes the current log and opens the next."""
         self.reopen_requested = True
+        session = self.session
+        if session is not None:
+            session.reopen_requested = True
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> RunSummary:
+        """Wiring: the sources, the navigator, the bridge and the sinks built, the
+        sources started on their threads, the queue drained into one ``NavSession``
+        (``companion.session``) ticked after each drain, then everything stopped."""
         imu = self._make_imu()  # None: imu.backend = "none" (GPS pass-through)
         if imu is not None:
             imu.open()
@@ -505,15 +439,7 @@ class Daemon:
         self.position_message = bridge.position_message  # the status line counts it
         rec = self._make_recorder()
         if rec is not None:
-            rec.write_metadata(CONFIG_METADATA, {
-                "config_json": json.dumps(dataclasses.asdict(self.cfg), sort_keys=True),
-                "companion_version": __version__,
-            })
-            rec.write_metadata(CALIBRATION_METADATA, {
-                "calibration_json": "" if self.calibration is None else json.dumps(
-                    self.calibration.to_dict(), sort_keys=True),
-                "missing_reason": self.calibration_error or "",
-            })
+            write_run_metadata(rec, self.cfg, self.calibration, self.calibration_error or "")
         self.summary.log_path = rec.final_path if rec is not None else None
         if rec is not None and self.live_problem:
             rec.write_log("error", self.live_problem, self.clock_ns())
@@ -524,76 +450,22 @@ class Daemon:
             self._start_source("imu", imu, batch=True)
         self._start_source("gps", gps)
 
-        next_status = t_start + STATUS_PERIOD_NS
-        notifier = self.notifier
-        ready_sent = False
-        # WATCHDOG=1 from this loop (not a side thread), at half the configured interval.
-        wd_period_ns = notifier.watchdog_usec * 500 if notifier.watchdog_usec else 0
-        next_wd = t_start
-        next_truth = t_start
-        last_sent: dict[str, int] = {}
-        s = self.summary
-        score = TruthScore() if self.sim is not None else None
         hcfg = self.cfg.health
         health = self.health = HealthMonitor(hcfg.imu_stale_s, hcfg.gps_stale_s, t_start,
                                              imu_expected=imu is not None)
-        links = self.links = EndpointHealth()
-        s.endpoints = [ep.name for ep in bridge.endpoints]
-        next_health = t_start
-        health.calibration_missing = self.calibration is None
-        bridge.system_status = health.mav_state(t_start, nav.status.phase, False)
-        log_dropped_seen = 0  # the log queue's drop count at the last health check
-        if self.calibration is None:
-            log.warning("calibration missing: %s", self.calibration_error)
-            bridge.health_event("calibration_missing", t_start)
-            health.announced("calibration_missing", t_start)
-            if rec is not None:
-                rec.write_log("warning", f"calibration missing: {self.calibration_error}", t_start)
-        last_est: list = [None]  # the latest estimate computed (for the status line)
-        last_fix: list = [None]  # the latest fix with a position (GPS-only degraded mode)
-        fix_meta = FixMeta()
-        feed = NavigatorFeed.for_config(nav, self._maps, self.cfg)
-        steps_at_tick = 0  # feed.imu_steps at the last bridge tick
-        to_record: list = []  # raw samples fed since the last tick: (write, sample, recv_ns)
-
-        def write_fed():
-            """The raw samples fed since the last tick, into the log in the order fed."""
-            for write, x, t_ns in to_record:
-                write(x, t_ns)
-            to_record.clear()
-        last_step_ns: int | None = None  # when the navigator last took an IMU step
-
-        computed: list = []  # (estimate or None, when, from the navigator?): recorded after the tick
-
-        def estimate():
-            """Called by the bridge only when a message carrying the estimate is due: the
-            navigator's output is computed (and recorded, after the tick) at the rate it
-            is sent."""
-            from_nav = health.imu_ok or last_fix[0] is None
-            if from_nav:
-                est = nav.estimate()
-                health.on_estimate(est)
-            else:  # IMU lost or none: pass the GPS through, no attitude, no yaw; an
-                # accuracy the receiver did not give is sent as unknown (a zero sigma: the
-                # bridge sets its ignore bit), never a made-up one
-                est = gps_only_estimate(last_fix[0], self.clock_ns(), fix_meta,
-                                        stale_s=hcfg.gps_stale_s)
-            last_est[0] = est
-            computed.append((est, self.clock_ns(), from_nav))
-            return est
-
-        def record_computed():
-            """The estimate of the tick just sent, in the log (before /mavlink/out, after
-            the raw samples it came from: a replay makes the same call at this place)."""
-            est, t_ns, from_nav = computed.pop()
-            if est is None:
-                if rec and from_nav:
-                    rec.write_no_state(t_ns, nav.status.phase)
-                return
-            if rec:
-                rec.write_state(est, t_ns)
-            if score is not None:
-                score.add(est, self.sim.truth_at(est.t_mono_ns), nav.status.phase == "navigating")
+        session = self.session = NavSession(
+            nav=nav, feed=NavigatorFeed.for_config(nav, self._maps, self.cfg), bridge=bridge,
+            rec=rec, health=health, clock_ns=self.clock_ns, t_start_ns=t_start,
+            summary=self.summary, notifier=self.notifier, truth=self.sim,
+            status_out=self.status_out, supervisors=self.supervisors,
+            dropped=lambda: self.dropped, gps_gate=lambda: getattr(gps, "gate", None),
+            nav_faults=self._nav_faults, source_events=self._source_events,
+            gps_stale_s=hcfg.gps_stale_s,
+            first_fix=lambda fix, now_ns: self._first_fix(fix, nav, rec, now_ns),
+            calibration_missing=None if self.calibration is not None else self.calibration_error,
+            imu_expected=imu is not None)
+        self.links = session.links
+        session.reopen_requested = self.reopen_requested
         try:
             while not self.stop_event.is_set():
                 now = self.clock_ns()
@@ -604,196 +476,17 @@ class Daemon:
                     self._arrived.wait(LOOP_WAIT_S)
                 self._arrived.clear()  # before draining: a later arrival sets it again
                 while pending:
-                    item = pending.popleft()
-                    recv_ns = self.clock_ns()
-                    n_imu = s.imu_samples
-                    for x in item if type(item) is list else (item,):
-                        # Each raw sample is recorded in the order it was fed, before the
-                        # estimate computed from it (the file order is the call order, which
-                        # replay follows); the writes themselves wait until after the send.
-                        if type(x) is ImuSample:
-                            s.imu_samples += 1
-                            if not feed.feed(x):
-                                s.imu_rejected += 1  # recorded, not fused: a clipped or stuck axis lies
-                            if rec:
-                                to_record.append((rec.write_imu, x, recv_ns))
-                        elif type(x) is MagSample:
-                            s.mag_samples += 1
-                            feed.feed(x)
-                            if rec:
-                                to_record.append((rec.write_mag, x, recv_ns))
-                        elif type(x) is GpsFix:
-                            s.gps_fixes += 1
-                            feed.feed(x)
-                            if rec:
-                                to_record.append((rec.write_gps, x, recv_ns))
-                            if x.has_position and fix_meta.observe(x):
-                                if last_fix[0] is None:
-                                    self._first_fix(x, nav, rec, recv_ns)
-                                last_fix[0] = x
-                                health.on_position_fix(recv_ns)
-                    if s.imu_samples != n_imu:
-                        health.on_imu(recv_ns)
-
-                now = self.clock_ns()
-                fresh = feed.imu_steps != steps_at_tick
-                steps_at_tick = feed.imu_steps
-                if fresh:
-                    last_step_ns = now
-                # between IMU reads, estimate messages wait for the next (fresher) step
-                hold = (not fresh and last_step_ns is not None
-                        and now - last_step_ns < HOLD_FOR_IMU_MAX_NS)
-                if not ready_sent and (imu is None or s.imu_samples > 0) and s.gps_fixes > 0:
-                    ready_sent = True
-                    notifier.ready("sensors delivering; calibrating")
-                # a source that gave up: no more WATCHDOG=1, so that systemd restarts us
-                if wd_period_ns and now >= next_wd and not self.failed_sources():
-                    next_wd = now + wd_period_ns
-                    notifier.watchdog()
-                time_boot_ms = (now - t_start) // 1_000_000
-                sent = bridge.tick(now, estimate, time_boot_ms, hold_estimate=hold)
-                write_fed()
-                if computed:
-                    record_computed()
-                for name, fields in sent:
-                    s.sent[name] = s.sent.get(name, 0) + 1
-                    if rec:
-                        rec.write_mavlink(name, fields, now)
-
-                if self.sim is not None and now >= next_truth:
-                    next_truth += TRUTH_PERIOD_NS
-                    truth = self.sim.truth_at(now)
-                    if rec:
-                        rec.write_truth(self._truth_record(truth, now, time_boot_ms), now)
-
-                if now >= next_health:
-                    next_health = now + HEALTH_PERIOD_NS
-                    nav_health = getattr(nav, "health", None)
-                    wall_ns = time.time_ns()  # (only to notice a wall-clock step)
-                    for event in health.check(
-                        now,
-                        mag_disturbed=bool(getattr(nav_health, "mag_disturbed", False)),
-                        logging_ok=rec is None or not rec.failed,
-                        filter_resets=nav.status.resets,
-                        wall_ns=wall_ns,
-                        mag_inconsistent=bool(getattr(nav_health, "mag_inconsistent", False)),
-                        counters=nav_event_counters(nav_health),
-                        # dropping now, or dropped since the last check (a short stall)
-                        log_dropping=rec is not None and (
-                            rec.dropping or rec.dropped_total != log_dropped_seen),
-                    ):
-                        self._report_event(event, now, bridge, rec)
-                        if event == "clock_stepped" and rec is not None:  # noted, not applied
-                            rec.note_clock_step(wall_ns, now,
-                                                round(health.last_clock_step_s * 1e9))
-                    log_dropped_seen = 0 if rec is None else rec.dropped_total
-                    for name, reason in links.update(bridge.endpoint_problems):
-                        self._report_endpoint(name, reason, now, rec)
-                    self._health_to_mavlink(now, nav, health, bridge, rec)
-
-                while self._nav_faults:
-                    self._apply_nav_fault(self._nav_faults.popleft(), nav, rec, now)
-                while self._source_events:
-                    kind, name = self._source_events.popleft()
-                    self._report_event(f"{name}_source_{kind}", now, bridge, rec)
-
-                if self.reopen_requested and rec is not None:
-                    self.reopen_requested = False
-                    rec.reopen()  # the writer thread closes this file, opens the next
-
-                if now >= next_status:
-                    next_status += STATUS_PERIOD_NS
-                    if rec is not None:
-                        hrec = self._health_record(nav, health, links, rec.dropped_total)
-                        if rec.live is not None:
-                            hrec["sources"]["live_dropped"] = rec.live.dropped_total
-                        rec.write_health(hrec, now)
-                        rec.flush()  # a quiet second still reaches the disk
-                    line = self._status_line(now, t_start, last_est[0], nav, s, last_sent,
-                                             None if score is None else score.last)
-                    last_sent = dict(s.sent)
-                    if self.status_out is not None:
-                        self.status_out(line)
-                    notifier.status(line)
+                    session.on_sample(pending.popleft(), self.clock_ns())
+                session.tick(self.clock_ns())
         finally:
-            notifier.stopping()
+            self.notifier.stopping()
             self.stop_event.set()
-            write_fed()  # fed but not yet written (an exception in between)
+            session.write_fed()  # fed but not yet written (an exception in between)
             for t in self._threads:
                 t.join(timeout=2.0)
-            s.duration_s = (self.clock_ns() - t_start) / 1e9
-            s.dropped_samples = self.dropped
-            s.nav_phase = nav.status.phase
-            s.endpoint_problems = {ep.name: (ep.problem, ep.stats.open_errors)
-                                   for ep in bridge.endpoints if ep.problem is not None}
-            if score is not None and score.n:
-                s.rms_pos_err_m = math.sqrt(score.pos_err_sq / score.n)
-                s.max_pos_err_m = score.max_pos_m
-                s.max_att_err_deg = score.max_att_deg
-                s.rms_att_err_deg = math.sqrt(score.att_err_sq / max(1, score.n_att))
-            for ep in bridge.endpoints:
-                ep.close()
-            if rec is not None:
-                s.log_dropped = rec.dropped_total
-                rec.write_log("info", self._summary_text(), self.clock_ns())  # the run's summary, in the log too
-                closed = rec.close()  # drains the queue (bounded: companion.sink)
-            if rec is not None and closed is not None:
-                s.log_path = Path(closed["path"])
-                if closed["complete"]:
-                    s.log_counts = dict(closed["counts"])
-                else:  # a failed write: count what is really on disk
-                    from companion.recorder import read_mcap_counts
+            session.finish()
+        return self.summary
 
-                    s.log_counts = read_mcap_counts(s.log_path)
-        return s
-
-    def _summary_text(self) -> str:
-        s = self.summary
-        sent = ", ".join(f"{k} {v}" for k, v in sorted(s.sent.items())) or "nothing"
-        text = (f"summary: {s.duration_s:.1f} s, phase {s.nav_phase}, imu {s.imu_samples} "
-                f"({s.imu_rejected} not fused), mag {s.mag_samples}, gps {s.gps_fixes}, "
-                f"dropped {s.dropped_samples}; sent {sent}")
-        if s.log_dropped:
-            text += f"; log records dropped {s.log_dropped} (disk too slow)"
-        for name, (reason, _) in s.endpoint_problems.items():
-            text += f"; MAVLink endpoint {name} down: {reason}"
-        return text
-
-    def _health_record(self, nav, health, links=None, log_dropped: int = 0) -> dict:
-        flags = getattr(nav, "health", None)
-        gate = getattr(self._gps_source, "gate", None)  # the drivers' plausibility gate
-        sources = {"imu_ok": health.imu_ok, "gps_ok": health.gps_ok,
-                   "mag_disturbed": health.mag_disturbed, "logging_ok": health.logging_ok,
-                   "imu_expected": health.imu_expected, "log_dropped": int(log_dropped)}
-        sources["restarts"] = {n: sup.state.restarts for n, sup in self.supervisors.items()}
-        sources["failed"] = self.failed_sources()
-        if links is not None:  # MAVLink endpoints: all working, else name -> why not
-            sources["mavlink_ok"] = links.ok
-            sources["mavlink_down"] = dict(links.problems)
-        return {
-            "status": dataclasses.asdict(nav.status),
-            "flags": None if flags is None else dataclasses.asdict(flags),
-            "sources": sources,
-            "gps_gate": None if gate is None else {
-                "passed": gate.passed, "lowered_to_2d": gate.lowered_to_2d,
-                "rejected": dict(sorted(gate.rejected.items()))},
-            # the counters of the daemon's summary, so `companion review` reports the same
-            "daemon": {"dropped_samples": self.dropped, "imu_samples": self.summary.imu_samples,
-                       "imu_rejected": self.summary.imu_rejected},
-        }
-
-    @staticmethod
-    def _report_endpoint(name: str, reason: str | None, now_ns: int, rec) -> None:
-        """An endpoint went down (or down for another reason), or works again: a warning
-        on stderr and in /log; it is retried with backoff meanwhile."""
-        if reason is None:
-            level, text = "info", f"MAVLink endpoint {name}: up"
-            log.info(text)
-        else:
-            level, text = "warning", f"MAVLink endpoint {name}: {reason} (retrying)"
-            log.warning(text)
-        if rec is not None:
-            rec.write_log(level, text, now_ns)
 
     def _first_fix(self, fix, nav, rec, now_ns: int) -> None:
         """Things that wait for a position: the World Magnetic Model declination."""
@@ -825,83 +518,3 @@ class Daemon:
         """Test hook (``demo --fault yaw_error_90@T``, from the fault thread): the fusion
         loop corrupts the navigator's yaw at its next tick (``drivers.sim.faults.NAV_FAULTS``)."""
         self._nav_faults.append(kind)
-
-    @staticmethod
-    def _apply_nav_fault(kind: str, nav, rec, now_ns: int) -> None:
-        from drivers.sim.faults import NAV_FAULTS
-
-        deg = NAV_FAULTS[kind]
-        nav.perturb_yaw(math.radians(deg))
-        text = f"fault injected (test hook): navigator yaw rotated by {deg:+.0f} deg"
-        log.warning(text)
-        if rec is not None:
-            rec.write_log("warning", text, now_ns)
-
-    def _report_event(self, event: str, now_ns: int, bridge, rec) -> None:
-        from mavlink_bridge.link import HEALTH_TEXTS
-
-        text = HEALTH_TEXTS[event][0]
-        log.warning("health: %s", text)
-        bridge.health_event(event, now_ns)
-        if rec is not None:
-            rec.write_log("warning", text, now_ns)
-        if event == "logging_stopped" and rec is not None:
-            log.error("logging stopped: %s; navigation and MAVLink go on", rec.failure_reason)
-
-    @staticmethod
-    def _health_to_mavlink(now_ns: int, nav, health, bridge, rec) -> None:
-        """After each health check: HEARTBEAT system_status and SYS_STATUS health from the
-        monitor, and the conditions that last announced again every REANNOUNCE_S
-        (``companion.health``), past the STATUSTEXT de-duplication."""
-        from mavlink_bridge.link import HEALTH_TEXTS
-
-        phase = nav.status.phase
-        bridge.system_status = health.mav_state(now_ns, phase, phase == "navigating")
-        bridge.sensors_health = health.sensor_health()
-        for event in health.reannounce(now_ns):
-            bridge.health_event(event, now_ns, repeat=True)
-            if rec is not None:
-                rec.write_log("warning", f"{HEALTH_TEXTS[event][0]} (still)", now_ns)
-
-    def _truth_record(self, truth, now_ns: int, time_boot_ms: int) -> dict:
-        week, week_ms = utc_to_gps_week_ms(self.sim.utc_at(now_ns))
-        return {
-            "t_mono_ns": now_ns,
-            "time_boot_ms": time_boot_ms,
-            "gps_week": week,
-            "gps_week_ms": week_ms,
-            "lat_deg": truth.lat_deg,
-            "lon_deg": truth.lon_deg,
-            "alt_msl_m": truth.alt_msl_m,
-            "roll_rad": truth.roll_rad,
-            "pitch_rad": truth.pitch_rad,
-            "yaw_rad": truth.yaw_rad,
-            "quat_wxyz": [float(v) for v in truth.quat_wxyz],
-            "vel_ned_m_s": [float(v) for v in truth.vel_ned_m_s],
-        }
-
-    def _status_line(self, now, t_start, est, nav, s, last_sent, truth_err) -> str:
-        pos_msg = self.position_message
-        rate = {k: s.sent.get(k, 0) - last_sent.get(k, 0) for k in (pos_msg, "ATTITUDE", "HEARTBEAT")}
-        parts = [f"t={(now - t_start) / 1e9:5.1f}s", f"nav={nav.status.phase}", self.health.summary()]
-        for name in self.failed_sources():  # the STATUS line says why systemd will restart us
-            st = self.supervisors[name].state
-            parts.append(f"{name}=FAILED(after {st.restarts} restarts: {st.last_error[:60]})")
-        if not self.links.ok:
-            parts.append(self.links.summary())
-        if est is not None:
-            fix = GpsFixType(est.fix_type).name if est.fix_type in GpsFixType._value2member_map_ else est.fix_type
-            parts.append(f"fix={fix}")
-            parts.append(f"sats={est.satellites if est.satellites is not None else '-'}")
-        else:
-            parts.append("fix=-")
-        parts.append(f"{pos_msg}={rate[pos_msg]}Hz ATT={rate['ATTITUDE']}Hz HB={rate['HEARTBEAT']}Hz")
-        if est is not None:
-            att = (f"{math.degrees(est.roll_rad):+5.1f}/{math.degrees(est.pitch_rad):+5.1f}/"
-                   f"{math.degrees(est.yaw_rad):+6.1f}deg" if est.attitude_valid else "-")
-            parts.append(f"pos={est.lat_deg:.7f},{est.lon_deg:.7f} att={att}")
-            if truth_err is not None:
-                parts.append(f"err pos={truth_err[0]:.2f}m att={truth_err[1]:.2f}deg")
-        if self.dropped:
-            parts.append(f"dropped={self.dropped}")
-        return " ".join(parts)
