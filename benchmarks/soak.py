@@ -5,7 +5,9 @@
                               [--warmup-s 3600] [--out FILE.jsonl]
 
 Nothing sleeps: a fake monotonic clock is advanced by what the driver's own ``run`` loop
-would wait (``Mpu9150Driver.next_wait_s``). Wired as the daemon wires it:
+would wait (``Mpu9150Driver.next_wait_s``). Driven through the daemon's own
+``companion.session.NavSession`` (the same feed -> estimate -> publish -> record order,
+the same timers: health 10 Hz, status 1 Hz with the log flushed, hold-for-IMU), with:
 
 * ``SimVehicle`` (chip model on an smbus2-shaped bus, NMEA receiver model);
 * the real ``Mpu9150Driver`` on that bus (``open()`` / ``poll()``);
@@ -14,7 +16,8 @@ would wait (``Mpu9150Driver.next_wait_s``). Wired as the daemon wires it:
 * ``companion.daemon.NavigatorFeed`` into
   ``companion.daemon.make_navigator(cfg)``;
 * a ``MavlinkBridge`` on a real ``udpout`` socket to a free local port (nobody listens),
-  ticked with the fake time and the navigator's estimate;
+  ticked by the session with the fake time;
+* a ``HealthMonitor`` (a fake wall clock beside the fake monotonic one);
 * a ``RotatingRecorder`` (``max_duration_s`` 600) receiving every raw sample, state and
   MAVLink record; files rotated away are deleted at once, so disk use stays bounded.
 
@@ -141,23 +144,19 @@ def run_soak(
     ``log_files``), ``rec_max_duration_s`` is the rotation period (None: one file),
     ``rec_prefix`` names the files, ``truth_rate_hz`` > 0 also records ``/sim/truth`` as
     the demo does (the daemon's own record format, 20 Hz there)."""
-    from types import SimpleNamespace
-
-    from companion import __version__
     from companion.config import Config
     from companion.daemon import (
-        CALIBRATION_METADATA,
-        CONFIG_METADATA,
-        Daemon,
         NavigatorFeed,
         horizontal_error_m,
         make_navigator,
         sensor_to_body_maps,
+        write_run_metadata,
     )
+    from companion.health import HealthMonitor
     from companion.recorder import RotatingRecorder
+    from companion.session import NavSession
     from drivers.gps_serial import GpsSerialSource
     from drivers.mpu9150 import Mpu9150Config, Mpu9150Driver
-    from drivers.samples import GpsFix, ImuSample, MagSample
     from drivers.sim.vehicle import SimVehicle
     from fusion.frames import mounting_matrix
     from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
@@ -183,7 +182,7 @@ def run_soak(
     k_gps = g._u0_us // (g.period_ms * 1000) + 1
     maps = sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), None)
     nav = make_navigator(cfg)
-    feed = NavigatorFeed.for_config(nav, maps, cfg).feed  # the daemon's own (IMU integration groups)
+    feed = NavigatorFeed.for_config(nav, maps, cfg)  # the daemon's own (IMU integration groups)
     port = free_udp_port()
     bridge = MavlinkBridge([MavlinkEndpoint(f"udpout:127.0.0.1:{port}", clock_ns=clock)])
 
@@ -192,15 +191,9 @@ def run_soak(
     rec_dir.mkdir(parents=True, exist_ok=True)
     rec = RotatingRecorder(rec_dir, rec_prefix, max_duration_s=rec_max_duration_s)
     # the metadata the daemon writes first (Daemon.run), which `companion replay` reads
-    rec.write_metadata(CONFIG_METADATA, {
-        "config_json": json.dumps(dataclasses.asdict(cfg), sort_keys=True),
-        "companion_version": __version__,
-    })
-    rec.write_metadata(CALIBRATION_METADATA, {
-        "calibration_json": "", "missing_reason": "soak: no installation calibration"})
+    write_run_metadata(rec, cfg, None, "soak: no installation calibration")
     deleted_files = [0]
     truth_period_ns = int(NS_PER_S / truth_rate_hz) if truth_rate_hz > 0 else 0
-    truth_rec = SimpleNamespace(sim=v)  # Daemon._truth_record only reads .sim
 
     def prune() -> None:
         if keep_logs:
@@ -218,31 +211,44 @@ def run_soak(
     t_end = t_start + int(hours * 3600 * NS_PER_S)
     report_ns = max(1, int(report_s * NS_PER_S))
     next_report = t_start + report_ns
-    next_status = t_start + STATUS_PERIOD_NS
-    next_truth = t_start
-    last_est: list = [None]
     period = {"max_h_std": 0.0, "max_v_std": 0.0, "max_err": 0.0, "n_est": 0}
-    counts = {"imu": 0, "mag": 0, "gps": 0, "imu_rejected": 0, "estimates_none": 0}
+    estimates_none = [0]
+    # the daemon's session (companion.session): feed -> estimate -> publish -> record, the
+    # same order and timers, on the fake clock (a fake wall clock too: no "clock stepped")
+    wall_offset = time.time_ns() - t_start
+    session = NavSession(
+        nav=nav, feed=feed, bridge=bridge, rec=rec,
+        health=HealthMonitor(cfg.health.imu_stale_s, cfg.health.gps_stale_s, t_start),
+        clock_ns=clock, t_start_ns=t_start, truth=v if truth_period_ns else None,
+        truth_period_ns=truth_period_ns, gps_stale_s=cfg.health.gps_stale_s,
+        gps_gate=lambda: gps_src.gate, wall_ns=lambda: clock() + wall_offset)
+    s = session.summary
 
-    def estimate():
-        est = nav.estimate()
-        now = clock()
+    def on_estimate(est) -> None:
         if est is None:
-            counts["estimates_none"] += 1
-            rec.write_no_state(now, nav.status.phase)
-        else:
-            rec.write_state(est, now)
-            if nav.status.phase == "navigating":
-                period["max_h_std"] = max(period["max_h_std"], est.h_acc_m)
-                period["max_v_std"] = max(period["max_v_std"], est.s_acc_m_s)
-                period["n_est"] += 1
-        last_est[0] = est
-        return est
+            estimates_none[0] += 1
+        elif nav.status.phase == "navigating":
+            period["max_h_std"] = max(period["max_h_std"], est.h_acc_m)
+            period["max_v_std"] = max(period["max_v_std"], est.s_acc_m_s)
+            period["n_est"] += 1
+
+    def soak_status(now: int) -> None:  # 1 Hz: rotated files pruned, the error sampled
+        prune()
+        est = session.last_est
+        if est is not None and nav.status.phase == "navigating":
+            tr = v.truth_at(est.t_mono_ns)
+            period["max_err"] = max(period["max_err"], horizontal_error_m(
+                est.lat_deg, est.lon_deg, tr.lat_deg, tr.lon_deg))
+
+    session.estimate_listeners.append(on_estimate)
+    session.scheduler.every("soak_status", STATUS_PERIOD_NS, soak_status,
+                            first_ns=t_start + STATUS_PERIOD_NS, catch_up=True)
 
     reports: list[dict] = []
     wall0 = time.perf_counter()
     wall_prev = wall0
     pending: list = []
+    closed = None
     try:
         while True:
             now = clock()
@@ -257,38 +263,9 @@ def run_soak(
                 k_gps += 1
             if pending:
                 pending.sort(key=lambda it: it.t_mono_ns)
-                for item in pending:
-                    if isinstance(item, ImuSample):
-                        counts["imu"] += 1
-                        if not feed(item):
-                            counts["imu_rejected"] += 1
-                        rec.write_imu(item, now)
-                    elif isinstance(item, MagSample):
-                        counts["mag"] += 1
-                        feed(item)
-                        rec.write_mag(item, now)
-                    elif isinstance(item, GpsFix):
-                        counts["gps"] += 1
-                        feed(item)
-                        rec.write_gps(item, now)
-                pending.clear()
-            time_boot_ms = (now - t_start) // 1_000_000
-            for name, fields in bridge.tick(now, estimate, time_boot_ms):
-                rec.write_mavlink(name, fields, now)
-            if truth_period_ns and now >= next_truth:
-                next_truth += truth_period_ns
-                rec.write_truth(Daemon._truth_record(truth_rec, v.truth_at(now), now,
-                                                     time_boot_ms), now)
-
-            if now >= next_status:
-                next_status += STATUS_PERIOD_NS
-                rec.flush()
-                prune()
-                est = last_est[0]
-                if est is not None and nav.status.phase == "navigating":
-                    tr = v.truth_at(est.t_mono_ns)
-                    period["max_err"] = max(period["max_err"], horizontal_error_m(
-                        est.lat_deg, est.lon_deg, tr.lat_deg, tr.lon_deg))
+                session.on_sample(pending, now)
+                pending = []
+            session.tick(now)
 
             if now >= next_report or (now >= t_end and (not reports or next_report - report_ns < t_end)):
                 next_report += report_ns
@@ -313,7 +290,9 @@ def run_soak(
                         "mag_samples": st.mag_samples, "mag_rejected": st.mag_rejected,
                     },
                     "gps_source": dataclasses.asdict(gps_src.stats),
-                    "fed": dict(counts),
+                    "fed": {"imu": s.imu_samples, "mag": s.mag_samples, "gps": s.gps_fixes,
+                            "imu_rejected": s.imu_rejected,
+                            "estimates_none": estimates_none[0]},
                     "est": {
                         "max_h_pos_std_m": round(period["max_h_std"], 3),
                         "max_vel_std_m_s": round(period["max_v_std"], 3),
@@ -336,9 +315,8 @@ def run_soak(
             clock.sleep(drv.next_wait_s())
     finally:
         wall_total = time.perf_counter() - wall0
-        for ep in bridge.endpoints:
-            ep.close()
-        closed = rec.close()
+        session.finish()  # the endpoints and the recorder closed
+        closed = session.closed
         prune()
         drv.close()
         v.i2c_bus.close()

@@ -238,7 +238,9 @@ class NavSession:
     drop count), ``gps_gate`` (the GPS source's plausibility gate), ``nav_faults`` and
     ``source_events`` (deques other threads append to), ``gps_stale_s``, ``first_fix``
     (called with (fix, recv_ns) at the first fix with a position), ``calibration_missing``
-    (the reason, announced at start), ``imu_expected`` (False: GPS pass-through only)."""
+    (the reason, announced at start), ``imu_expected`` (False: GPS pass-through only),
+    ``wall_ns`` (the wall clock, only to notice a step: a fake one with a fake clock),
+    ``truth_period_ns`` (``/sim/truth`` cadence; 0 with ``truth``: score only)."""
 
     def __init__(self, *, nav, feed, bridge, rec, health, clock_ns: Callable[[], int],
                  t_start_ns: int, summary: RunSummary | None = None, notifier=None,
@@ -248,7 +250,8 @@ class NavSession:
                  source_events: collections.deque | None = None,
                  gps_stale_s: float | None = None, first_fix=None,
                  calibration_missing: str | None = None, imu_expected: bool = True,
-                 wall_ns: Callable[[], int] = time.time_ns) -> None:
+                 wall_ns: Callable[[], int] = time.time_ns,
+                 truth_period_ns: int = TRUTH_PERIOD_NS) -> None:
         self.nav, self.feed, self.bridge, self.rec, self.health = nav, feed, bridge, rec, health
         self.clock_ns = clock_ns
         self.t_start = t_start_ns
@@ -286,8 +289,8 @@ class NavSession:
         wd_usec = self.notifier.watchdog_usec
         if wd_usec:  # WATCHDOG=1 from this loop (not a side thread), at half the interval
             s.every("watchdog", wd_usec * 500, self._watchdog, first_ns=t_start_ns)
-        if truth is not None:
-            s.every("truth", TRUTH_PERIOD_NS, self._record_truth, first_ns=t_start_ns,
+        if truth is not None and truth_period_ns:
+            s.every("truth", truth_period_ns, self._record_truth, first_ns=t_start_ns,
                     catch_up=True)
         s.every("health", HEALTH_PERIOD_NS, self._check_health, first_ns=t_start_ns)
         s.every("events", 0, self._drain_events, first_ns=t_start_ns)
