@@ -48,6 +48,7 @@ from typing import Any, Iterable, Sequence
 from mcap.records import Channel, Message, Metadata
 
 from companion.config import Config, config_from_dict, load_config
+from companion.health import HealthMonitor
 from companion.logtools import WalkResult, run_subcommand, walk_records
 from companion.recorder import (
     TOPIC_GPS,
@@ -71,6 +72,7 @@ from companion.daemon import (
     make_navigator,
     sensor_to_body_maps,
 )
+from companion.session import NavSession, NoBridge
 from fusion.calibration_fit import CalibrationSet
 from fusion.frames import mounting_matrix
 
@@ -253,6 +255,37 @@ def _records(logs: Iterable[Path], report: ReplayReport):
             report.stop_reasons.append(f"{log.name}: {walk.stop_error or 'end of file'}")
 
 
+class _CheckedRecorder:
+    """The output recorder as the session (``companion.session.NavSession``) writes the
+    raw samples into it: each sample encoded once, by the recorder's own encoder,
+    checked against the recorded bytes (``expected``, set before each sample) and
+    written as it is. Replay's one difference on the raw path, injected."""
+
+    def __init__(self, rec: McapRecorder, report: ReplayReport) -> None:
+        self.rec = rec
+        self.report = report
+        self.expected = b""
+
+    def _check(self, ok: bool, data: bytes) -> bool:
+        if not ok:  # pragma: no cover - writer refused
+            self.report.undecodable += 1
+        if data != self.expected:
+            self.report.raw_reencode_mismatches += 1
+        return ok
+
+    def write_imu(self, item, lt: int) -> bool:
+        data = encode_imu(item)
+        return self._check(self.rec.write_encoded(TOPIC_IMU, data, lt, item.t_mono_ns), data)
+
+    def write_mag(self, item, lt: int) -> bool:
+        data = encode_mag(item)
+        return self._check(self.rec.write_encoded(TOPIC_MAG, data, lt, item.t_mono_ns), data)
+
+    def write_gps(self, item, lt: int) -> bool:
+        ok = self.rec.write_gps(item, lt)  # (+ the derived /gps/location)
+        return self._check(ok, _reencode(TOPIC_GPS, item))
+
+
 # --- replay -------------------------------------------------------------------------------
 def replay(
     log: Path | Sequence[Path],
@@ -283,7 +316,7 @@ def replay(
 
     recorded_cfg: Config | None = None
     recorded_json: str | None = None
-    nav = feed = rec = None
+    nav = feed = rec = session = checked = None
     calibration = None  # the recorded installation calibration (metadata), if any
     # the recorded clock anchor (metadata companion.clock): the output is anchored the same
     # way, so it has the recorded log and publish times (UTC); 0 for logs before anchors
@@ -291,7 +324,7 @@ def replay(
     off = 0  # recorded log_time - monotonic
 
     def start() -> None:
-        nonlocal nav, feed, rec
+        nonlocal nav, feed, rec, session, checked
         if config is not None:
             cfg, report.config_source = config, config_source or "argument"
         elif recorded_cfg is not None:
@@ -322,8 +355,14 @@ def replay(
             "profile": cfg.fusion.profile,
             "config_source": report.config_source,
         })
+        # the daemon's session feeds and records the raw samples; no bridge (nothing is
+        # published) and the states are replayed at their recorded positions (below)
+        checked = _CheckedRecorder(rec, report)
+        session = NavSession(nav=nav, feed=feed, bridge=NoBridge(), rec=checked,
+                             health=HealthMonitor(cfg.health.imu_stale_s,
+                                                  cfg.health.gps_stale_s, 0),
+                             clock_ns=lambda: 0, t_start_ns=0)
 
-    fed = {t: 0 for t in RAW_TOPICS}
     try:
         for kind, payload in _records(logs, report):
             if kind == "metadata":
@@ -362,22 +401,9 @@ def replay(
                 except (ValueError, KeyError, TypeError):
                     report.undecodable += 1
                     continue
-                if feed.feed(item):
-                    fed[topic] += 1
-                else:
-                    report.not_fused += 1
-                # Encoded once, by the recorder's own encoder, checked against the
-                # recorded bytes and written as they are.
-                if topic == TOPIC_GPS:
-                    ok = rec.write_gps(item, lt)  # (+ the derived /gps/location)
-                    data = _reencode(topic, item)
-                else:
-                    data = (encode_imu if topic == TOPIC_IMU else encode_mag)(item)
-                    ok = rec.write_encoded(topic, data, lt, item.t_mono_ns)
-                if not ok:  # pragma: no cover - writer refused
-                    report.undecodable += 1
-                if data != msg.data:
-                    report.raw_reencode_mismatches += 1
+                checked.expected = msg.data
+                session.on_sample(item, lt)
+                session.write_fed()  # at once: the file order is the order fed
             elif topic == TOPIC_NAV:
                 report.states_recorded += 1
                 try:
@@ -430,7 +456,13 @@ def replay(
             summary = rec.close()
             if summary["failed"]:
                 raise ReplayError(f"{out_final}: {summary['failure_reason']}")
-    report.fed = fed
+    if session is not None:
+        s = session.summary
+        report.not_fused = s.imu_rejected
+        report.fed = {TOPIC_IMU: s.imu_samples - s.imu_rejected, TOPIC_MAG: s.mag_samples,
+                      TOPIC_GPS: s.gps_fixes}
+    else:
+        report.fed = {t: 0 for t in RAW_TOPICS}
     return report
 
 

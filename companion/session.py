@@ -226,6 +226,24 @@ class NullNotifier:
         pass
 
 
+class NoBridge:
+    """The bridge's interface, publishing nothing (``companion replay``: no MAVLink)."""
+
+    endpoints: tuple = ()
+    endpoint_problems: dict = {}
+    position_message = "GPS_INPUT"
+
+    def __init__(self) -> None:
+        self.system_status = None
+        self.sensors_health = None
+
+    def health_event(self, event: str, t_mono_ns: int | None = None, *, repeat: bool = False) -> None:
+        pass
+
+    def tick(self, t_mono_ns: int, est, time_boot_ms: int, hold_estimate: bool = False) -> list:
+        return []
+
+
 class NavSession:
     """Feed -> estimate -> publish -> record for one run (see the module docstring).
 
@@ -635,6 +653,6 @@ class NavSession:
         return s
 
 
-__all__ = ["HEALTH_PERIOD_NS", "HOLD_FOR_IMU_MAX_NS", "NavSession", "NullNotifier",
+__all__ = ["HEALTH_PERIOD_NS", "HOLD_FOR_IMU_MAX_NS", "NavSession", "NoBridge", "NullNotifier",
            "PassThroughEstimate", "RunSummary", "STATUS_PERIOD_NS", "Scheduler",
            "TRUTH_PERIOD_NS", "TruthScore", "gps_only_estimate", "truth_record"]
