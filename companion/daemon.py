@@ -2,8 +2,10 @@
 
 Threads: one per sensor source (the driver's own ``run`` loop) pushing typed samples into
 one queue (the IMU driver: one list per FIFO read); the fusion loop (the caller's thread)
-drains it in arrival order, feeds the navigator (``NavigatorFeed``: IMU samples integrated
-to ``fusion.update_rate_hz``), ticks the bridge, then records everything (in the order fed,
+drains it in arrival order into one ``companion.session.NavSession`` (the pipeline's
+order and timers, shared with ``companion replay`` and the soak), which feeds the
+navigator (``NavigatorFeed``: IMU samples integrated to ``fusion.update_rate_hz``),
+ticks the bridge, then records everything (in the order fed,
 so replay makes the same calls): recording only queues each record for the log's writer
 thread and the live view's (``companion.sink``), so the loop never waits for the disk or
 a viewer. The IMU driver
