@@ -251,14 +251,16 @@ def test_record_order_is_feed_order(rig):
     idx_state = [i for i, r in enumerate(recs) if r[0] == "state"]
     assert idx_state
     for i in idx_state:
-        est = recs[i][2]
-        # every raw IMU sample before the state is no newer than the estimate
-        before = [r for r in recs[max(0, i - 30):i] if r[0] == "imu"]
-        assert all(r[2].t_mono_ns <= est.t_mono_ns for r in before)
-        # the MAVLink records of that tick come after it, at the same time
-        nxt = recs[i + 1] if i + 1 < len(recs) else None
-        assert nxt is None or nxt[0] in ("mavlink", "truth", "health", "log", "imu",
-                                         "mag", "gps", "state", "none")
+        topic, t_state, est = recs[i]
+        # the raw records just before it (its tick's) are no newer than the estimate
+        j = i - 1
+        while j >= 0 and recs[j][0] in ("imu", "mag", "gps") and recs[j][1] == t_state:
+            assert recs[j][2].t_mono_ns <= est.t_mono_ns
+            j -= 1
+        # a state is computed only for a message that carries it: sent in the same tick,
+        # recorded right after it
+        assert recs[i + 1][0] == "mavlink" and recs[i + 1][1] == t_state, recs[i + 1]
+    assert any(r[0] == "none" for r in recs)  # /nav/none while calibrating
     imu_t = [r[2].t_mono_ns for r in recs if r[0] == "imu"]
     assert imu_t == sorted(imu_t)
 
