@@ -27,8 +27,11 @@ A truncated or unclosed log (``.mcap.tmp``) replays what it has: every whole chu
 Several files (the segments of a rotated run, in order) replay as one run.
 
 As in the daemon, IMU samples flagged ``UNTRUSTED_IMU_FLAGS`` (saturated/stuck) are
-not fused, and a ``gps-only`` state (the daemon's pass-through while the IMU is lost:
-``estimate()`` not called) is copied as recorded.
+not fused. The daemon's one source-health decision that changes the output, GPS
+pass-through while the IMU is lost (``estimate()`` not called), is recorded with each
+state (``profile = "gps-only"``); at such a state the replay makes the daemon's same
+call (``NavSession.pass_through`` at the state's ``t_mono_ns``, from the fixes fed so
+far), so these states are reproduced bit for bit too, not copied.
 
 Limit: a raw value that was non-finite was recorded as ``null``; an IMU/mag ``null`` is
 fed back as NaN (the navigator rejects it either way), a GPS ``null`` as None.
@@ -100,7 +103,7 @@ class ReplayReport:
     states_none: int = 0  # positions where the replayed estimate() returned None
     states_equal: int = 0  # replayed payload == recorded payload, byte for byte
     states_different: int = 0
-    states_passthrough: int = 0  # "gps-only" states (IMU lost live): copied, not replayed
+    states_passthrough: int = 0  # "gps-only" states (IMU lost live): the pass-through, replayed
     not_fused: int = 0  # IMU samples recorded but not fused (flagged saturated/stuck)
     nones_recorded: int = 0  # /nav/none records: estimate() computed live and None
     nones_different: int = 0  # ... where the replayed estimate() was not None
@@ -138,7 +141,8 @@ class ReplayReport:
         for gap in self.log_gaps:
             out.append(f"log gap (states after it need not match): {gap}")
         if self.states_passthrough:
-            out.append(f"{self.states_passthrough} gps-only states (IMU lost live) copied")
+            out.append(f"{self.states_passthrough} gps-only states (IMU lost live) "
+                       "replayed from the fixes")
         out.append(f"states: {self.states_written} written at {self.states_recorded} recorded "
                    f"positions ({self.states_none} None)"
                    + (f"; {self.nones_recorded} recorded None calls "
@@ -361,7 +365,8 @@ def replay(
         session = NavSession(nav=nav, feed=feed, bridge=NoBridge(), rec=checked,
                              health=HealthMonitor(cfg.health.imu_stale_s,
                                                   cfg.health.gps_stale_s, 0),
-                             clock_ns=lambda: 0, t_start_ns=0)
+                             clock_ns=lambda: 0, t_start_ns=0,
+                             gps_stale_s=cfg.health.gps_stale_s)
 
     try:
         for kind, payload in _records(logs, report):
@@ -410,15 +415,15 @@ def replay(
                     recorded = json.loads(msg.data)
                 except ValueError:
                     recorded = {}
-                if recorded.get("profile") == GPS_ONLY_PROFILE:
-                    # IMU lost live: the daemon did not call estimate() but passed the GPS
-                    # through; copied as recorded (IMU health is not in the log).
-                    rec.write_state(state_from_json(recorded), lt)
+                passthrough = recorded.get("profile") == GPS_ONLY_PROFILE
+                if passthrough:
+                    # IMU lost live (the decision, recorded with the state): the daemon
+                    # passed the GPS through at t_mono_ns; the same call from the fixes fed
                     report.states_passthrough += 1
-                    report.states_written += 1
-                    report.states_equal += 1
-                    continue
-                est = nav.estimate()
+                    t_state = recorded.get("t_mono_ns")
+                    est = session.pass_through(int(t_state)) if isinstance(t_state, int) else None
+                else:
+                    est = nav.estimate()
                 if est is None:
                     report.states_none += 1
                     report.states_different += 1

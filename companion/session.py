@@ -379,13 +379,21 @@ class NavSession:
         else:  # IMU lost or none: pass the GPS through, no attitude, no yaw; an accuracy
             # the receiver did not give is sent as unknown (a zero sigma: the bridge sets
             # its ignore bit), never a made-up one
-            est = gps_only_estimate(self.last_fix, self.clock_ns(), self.fix_meta,
-                                    stale_s=self.gps_stale_s)
+            est = self.pass_through(self.clock_ns())
         self.last_est = est
         self._computed.append((est, self.clock_ns(), from_nav))
         for listener in self.estimate_listeners:
             listener(est)
         return est
+
+    def pass_through(self, t_mono_ns: int):
+        """The GPS-only estimate at ``t_mono_ns`` from the fixes fed so far (the degraded
+        mode while the IMU is lost or absent). The choice of it is recorded with each state
+        (``profile = "gps-only"``), and ``companion replay`` makes the same call there, so
+        the pass-through is reproduced from the raw fixes, not copied."""
+        if self.last_fix is None:
+            return None
+        return gps_only_estimate(self.last_fix, t_mono_ns, self.fix_meta, stale_s=self.gps_stale_s)
 
     def _record_computed(self) -> None:
         """The estimate of the tick just sent, in the log (before /mavlink/out, after the

@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 
 from companion.logtools import iter_messages_robust
 from companion.replay import ReplayError, main, replay
-from conftest import REPO, demo_cmd
+from conftest import REPO, companion_cmd, demo_cmd, free_udp_port
 
 RUN_S = 12
 
@@ -206,24 +206,46 @@ def test_recorded_none_estimates_are_called_again(tmp_path):
            [m.data for m in by_topic(log)["/nav/none"]]
 
 
-def test_gps_only_states_copied_and_flagged_imu_not_fed(tmp_path):
+def test_flagged_imu_samples_are_not_fed(tmp_path):
     from companion import daemon
     from companion.recorder import McapRecorder
-    from conftest import make_nav_estimate
     from drivers.samples import ImuFlags, ImuSample
 
-    log = tmp_path / "gpsonly.mcap"
+    log = tmp_path / "flagged.mcap"
     rec = McapRecorder(log)
     rec.write_imu(ImuSample(1, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0), 30.0,
                             flags=ImuFlags.GYRO_SATURATED), 1)
-    rec.write_state(make_nav_estimate(profile="gps-only", t_mono_ns=2), 2)
     rec.close()
-    rep = replay(log, tmp_path / "gpsonly-replayed.mcap", config=daemon.Config())
-    assert rep.states_passthrough == 1 and rep.states_equal == 1
+    rep = replay(log, tmp_path / "flagged-replayed.mcap", config=daemon.Config())
     if getattr(daemon, "UNTRUSTED_IMU_FLAGS", 0) & ImuFlags.GYRO_SATURATED:
         assert rep.not_fused == 1 and rep.fed["/imu/raw"] == 0
-    assert [m.data for m in by_topic(tmp_path / "gpsonly-replayed.mcap")["/nav/state"]] == \
-           [m.data for m in by_topic(log)["/nav/state"]]
+
+
+def test_gps_only_states_of_an_imu_outage_replay_bit_for_bit(tmp_path, monkeypatch):
+    """issue 12: the IMU-health decision (pass-through while the IMU is lost) is recorded
+    with each state, and replay makes the same call from the recorded fixes: the gps-only
+    states are reproduced, not copied."""
+    logdir = tmp_path / "outage"
+    r = subprocess.run(companion_cmd("demo", "--duration", "12", "--profile", "robust",
+                                     "--fault", "imu_unresponsive@6+2",
+                                     "--endpoint", f"udpout:127.0.0.1:{free_udp_port()}",
+                                     "--log-dir", str(logdir)),
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    (log,) = logdir.glob("*.mcap")
+    rep = replay(log, tmp_path / "outage-replayed.mcap")
+    assert rep.states_passthrough >= 5, rep.lines()
+    assert rep.identical and rep.states_different == 0, rep.lines()
+    got = [m.data for m in by_topic(tmp_path / "outage-replayed.mcap")["/nav/state"]]
+    assert got == [m.data for m in by_topic(log)["/nav/state"]]
+    # computed, not copied: the replay's pass-through call made 1 ns later changes exactly
+    # the gps-only states
+    from companion.session import NavSession
+
+    real = NavSession.pass_through
+    monkeypatch.setattr(NavSession, "pass_through", lambda self, t: real(self, t + 1))
+    other = replay(log, tmp_path / "outage-shifted.mcap")
+    assert other.states_different == other.states_passthrough == rep.states_passthrough, other.lines()
 
 
 def test_log_time_is_utc_and_replay_keeps_every_recorded_time(demo_log, tmp_path):
