@@ -23,8 +23,10 @@ $(DEVSTAMP): pyproject.toml | $(PY)
 demo: $(STAMP)
 	$(VENV)/bin/companion demo --duration $(DURATION) --endpoint udpout:127.0.0.1:14550 --log-dir ./logs
 
+# The suite is mostly real-time daemon runs that sleep: two workers (one test file each, so
+# a module's daemon fixture runs once) halve the wall time on the 2-core CI machine.
 test: $(DEVSTAMP)
-	$(PY) -m pytest -q --durations=25
+	$(PY) -m pytest -q --durations=25 -n 2 --dist loadfile
 
 # Speed, latency and accuracy benchmarks beside their peers (imufusion, ahrs, VQF): one
 # table, JSON in benchmarks/results/latest.json. Not part of `make test`.
