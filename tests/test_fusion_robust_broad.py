@@ -3,7 +3,7 @@ truth), against VQF: per trial total RMSE <= max(1.5 x VQF, VQF + 1 deg) (docs/r
 "Attitude without GPS").
 
 Data: ``../shared/datasets/broad/*.hdf5`` relative to the repository root (not shipped);
-reading it needs h5py (a bench extra). Without either the test is skipped, saying why.
+reading it needs h5py (in the dev extra). Without either the test is skipped, saying why.
 VQF numbers are computed in the same run if the ``vqf`` package is importable, else the
 VQF totals measured with vqf 2.x on these files are used.
 
@@ -48,7 +48,7 @@ def _skip_reason() -> str | None:
     if not BROAD.is_dir():
         return f"BROAD data not present ({BROAD})"
     if importlib.util.find_spec("h5py") is None:
-        return "h5py not installed (bench extra): cannot read the BROAD HDF5 files"
+        return "h5py not installed (dev extra): cannot read the BROAD HDF5 files"
     missing = [t for t in TRIALS if not (BROAD / f"{t}.hdf5").is_file()]
     if missing:
         return f"BROAD trials missing: {', '.join(missing)}"
