@@ -113,10 +113,11 @@ def walk_records(f, result: WalkResult) -> Iterator[object]:
 
 
 def iter_messages_robust(
-    path: Path, result: WalkResult | None = None
-) -> Iterator[tuple[Channel, Message]]:
+    path: Path, result: WalkResult | None = None, *, with_metadata: bool = False
+) -> Iterator[tuple[Channel | None, Message | Metadata]]:
     """(channel, message) for every whole message of a complete or truncated MCAP, in file
-    order. Messages on a channel never defined in a readable record are skipped."""
+    order. Messages on a channel never defined in a readable record are skipped.
+    ``with_metadata``: metadata records come too, in file order, as (None, Metadata)."""
     result = result if result is not None else WalkResult()
     channels: dict[int, Channel] = {}
     with open(path, "rb") as f:
@@ -127,6 +128,8 @@ def iter_messages_robust(
                 ch = channels.get(record.channel_id)
                 if ch is not None:
                     yield ch, record
+            elif with_metadata and isinstance(record, Metadata):
+                yield None, record
 
 
 CLOCK_METADATA = "companion.clock"  # (companion.recorder writes it; here to read it)

@@ -48,11 +48,10 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from mcap.records import Channel, Message, Metadata
 
 from companion.config import Config, config_from_dict, load_config
 from companion.health import HealthMonitor
-from companion.logtools import WalkResult, run_subcommand, walk_records
+from companion.logtools import WalkResult, iter_messages_robust, run_subcommand
 from companion.recorder import (
     TOPIC_GPS,
     TOPIC_IMU,
@@ -241,17 +240,11 @@ def _records(logs: Iterable[Path], report: ReplayReport):
     ("message", (topic, Message))."""
     for log in logs:
         walk = WalkResult()
-        channels: dict[int, Channel] = {}
-        with open(log, "rb") as f:
-            for record in walk_records(f, walk):
-                if isinstance(record, Channel):
-                    channels.setdefault(record.id, record)
-                elif isinstance(record, Metadata):
-                    yield "metadata", record
-                elif isinstance(record, Message):
-                    ch = channels.get(record.channel_id)
-                    if ch is not None:
-                        yield "message", (ch.topic, record)
+        for ch, record in iter_messages_robust(log, walk, with_metadata=True):
+            if ch is None:
+                yield "metadata", record
+            else:
+                yield "message", (ch.topic, record)
         if walk.header is None:
             raise ReplayError(f"{log}: not an MCAP file ({walk.stop_error or 'empty'})")
         if not walk.footer:

@@ -37,7 +37,7 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.logtools import WalkResult, run_subcommand, walk_records
+from companion.logtools import WalkResult, iter_messages_robust, run_subcommand
 from fusion.geodesy import geodetic_to_ned
 
 OUTAGE_S = 1.0
@@ -787,23 +787,14 @@ def review(log: Path, out_html: Path, progress: bool = True) -> ReviewReport:
     d = _Data()
     prog = _Progress(progress, total, log.stat().st_size)
     n = 0
-    from mcap.records import Channel, Message, Metadata
-
-    channels: dict[int, Channel] = {}
-    with open(log, "rb") as f:
-        for record in walk_records(f, walk):
-            if isinstance(record, Channel):
-                channels.setdefault(record.id, record)
-            elif isinstance(record, Metadata):
-                d.add_metadata(record.name, record.metadata)
-            elif isinstance(record, Message):
-                ch = channels.get(record.channel_id)
-                if ch is None:
-                    continue
-                d.add(ch.topic, record.log_time, record.publish_time, record.data)
-                n += 1
-                if n % 50 == 0:
-                    prog.update(n, walk.good_end)
+    for ch, record in iter_messages_robust(log, walk, with_metadata=True):
+        if ch is None:
+            d.add_metadata(record.name, record.metadata)
+            continue
+        d.add(ch.topic, record.log_time, record.publish_time, record.data)
+        n += 1
+        if n % 50 == 0:
+            prog.update(n, walk.good_end)
     if n == 0:
         raise ValueError(f"{log}: no readable message"
                          + (f" ({walk.stop_error})" if walk.stop_error else ""))
