@@ -123,3 +123,25 @@ def running_gps_source(port, join_timeout_s: float = 10.0, **kw):
         stop.set()
         th.join(timeout=join_timeout_s)
     assert not th.is_alive()
+
+
+@pytest.fixture
+def peer():
+    """``make(**bridge_kw) -> (rx, bridge)``: a real pymavlink listener on a free UDP port
+    and a ``MavlinkBridge`` sending to it; both closed after the test."""
+    from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint
+    from pymavlink import mavutil
+
+    conns = []
+
+    def make(**bridge_kw):
+        port = free_udp_port()
+        rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+        bridge = MavlinkBridge([MavlinkEndpoint(f"udpout:127.0.0.1:{port}")], **bridge_kw)
+        conns.append((rx, bridge))
+        return rx, bridge
+
+    yield make
+    for rx, bridge in conns:
+        bridge.close()
+        rx.close()

@@ -20,7 +20,7 @@ from conftest import make_nav_estimate as make_est
 from companion.health import REANNOUNCE_S, RESET_CRITICAL_S, HealthMonitor
 from drivers.samples import GpsFix, GpsFixType
 from fusion.gps_input import FixMeta, estimate_from_fix
-from mavlink_bridge.link import HEALTH_TEXTS, MavlinkBridge, MavlinkEndpoint
+from mavlink_bridge.link import HEALTH_TEXTS
 from mavlink_bridge.messages import (
     DOP_UNKNOWN,
     GpsInputIgnoreFlags as F,
@@ -37,23 +37,6 @@ from pymavlink import mavutil  # noqa: E402
 
 S = 1_000_000_000
 MS = 1_000_000
-
-
-@pytest.fixture
-def peer():
-    conns = []
-
-    def make(**bridge_kw):
-        port = free_udp_port()
-        rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
-        bridge = MavlinkBridge([MavlinkEndpoint(f"udpout:127.0.0.1:{port}")], **bridge_kw)
-        conns.append((rx, bridge))
-        return rx, bridge
-
-    yield make
-    for rx, bridge in conns:
-        bridge.close()
-        rx.close()
 
 
 def _fed(h: HealthMonitor, t: int, imu=True, gps=True, **check_kw) -> list[str]:

@@ -29,24 +29,6 @@ from pymavlink import mavutil
 MS = 1_000_000
 
 
-@pytest.fixture
-def peer():
-    conns = []
-
-    def make(**bridge_kw):
-        port = free_udp_port()
-        rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
-        ep = MavlinkEndpoint(f"udpout:127.0.0.1:{port}")
-        bridge = MavlinkBridge([ep], **bridge_kw)
-        conns.append((rx, bridge))
-        return rx, bridge
-
-    yield make
-    for rx, bridge in conns:
-        bridge.close()
-        rx.close()
-
-
 # --- builders: every field by hand ---------------------------------------------------------
 def test_hil_gps_every_field():
     f = hil_gps_fields(make_est(), gps_id=1)
