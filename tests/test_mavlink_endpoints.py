@@ -383,10 +383,15 @@ def test_fuzzed_bytes_never_raise_out_of_the_bridge(kind):
         f.push(b"\x00" * 600)
 
         def settle():  # poll reads at most 256 messages per tick: drain the backlog
+            # A serial read error (a pty can report readiness and return no data under load)
+            # drops and reopens the port after a backoff; pyserial flushes input on open, so
+            # wait for the link to be back before a frame is pushed and counted.
             stable = 0
             before = None
-            while stable < 3:
-                now = (f.ep.stats.received, f.ep.stats.bad_frames)
+            deadline = time.monotonic() + 15.0
+            while stable < 3 or not f.ep.connected:
+                assert time.monotonic() < deadline, f"link never came back: {f.ep.last_error}"
+                now = (f.ep.stats.received, f.ep.stats.bad_frames, f.ep.stats.opens)
                 stable = stable + 1 if now == before else 0
                 before = now
                 time.sleep(0.03)
@@ -397,10 +402,49 @@ def test_fuzzed_bytes_never_raise_out_of_the_bridge(kind):
         received = f.ep.stats.received
         f.push(_valid_frames()[0])
         settle()
-        assert f.ep.stats.received == received + 1, f.ep.stats
+        assert f.ep.stats.received == received + 1, (f.ep.stats, f.ep.last_error)
         assert f.ep.stats.bad_frames > 0
     finally:
         f.close()
+
+
+def test_a_serial_read_error_reopens_the_port_and_the_link_works_again():
+    """A read that raises (pyserial: "device reports readiness to read but returned no data",
+    an unplugged USB adapter) closes the port, counts it, and reopens it after the backoff."""
+    import serial
+
+    now = [0]
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    ep = MavlinkEndpoint(f"{os.ttyname(slave)},115200", clock_ns=lambda: now[0])
+    try:
+        assert ep.connected
+        real = ep.conn.recv_match
+
+        def fail_once(*a, **k):
+            ep.conn.recv_match = real
+            raise serial.SerialException("device reports readiness to read but returned no data")
+
+        ep.conn.recv_match = fail_once
+        assert ep.poll() == []
+        assert (ep.stats.recv_errors, ep.stats.disconnects, ep.connected) == (1, 1, False)
+        assert "returned no data" in ep.last_error
+        ep.poll()
+        assert not ep.connected  # still inside the reopen backoff
+        now[0] += 60 * 10**9
+        ep.poll()
+        assert ep.connected and ep.stats.opens == 2
+        os.write(master, _valid_frames()[0])
+        deadline = time.monotonic() + 5
+        got = []
+        while not got and time.monotonic() < deadline:
+            got = ep.poll()
+            time.sleep(0.01)
+        assert [m.get_type() for m in got] == ["HEARTBEAT"]
+    finally:
+        ep.close()
+        os.close(master)
+        os.close(slave)
 
 
 # --- connection strings, and links that are unreachable or busy (issue 13) --------------------
