@@ -19,7 +19,8 @@ port that this process drains. Measured:
   model, which runs inside the driver's I2C calls), ``gps`` (NMEA serial driver),
   ``sim-gps`` (the simulated receiver writing NMEA into the pty). ``sim_i2c_s`` is the
   CPU time spent inside ``SimI2CBus`` calls and ``sim_truth_s`` inside
-  ``SimVehicle.truth_at``; ``daemon_only_cpu_pct`` = total CPU minus ``sim-gps``,
+  ``SimVehicle.truth_at`` and the demo's truth record and score
+  (``companion.session.truth_record``, ``TruthScore.add``); ``daemon_only_cpu_pct`` = total CPU minus ``sim-gps``,
   ``sim_i2c_s`` and ``sim_truth_s`` (an estimate of what the daemon would use on the
   vehicle, where the chip and receiver are hardware; the kernel's I2C ioctl cost is then
   not counted);
@@ -27,8 +28,9 @@ port that this process drains. Measured:
   ``imu_received`` vs ``imu_expected`` (= rate x the run time the summary prints);
 * ``steady_threads_cpu_pct``: the same steady window per thread (/proc/PID/task/TID/stat;
   the wrapper prints each thread's native id when it starts), and
-  ``steady_daemon_only_cpu_pct``: steady total minus ``sim-gps`` minus the imu thread's
-  share times its whole-run ``sim_i2c_s`` fraction;
+  ``steady_daemon_only_cpu_pct``: steady total minus ``sim-gps`` minus each thread's
+  share times the fraction of its whole-run CPU spent in simulator code (``sim_i2c_s``,
+  ``sim_truth_s``, per thread);
 * ``peak_rss_mib``: ``ru_maxrss`` of the child.
 
 Targets (issue 7): at 1 kHz IMU + 10 Hz GPS, daemon <= 10 % of one core, zero drops.
@@ -82,6 +84,7 @@ def _child(argv: list[str]) -> int:
     threading.Thread.run = run  # type: ignore[method-assign]
 
     local = threading.local()
+    by_thread: dict[str, dict[str, float]] = {}  # key -> thread name -> CPU s
 
     def timed(fn, key):  # noqa: ANN001
         def wrapper(*a, **k):
@@ -93,7 +96,11 @@ def _child(argv: list[str]) -> int:
             try:
                 return fn(*a, **k)
             finally:
-                acc[key] += time.thread_time() - t0  # GIL: += of a float is not torn
+                dt = time.thread_time() - t0
+                acc[key] += dt  # GIL: += of a float is not torn
+                by = by_thread.setdefault(key, {})
+                name = threading.current_thread().name
+                by[name] = by.get(name, 0.0) + dt
                 local.depth = 0
 
         return wrapper
@@ -104,6 +111,10 @@ def _child(argv: list[str]) -> int:
                  "write_i2c_block_data", "i2c_rdwr"):
         setattr(mpu9150_model.SimI2CBus, name, timed(getattr(mpu9150_model.SimI2CBus, name), "sim_i2c_s"))
     vehicle.SimVehicle.truth_at = timed(vehicle.SimVehicle.truth_at, "sim_truth_s")
+    # the demo's truth record and score (geodetic truth by pymap3d): simulator work too
+    from companion import session
+    session.truth_record = timed(session.truth_record, "sim_truth_s")
+    session.TruthScore.add = timed(session.TruthScore.add, "sim_truth_s")
 
     from companion.cli import main
 
@@ -121,7 +132,7 @@ def _child(argv: list[str]) -> int:
                 pass
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(CHILD_TAG + json.dumps({
-        "rc": rc, "threads": thread_cpu, **acc,
+        "rc": rc, "threads": thread_cpu, **acc, "sim_by_thread": by_thread,
         "ru_utime_s": ru.ru_utime, "ru_stime_s": ru.ru_stime, "ru_maxrss_kib": ru.ru_maxrss,
     }), flush=True)
     return rc
@@ -303,15 +314,20 @@ def run_one(duration_s: float = 30.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
 
 
 def _daemon_only_steady(steady, steady_threads: dict, threads: dict, child: dict) -> float | None:
-    """Steady CPU % minus the simulator: the sim-gps thread's steady share, and the imu
-    thread's steady share times the fraction of that thread's whole-run CPU spent in
-    ``SimI2CBus`` (the register model)."""
+    """Steady CPU % minus the simulator: the sim-gps thread's steady share, and each other
+    thread's steady share times the fraction of its whole-run CPU spent in simulator code
+    (``SimI2CBus``, the register model, in the imu thread; the vehicle truth, its record
+    and score, mostly in the main thread)."""
     if steady is None:
         return None
     sim = steady_threads.get("sim-gps", 0.0)
-    imu_total = float(threads.get("imu", 0.0))
-    if imu_total > 0 and "imu" in steady_threads:
-        sim += steady_threads["imu"] * min(1.0, float(child.get("sim_i2c_s", 0.0)) / imu_total)
+    by = child.get("sim_by_thread") or {}
+    for name, share in steady_threads.items():
+        total = float(threads.get(name, 0.0))
+        if name == "sim-gps" or total <= 0:
+            continue
+        in_sim = sum(float(per.get(name, 0.0)) for per in by.values())
+        sim += share * min(1.0, in_sim / total)
     return steady - sim
 
 

@@ -106,7 +106,7 @@ def load_rows(duration: float) -> tuple[list[dict], dict]:
         rows.append(_row(f"daemon CPU steady @{hz} Hz (daemon only, sim removed)",
                          _r(r["steady_daemon_only_cpu_pct"]), "% of 1 core", "<= 10" if tgt else "-",
                          (r["steady_daemon_only_cpu_pct"] or 1e9) <= 10.0 if tgt else None, cmd,
-                         "sim-gps thread and SimI2CBus share of the imu thread subtracted"))
+                         "sim-gps thread, and each thread's share in simulator code (SimI2CBus, vehicle truth, its record and score) subtracted"))
         rows.append(_row(f"daemon CPU whole run @{hz} Hz (incl. start-up)", _r(r["cpu_pct_total"]),
                          "% of 1 core", cmd=cmd, note=f"wait4 rusage over {r['wall_s']:.1f} s wall"))
         rows.append(_row(f"daemon dropped samples @{hz} Hz", r["dropped"], "samples", "0",

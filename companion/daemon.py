@@ -25,6 +25,7 @@ import json
 import logging
 import math
 import os
+import sys
 import threading
 import time
 from datetime import datetime, timezone
@@ -58,6 +59,11 @@ log = logging.getLogger("companion")
 
 QUEUE_MAX_SAMPLES = 20_000  # items (a sample, or an IMU FIFO read): the loop never falls that far behind
 LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge anyway
+# CPython hands the GIL to a waiting thread only every switch interval (default 5 ms): the
+# fusion loop, woken by an IMU read, waited up to that long for the log writer or a driver
+# thread, which set the p99 of GPS_INPUT at 1 kHz (benchmarks.latency: 5.3-7.1 ms at 5 ms,
+# 3.2-4.4 ms at 1 ms, the same CPU within noise). Set for the daemon's run, then restored.
+GIL_SWITCH_INTERVAL_S = 0.001
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
 
 
@@ -468,6 +474,8 @@ class Daemon:
             imu_expected=imu is not None)
         self.links = session.links
         session.reopen_requested = self.reopen_requested
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
             while not self.stop_event.is_set():
                 now = self.clock_ns()
@@ -486,6 +494,7 @@ class Daemon:
             session.write_fed()  # fed but not yet written (an exception in between)
             for t in self._threads:
                 t.join(timeout=2.0)
+            sys.setswitchinterval(switch_interval)
             session.finish()
         return self.summary
 

@@ -8,7 +8,8 @@ they were put (one FIFO: the file order stays the feed order that ``companion re
 follows), and owns the file (what is queued is encoded later, on that thread: the samples,
 estimates and fixes are frozen dataclasses of tuples, and the daemon builds a fresh dict
 for each health, truth and MAVLink record, so nothing queued changes under it): rotation, ``reopen()`` (SIGHUP), ``flush()`` (each second)
-and ``close()`` run there too, as queued commands.
+and ``close()`` run there too, as queued commands. The writer takes the records in
+batches (at most every ``SINK_BATCH_S``), not one wake-up per record (``SinkThread._run``).
 
 The queue is bounded (``SINK_QUEUE_MAX_RECORDS``, or ``log.queue_max_records``). When it
 is full the new records are dropped, never waited for, and counted; dropping goes on until
@@ -43,7 +44,9 @@ log = logging.getLogger("companion.sink")
 SINK_QUEUE_MAX_RECORDS = 8192  # records queued at most: ~35 s of the 100 Hz demo, ~7 s at 1 kHz
 SINK_RESUME_FRACTION = 0.5  # after a drop, records are taken again below this share of the bound
 SINK_CLOSE_TIMEOUT_S = 5.0  # close() waits at most this for the queue to drain and the file to close
-SINK_WAIT_S = 0.1  # the writer thread's longest sleep without a record
+SINK_BATCH_S = 0.05  # records wait up to this long to be written, in one batch
+SINK_WAKE_RECORDS = 512  # ...or until this many are queued (commands wake the writer at once)
+SINK_YIELD_EVERY = 16  # the writer offers the GIL back after every this many records
 _STALL_POLL_S = 0.05
 
 _COMMANDS = frozenset({"flush", "reopen", "close", "note_clock_step", "write_metadata"})
@@ -109,7 +112,8 @@ class SinkThread:
             self._q.append((method, args))
             if n >= self.max_depth:
                 self.max_depth = n + 1
-        self._arrived.set()
+        if n + 1 == SINK_WAKE_RECORDS:  # else the writer's next batch takes it (see _run)
+            self._arrived.set()
         return True
 
     def _drop(self, t_ns: int) -> None:
@@ -205,12 +209,23 @@ class SinkThread:
 
     # -- the writer thread ------------------------------------------------------------------
     def _run(self) -> None:
+        """Batches: the writer sleeps ``SINK_BATCH_S`` (a command, or a queue of
+        ``SINK_WAKE_RECORDS``, wakes it early), then writes all that is queued. Waking for
+        every record (1 kHz and more) cost as much CPU as the encoding and took the GIL
+        from the fusion loop in the middle of its sends; while it writes, the GIL is offered
+        back (``time.sleep(0)``) every ``SINK_YIELD_EVERY`` records, so the loop waits for
+        at most a few records' encoding, not the interpreter's 5 ms switch interval."""
         q, target = self._q, self.target
+        sleep = time.sleep
+        n = 0
         while True:
-            if not q:
-                self._arrived.wait(SINK_WAIT_S)
+            if len(q) < SINK_WAKE_RECORDS:
+                self._arrived.wait(SINK_BATCH_S)
             self._arrived.clear()
             while q:
+                n += 1
+                if n % SINK_YIELD_EVERY == 0:
+                    sleep(0)
                 method, args = q.popleft()
                 if method == "close":
                     self._finish()
