@@ -10,6 +10,7 @@ import dataclasses
 import json
 import os
 import subprocess
+import sys
 import time
 from collections import Counter
 
@@ -318,7 +319,9 @@ def test_daemon_reannounces_calibration_missing(tmp_path, monkeypatch):
     sim = cli._make_sim(cfg, gps_link_path=str(tmp_path / "gps0"))
     sim.start()
     try:
+        switch_interval = sys.getswitchinterval()
         summary = Daemon(cfg, sim_vehicle=sim).run(duration_s=7.0)
+        assert sys.getswitchinterval() == switch_interval  # the run's 1 ms, restored
     finally:
         sim.stop()
     texts = [m.text for m in drain(rx, timeout_s=0.5) if m.get_type() == "STATUSTEXT"]

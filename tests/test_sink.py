@@ -241,3 +241,41 @@ def test_log_dropping_is_an_event_once_per_stall():
     assert "log=DROPPING" in h.summary()
     assert "log_dropping" not in h.check(4)
     assert "log_dropping" in h.check(5, log_dropping=True)
+
+
+def test_records_are_written_in_batches_and_a_deep_queue_wakes_the_writer(monkeypatch):
+    """No wake-up per record: the writer sleeps SINK_BATCH_S, or until SINK_WAKE_RECORDS
+    are queued (here the batch period is made long, so only the depth can wake it)."""
+    from companion import sink
+
+    monkeypatch.setattr(sink, "SINK_BATCH_S", 30.0)
+    t = Target()
+    s = SinkThread(t, max_records=10 * sink.SINK_WAKE_RECORDS)
+    try:
+        time.sleep(0.05)  # the writer is asleep in its batch wait
+        for i in range(sink.SINK_WAKE_RECORDS - 1):
+            s.write_log("info", str(i), i)
+        time.sleep(0.3)
+        assert t.calls == []  # below the depth: waits for the batch period
+        s.write_log("info", "last", sink.SINK_WAKE_RECORDS)
+        _wait(lambda: len(t.calls) == sink.SINK_WAKE_RECORDS)
+        assert [c[1][1] for c in t.calls[:3]] == ["0", "1", "2"]
+        s.write_log("info", "more", 0)
+        s.flush()  # a command wakes it at once
+        _wait(lambda: len(t.calls) == sink.SINK_WAKE_RECORDS + 2)
+    finally:
+        s.close()
+
+
+def test_a_record_alone_is_written_within_the_batch_period():
+    from companion import sink
+
+    t = Target()
+    s = SinkThread(t)
+    try:
+        t0 = time.monotonic()
+        s.write_log("info", "one", 1)
+        _wait(lambda: t.calls, timeout=5.0)
+        assert time.monotonic() - t0 < sink.SINK_BATCH_S + 2.0
+    finally:
+        s.close()
