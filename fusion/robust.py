@@ -163,6 +163,16 @@ class RobustSettings:
     # agrees again this long: used again (a heading-dependent hard-iron error agrees at
     # some headings: a lap of straights must not re-admit it)
     mag_consistent_after_s: float = 60.0
+    # A magnetometer heading's error is correlated (an iron offset, a local field): repeated
+    # updates do not average it away, so while the heading rests on a magnetometer that the
+    # GPS yaw estimator has not confirmed within mag_verified_hold_s, the reported yaw
+    # 1-sigma is at least this (one update's noise); it is then not heading_valid.
+    mag_unverified_yaw_std_rad: float = math.radians(15.0)
+    mag_verified_hold_s: float = 30.0
+    # ... and never below 1/yaw_gsf_cover_sigma of the distance to a converged GPS yaw
+    # estimate: when the two disagree, at least one is that wrong (a yaw still walking back
+    # after a wrong magnetometer pulled it is not reported as a good heading meanwhile)
+    yaw_gsf_cover_sigma: float = 2.0
     gsf_yaw_min_var_rad2: float = math.radians(3.0) ** 2  # floor of the reset yaw variance
     # --- rest detection, ZUPT, zero-rate update
     rest_window_s: float = 0.5
@@ -223,6 +233,9 @@ class RobustSettings:
             "mag_inconsistent_after_s",
             "mag_consistent_after_s",
             "mag_gsf_max_diff_rad",
+            "mag_unverified_yaw_std_rad",
+            "mag_verified_hold_s",
+            "yaw_gsf_cover_sigma",
             "gsf_yaw_min_var_rad2",
             "rest_window_s",
             "rest_gyro_std_rad_s",
@@ -439,6 +452,7 @@ class RobustNavigator(NavigatorCounters):
         self._t_mag_rej_ns: int | None = None  # start of a run of gated mag yaw updates
         self._t_mag_disagree_ns: int | None = None  # mag vs GPS yaw estimator
         self._t_mag_agree_ns: int | None = None
+        self._t_mag_verified_ns: int | None = None  # mag last agreed with a valid GPS estimate
         self._t_yaw_disagree_ns: int | None = None  # state yaw vs GPS yaw estimator
         self._t_vel_rej_ns: int | None = None  # start of a run of gated GPS velocities
         self._mag_inconsistent = False
@@ -979,8 +993,11 @@ class RobustNavigator(NavigatorCounters):
         if not math.isfinite(h):
             return
         self._check_mag_against_gsf(t_ns, h)
-        if self._mag_inconsistent:
-            return  # disagrees with the GPS yaw estimator: not fused until it agrees again
+        if self._mag_inconsistent or self._t_mag_disagree_ns is not None:
+            # disagrees with the GPS yaw estimator: not fused until it agrees again (nor
+            # while the disagreement is young: a new iron offset would pull the yaw away
+            # from the GPS estimate for the mag_inconsistent_after_s it takes to flag it)
+            return
         if self._heading_source == "none":
             ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
             self._heading_set("mag")
@@ -1045,6 +1062,7 @@ class RobustNavigator(NavigatorCounters):
                     self._heading_source = "gps_yaw"
         else:
             self._t_mag_disagree_ns = None
+            self._t_mag_verified_ns = t_ns
             if self._t_mag_agree_ns is None:
                 self._t_mag_agree_ns = t_ns
             if self._mag_inconsistent and (t_ns - self._t_mag_agree_ns) * _NS >= s.mag_consistent_after_s:
@@ -1233,6 +1251,24 @@ class RobustNavigator(NavigatorCounters):
         P = self.ekf.P
         self._p_at_fix = [float(P[0, 0]), float(P[1, 1]), float(P[2, 2])]
 
+    def _reported_yaw_std(self, p_std: float, t_ns: int, yaw_rad: float) -> float:
+        """The yaw 1-sigma reported (``NavEstimate.yaw_std_rad``, and so ``heading_valid``):
+        the filter's, combined with ``mag_unverified_yaw_std_rad`` while the heading rests
+        on a magnetometer that the GPS yaw estimator has not confirmed for
+        ``mag_verified_hold_s`` (never, for a vehicle that has not yet driven a curve), and
+        at least the distance to a converged GPS yaw estimate over ``yaw_gsf_cover_sigma``.
+        docs/robust.md "Honest accuracy"."""
+        s = self.settings
+        std = p_std
+        if self._heading_source == "mag":
+            t_ok = self._t_mag_verified_ns
+            if t_ok is None or (t_ns - t_ok) * _NS > s.mag_verified_hold_s:
+                std = math.sqrt(p_std * p_std + s.mag_unverified_yaw_std_rad**2)
+        gsf = self._gsf_heading()
+        if gsf is not None:
+            std = max(std, abs(wrap_pi(yaw_rad - gsf[0])) / s.yaw_gsf_cover_sigma)
+        return std
+
     def _honest_std(self, v: list, q: list, P: np.ndarray) -> tuple[tuple, tuple]:
         """Reported position and velocity 1-sigma (NED): the filter's sqrt(diag P), but
         never below the receiver's own accuracy at the last fused fix plus what P has
@@ -1336,7 +1372,7 @@ class RobustNavigator(NavigatorCounters):
         )
         meta = self._fix_meta
         sats, hdop, vdop = meta.quality_at(t, s.gps_timeout_s)  # 0/unknown: GPS lost
-        yaw_std = ekf.yaw_std_rad(P)
+        yaw_std = self._reported_yaw_std(ekf.yaw_std_rad(P), t, yaw)
         tilt_std = max(ekf.std(ITH, P)[:2])
         vals = (lat, lon, h, *v, *q, roll, pitch, yaw, *rate, *pos_std, *vel_std, yaw_std)
         if not all(math.isfinite(x) for x in vals):

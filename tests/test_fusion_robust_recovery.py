@@ -147,3 +147,80 @@ def test_heading_is_not_reported_while_recovering_or_too_uncertain():
     nav._heading_lost("test")  # noqa: SLF001 - a recovery in progress
     est = nav.estimate()
     assert not est.heading_valid and gps_input_fields(est, 0)["yaw"] == CDEG_UNKNOWN
+
+
+def _walk_with_mag_offset_from(t_fault_s, duration_s=45.0, t_fault_end_s=math.inf, imu_gap=None):
+    """The tennis-court walk (rest to ~9 s, a straight at 1.4 m/s, the first turn at ~24 s:
+    the GPS yaw estimator cannot converge before it), with the hard-iron offset switched on
+    at ``t_fault_s``. Rows: (t_s, |yaw error| deg, reported yaw 1-sigma deg, heading_valid,
+    GPS yaw estimator valid)."""
+    nav = RobustNavigator(RobustSettings(gps_latency_s=0.0))
+    rows = []
+    nxt = [0.0]
+
+    def hook(v, t_s):
+        if v.i2c_bus.mag is not None:
+            on = t_fault_s <= t_s < t_fault_end_s
+            v.i2c_bus.mag.fault_hard_iron_ut = np.asarray(
+                MAG_FAULT_HARD_IRON_UT if on else (0.0, 0.0, 0.0), float)
+        if imu_gap is not None:
+            v.i2c_bus.set_unresponsive(imu_gap[0] <= t_s < imu_gap[1])
+        if t_s >= nxt[0]:
+            nxt[0] = t_s + 0.1
+            est = nav.estimate()
+            if est is not None and est.yaw_std_rad is not None:
+                tr = v.truth_at(est.t_mono_ns)
+                err = math.degrees(abs(math.remainder(est.yaw_rad - tr.yaw_rad, 2 * math.pi)))
+                rows.append((t_s, err, math.degrees(est.yaw_std_rad), est.heading_valid,
+                             nav.health.gps_yaw_valid))
+
+    run_sim(nav, duration_s, seed=3, hook=hook, scenario="tennis_court", gps_rate_hz=10.0)
+    return nav, rows
+
+
+def test_an_iron_offset_appearing_mid_walk_is_never_reported_as_a_good_heading():
+    """The magnetometer is the only yaw source on a straight walk (yaw is not observable
+    from GPS without a turn); an offset that appears then pulls the yaw ~30 deg off. Its
+    error is not averaged away by more updates, so an unconfirmed magnetometer heading is
+    reported with >= 15 deg 1-sigma and never as heading_valid (GPS_INPUT.yaw stays
+    0 = unknown); once the first turn lets the GPS yaw estimator converge, the heading
+    comes from GPS and the magnetometer, contradicting it, is not fused (nor flagged late
+    and fused in the meantime)."""
+    nav, rows = _walk_with_mag_offset_from(5.0)
+    assert max(e for t, e, *_ in rows if 15.0 <= t < 24.0) > 20.0  # the offset's pull
+    bad_valid = [(t, e) for t, e, _, ok, _ in rows if ok and e > 10.0]
+    assert not bad_valid, bad_valid[:5]
+    covered = [e / sd for t, e, sd, _, _ in rows if t >= 5.0]
+    assert max(covered) < 2.5, max(covered)  # the reported 1-sigma covers the error
+    t_gsf = min(t for t, *_, g in rows if g)
+    late = [e for t, e, *_ in rows if t >= t_gsf + 10.0]
+    assert len(late) > 50 and max(late) < HEADING_OK_DEG, max(late)
+    assert nav.health.heading_source == "gps_yaw"
+
+
+def test_a_magnetometer_heading_is_valid_once_gps_has_confirmed_it():
+    nav, rows = _walk_with_mag_offset_from(math.inf, 40.0)
+    assert all(e < HEADING_OK_DEG for t, e, *_ in rows if t >= 4.0)
+    # before the first turn nothing has confirmed the magnetometer: honest, not valid
+    assert not any(ok for t, _, _, ok, g in rows if 4.0 <= t < 20.0)
+    assert all(sd >= 15.0 for t, _, sd, _, g in rows if 4.0 <= t < 20.0)
+    t_gsf = min(t for t, *_, g in rows if g)
+    assert t_gsf < 30.0
+    after = [(sd, ok) for t, _, sd, ok, _ in rows if t >= t_gsf + 2.0]
+    assert after and all(ok and sd < 5.0 for sd, ok in after)
+    assert nav.health.heading_source == "mag" and not nav.health.mag_inconsistent
+
+
+def test_after_a_wrong_magnetometer_and_an_imu_gap_the_reported_heading_covers_its_error():
+    """The offset from 5 to 25 s, the IMU silent from 18 to 21 s (the yaw restarts from the
+    still-wrong magnetometer); after the first turn the GPS yaw estimator and the mended
+    magnetometer agree while the state's yaw is still walking back: its reported 1-sigma is
+    at least half its distance to the GPS estimate, so no heading_valid estimate is more
+    than 2.5 sigma or 10 deg off, and none is valid before the GPS estimate converged."""
+    _, rows = _walk_with_mag_offset_from(5.0, 45.0, t_fault_end_s=25.0, imu_gap=(18.0, 21.0))
+    valid = [(t, e, sd) for t, e, sd, ok, _ in rows if ok and t >= 5.0]
+    assert valid, "never valid again"
+    assert all(e < 10.0 and e < 2.5 * sd for _, e, sd in valid), \
+        max(valid, key=lambda r: r[1] / r[2])
+    t_gsf = min(t for t, *_, g in rows if g and t >= 21.0)
+    assert min(t for t, *_ in valid) >= t_gsf
