@@ -488,7 +488,8 @@ def _summary(d: _Data, truncated: bool, read_stop: str | None, walk: WalkResult 
             rows.append((f"Error vs truth: {label}",
                          f"RMS {st['rms']:.2f} {unit}, max {st['max']:.2f} {unit} "
                          f"({st['n']} of {truth['estimates']} estimates)"
-                         if st else "no estimate to score"))
+                         if st else "no heading claimed (heading_valid never set)"
+                         if key == "heading_deg" else "no estimate to score"))
     # MAVLink rates
     if d.mav_t:
         for name in sorted(d.mav_t):

@@ -130,8 +130,11 @@ def test_error_against_truth_matches_the_daemon(demo_run, tmp_path):
     assert te["horizontal_m"]["rms"] == pytest.approx(daemon["h_rms"], rel=0.15, abs=0.1)
     assert te["attitude_deg"]["max"] == pytest.approx(daemon["att_max"], rel=0.15, abs=0.3)
     assert te["attitude_deg"]["n"] < te["estimates"]  # the IMU outage is not scored
-    assert te["heading_deg"]["rms"] < 10.0
+    # a 14 s walk has not turned yet: nothing has confirmed the magnetometer, so no heading
+    # was claimed (heading_valid) and there is no heading error to score
+    assert te["heading_deg"] is None
     rows = dict(rep.summary)
+    assert rows["Error vs truth: heading"] == "no heading claimed (heading_valid never set)"
     assert rows["Error vs truth: attitude"].startswith("RMS ")
     text = (tmp_path / "r.html").read_text()
     assert 'id="fig-truth-error"' in text and "no /sim/truth" not in text
