@@ -23,10 +23,11 @@ $(DEVSTAMP): pyproject.toml | $(PY)
 demo: $(STAMP)
 	$(VENV)/bin/companion demo --duration $(DURATION) --endpoint udpout:127.0.0.1:14550 --log-dir ./logs
 
-# The suite is mostly real-time daemon runs that sleep: two workers (one test file each, so
-# a module's daemon fixture runs once) halve the wall time on the 2-core CI machine.
+# The suite is mostly real-time daemon runs that sleep: three workers (one test file each,
+# so a module's daemon fixture runs once) overlap the waiting on the 2-core CI machine
+# (fresh clone, 2026-12-17: 607 s of pytest with two workers, 434 s with three).
 test: $(DEVSTAMP)
-	$(PY) -m pytest -q --durations=25 -n 2 --dist loadfile
+	$(PY) -m pytest -q --durations=25 -n 3 --dist loadfile
 
 # Speed, latency and accuracy benchmarks beside their peers (imufusion, ahrs, VQF): one
 # table, JSON in benchmarks/results/latest.json. Not part of `make test`.
