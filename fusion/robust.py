@@ -1257,7 +1257,7 @@ class RobustNavigator(NavigatorCounters):
         on a magnetometer that the GPS yaw estimator has not confirmed for
         ``mag_verified_hold_s`` (never, for a vehicle that has not yet driven a curve), and
         at least the distance to a converged GPS yaw estimate over ``yaw_gsf_cover_sigma``.
-        docs/robust.md "Honest accuracy"."""
+        docs/robust.md "Heading"."""
         s = self.settings
         std = p_std
         if self._heading_source == "mag":
