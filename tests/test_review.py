@@ -25,7 +25,9 @@ ROWS = ("Duration", "Profile", "Calibration", "Damaged chunks",
         "Messages /imu/raw", "Messages /nav/state", "Messages /mavlink/out")
 # a GPS unplug and an IMU that stops answering for 1 s (the driver loses ~100 samples:
 # gaps in the seq, which the daemon does not count as dropped)
-FAULTS = ("--fault", "gps_unplug@6+2", "--fault", "imu_unresponsive@9+1")
+# the unplug lasts 1 s beyond the 2 s staleness limit (at +2 s a loaded machine could
+# deliver the fixes either side of the gap close enough that "GPS lost" never fired)
+FAULTS = ("--fault", "gps_unplug@5+3", "--fault", "imu_unresponsive@9+1")
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +154,7 @@ def test_events_table_profile_calibration_and_config(demo_log, tmp_path):
     assert ("health", "IMU lost") in texts and ("health", "IMU ok") in texts
     assert any(src == "health" and t.startswith("navigator phase navigating") for src, t in texts)
     t_lost = [t for t, src, x in ev if x == "[WARNING] GPS lost"][0]
-    assert 6.0 < t_lost < 10.0  # the unplug at 6 s, the 2 s staleness limit
+    assert 5.0 < t_lost < 10.0  # the unplug at 5 s, the 2 s staleness limit
     rows = dict(rep.summary)
     assert rows["Profile"].startswith("fusion robust at 100.0 Hz, MAVLink ardupilot")
     assert rows["Calibration"].startswith("missing: ")
