@@ -22,12 +22,14 @@ HEADING_OK_DEG = 5.0
 
 class Probe:
     """A run_sim hook: faults at their times, and (t_s, yaw error deg, heading_valid)
-    every 0.1 s of simulated time."""
+    every 0.1 s of simulated time; ``detail`` also has the reported yaw 1-sigma (deg) and
+    whether the GPS yaw estimator is valid: (t_s, error, sigma, heading_valid, gps_yaw_valid)."""
 
     def __init__(self, nav, actions):
         self.nav = nav
-        self.actions = sorted(actions)  # [(t_s, callable(vehicle, nav))]
+        self.actions = sorted(actions, key=lambda a: a[0])  # [(t_s, callable(vehicle, nav))]
         self.rows = []
+        self.detail = []
         self.restarts = []  # (t_s, health.attitude_restarts)
         self._next = 0.0
 
@@ -41,16 +43,18 @@ class Probe:
                 tr = v.truth_at(est.t_mono_ns)
                 err = math.degrees(abs(math.remainder(est.yaw_rad - tr.yaw_rad, 2 * math.pi)))
                 self.rows.append((t_s, err, est.heading_valid))
+                self.detail.append((t_s, err, math.degrees(est.yaw_std_rad), est.heading_valid,
+                                    self.nav.health.gps_yaw_valid))
                 self.restarts.append((t_s, self.nav.health.attitude_restarts))
 
     def errors(self, t_from, t_to):
         return [e for t, e, _ in self.rows if t_from <= t < t_to]
 
 
-def _run(settings, actions, duration_s, seed=3):
+def _run(settings, actions, duration_s, seed=3, scenario="car_drive"):
     nav = RobustNavigator(settings)
     probe = Probe(nav, actions)
-    run_sim(nav, duration_s, seed=seed, hook=probe, scenario="car_drive", gps_rate_hz=10.0)
+    run_sim(nav, duration_s, seed=seed, hook=probe, scenario=scenario, gps_rate_hz=10.0)
     return nav, probe
 
 
@@ -149,33 +153,25 @@ def test_heading_is_not_reported_while_recovering_or_too_uncertain():
     assert not est.heading_valid and gps_input_fields(est, 0)["yaw"] == CDEG_UNKNOWN
 
 
-def _walk_with_mag_offset_from(t_fault_s, duration_s=45.0, t_fault_end_s=math.inf, imu_gap=None):
+def _mag_offset(on):
+    def act(v, nav):
+        v.i2c_bus.mag.fault_hard_iron_ut = np.asarray(
+            MAG_FAULT_HARD_IRON_UT if on else (0.0, 0.0, 0.0), float)
+    return act
+
+
+def _walk_with_mag_offset_from(t_fault_s, duration_s=45.0, t_fault_end_s=None, imu_gap=None):
     """The tennis-court walk (rest to ~9 s, a straight at 1.4 m/s, the first turn at ~24 s:
     the GPS yaw estimator cannot converge before it), with the hard-iron offset switched on
-    at ``t_fault_s``. Rows: (t_s, |yaw error| deg, reported yaw 1-sigma deg, heading_valid,
-    GPS yaw estimator valid)."""
-    nav = RobustNavigator(RobustSettings(gps_latency_s=0.0))
-    rows = []
-    nxt = [0.0]
-
-    def hook(v, t_s):
-        if v.i2c_bus.mag is not None:
-            on = t_fault_s <= t_s < t_fault_end_s
-            v.i2c_bus.mag.fault_hard_iron_ut = np.asarray(
-                MAG_FAULT_HARD_IRON_UT if on else (0.0, 0.0, 0.0), float)
-        if imu_gap is not None:
-            v.i2c_bus.set_unresponsive(imu_gap[0] <= t_s < imu_gap[1])
-        if t_s >= nxt[0]:
-            nxt[0] = t_s + 0.1
-            est = nav.estimate()
-            if est is not None and est.yaw_std_rad is not None:
-                tr = v.truth_at(est.t_mono_ns)
-                err = math.degrees(abs(math.remainder(est.yaw_rad - tr.yaw_rad, 2 * math.pi)))
-                rows.append((t_s, err, math.degrees(est.yaw_std_rad), est.heading_valid,
-                             nav.health.gps_yaw_valid))
-
-    run_sim(nav, duration_s, seed=3, hook=hook, scenario="tennis_court", gps_rate_hz=10.0)
-    return nav, rows
+    at ``t_fault_s`` (and off at ``t_fault_end_s``). Rows: ``Probe.detail``."""
+    actions = [] if t_fault_s is None else [(t_fault_s, _mag_offset(True))]
+    if t_fault_end_s is not None:
+        actions.append((t_fault_end_s, _mag_offset(False)))
+    if imu_gap is not None:
+        actions += [(imu_gap[0], _imu(True)), (imu_gap[1], _imu(False))]
+    nav, probe = _run(RobustSettings(gps_latency_s=0.0), actions, duration_s,
+                      scenario="tennis_court")
+    return nav, probe.detail
 
 
 def test_an_iron_offset_appearing_mid_walk_is_never_reported_as_a_good_heading():
@@ -199,7 +195,7 @@ def test_an_iron_offset_appearing_mid_walk_is_never_reported_as_a_good_heading()
 
 
 def test_a_magnetometer_heading_is_valid_once_gps_has_confirmed_it():
-    nav, rows = _walk_with_mag_offset_from(math.inf, 40.0)
+    nav, rows = _walk_with_mag_offset_from(None, 40.0)
     assert all(e < HEADING_OK_DEG for t, e, *_ in rows if t >= 4.0)
     # before the first turn nothing has confirmed the magnetometer: honest, not valid
     assert not any(ok for t, _, _, ok, g in rows if 4.0 <= t < 20.0)
