@@ -33,7 +33,8 @@ FAULTS = ("--fault", "gps_unplug@5+3", "--fault", "imu_unresponsive@9+1")
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory) -> tuple[Path, str]:
     logdir = tmp_path_factory.mktemp("review")
-    r = subprocess.run(demo_cmd(logdir, 14) + list(FAULTS), cwd=REPO, capture_output=True,
+    # 18 s: the GPS is back at 8 s; a loaded CI run once ended a 14 s demo without "GPS regained"
+    r = subprocess.run(demo_cmd(logdir, 18) + list(FAULTS), cwd=REPO, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
     logs = list(logdir.glob("*.mcap"))
@@ -132,7 +133,7 @@ def test_error_against_truth_matches_the_daemon(demo_run, tmp_path):
     assert te["horizontal_m"]["rms"] == pytest.approx(daemon["h_rms"], rel=0.15, abs=0.1)
     assert te["attitude_deg"]["max"] == pytest.approx(daemon["att_max"], rel=0.15, abs=0.3)
     assert te["attitude_deg"]["n"] < te["estimates"]  # the IMU outage is not scored
-    # a 14 s walk has not turned yet: nothing has confirmed the magnetometer, so no heading
+    # an 18 s walk has not turned yet: nothing has confirmed the magnetometer, so no heading
     # was claimed (heading_valid) and there is no heading error to score
     assert te["heading_deg"] is None
     rows = dict(rep.summary)
