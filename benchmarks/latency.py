@@ -33,6 +33,11 @@ Reported per message, p50 / p99 / max in ms:
 * ``compute_to_wire``: receipt - the time the estimate was computed (building, packing,
   ``sendto`` and the listener's wake-up: the daemon's own output path).
 
+* ``arrival_gap``: the interval between consecutive receipts of the message (its rate
+  and jitter as the autopilot sees it; ``late`` counts the gaps over ``LATE_GAP_MS``,
+  ArduPilot's GPS health limit, FIELD-NOTES). The real-process tests only check that the
+  cadence never stalls (``tests/conftest.assert_steady_cadence``); the jitter is this row.
+
 Targets (issue 7): p99 e2e <= 2 ms ATTITUDE, <= 5 ms GPS_INPUT.
 """
 
@@ -51,6 +56,8 @@ import time
 from pathlib import Path
 
 TARGET_P99_MS = {"ATTITUDE": 2.0, "GPS_INPUT": 5.0}
+LATE_GAP_MS = 215.0  # ArduPilot calls the GPS unhealthy when updates average more apart
+PARTS = ("e2e", "sample_to_tick", "compute_to_wire", "arrival_gap")
 
 
 def _free_udp_port() -> int:
@@ -168,15 +175,18 @@ def run_one(duration_s: float = 20.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
         return res
     att, gin, nav, nav_t = read_log(logs[-1])
     t_skip = t0 + int(skip_s * 1e9)
-    per: dict[str, dict[str, list[int]]] = {n: {"e2e": [], "sample_to_tick": [], "compute_to_wire": []}
-                                            for n in ("ATTITUDE", "GPS_INPUT")}
+    per: dict[str, dict[str, list[int]]] = {n: {k: [] for k in PARTS} for n in ("ATTITUDE", "GPS_INPUT")}
     unmatched = {"ATTITUDE": 0, "GPS_INPUT": 0}
     mismatched = 0
+    last_rx: dict[str, int] = {}
     for t_rx, m in msgs:
         name = m.get_type()
         res["received"][name] = res["received"].get(name, 0) + 1
         if name not in per or t_rx < t_skip:
             continue
+        if name in last_rx:
+            per[name]["arrival_gap"].append(t_rx - last_rx[name])
+        last_rx[name] = t_rx
         tick = att.get(m.time_boot_ms) if name == "ATTITUDE" else gin.get((m.time_week, m.time_week_ms))
         if tick is None:
             unmatched[name] += 1
@@ -196,6 +206,7 @@ def run_one(duration_s: float = 20.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
         res["messages"][name] = {k: _stats(v) for k, v in parts.items()}
         res["messages"][name]["unmatched"] = unmatched[name]
         res["messages"][name]["target_p99_ms"] = TARGET_P99_MS[name]
+        res["messages"][name]["arrival_gap"]["late"] = sum(g > LATE_GAP_MS * 1e6 for g in parts["arrival_gap"])
     res["attitude_roll_mismatches"] = mismatched
     tmp.cleanup()
     return res
@@ -216,10 +227,11 @@ def print_table(res: dict, out=sys.stdout) -> None:
           file=out)
     for r in res["runs"]:
         for name, parts in r["messages"].items():
-            for part in ("e2e", "sample_to_tick", "compute_to_wire"):
+            for part in PARTS:
                 s = parts[part]
+                late = f"  late (> {LATE_GAP_MS:g} ms): {s['late']}" if "late" in s else ""
                 print(f"{r['profile']:<7} {r['imu_rate_hz']:>6g} {name:<10} {part:<16} {s['n']:>5} "
-                      f"{_fmt(s['p50_ms'])} {_fmt(s['p99_ms'])} {_fmt(s['max_ms'])}", file=out)
+                      f"{_fmt(s['p50_ms'])} {_fmt(s['p99_ms'])} {_fmt(s['max_ms'])}{late}", file=out)
 
 
 def main(argv: list[str] | None = None) -> int:

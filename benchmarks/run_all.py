@@ -141,6 +141,11 @@ def latency_rows(duration: float) -> tuple[list[dict], dict]:
             c = parts["compute_to_wire"]
             rows.append(_row(f"latency {name} compute->wire p99 @{hz} Hz", _r(c["p99_ms"], 3), "ms", cmd=cmd,
                              note="estimate computed -> receipt (daemon output path only)"))
+            g = parts["arrival_gap"]
+            if g["n"]:
+                rows.append(_row(f"latency {name} arrival gap max @{hz} Hz", _r(g["max_ms"], 3), "ms", cmd=cmd,
+                                 note=f"p99 {g['p99_ms']:.1f} ms; {g['late']} of {g['n']} gaps over "
+                                      f"{latency.LATE_GAP_MS:g} ms (ArduPilot's GPS limit, on the average)"))
     return rows, res
 
 

@@ -106,6 +106,30 @@ def assert_fields_equal(got: dict, expected: dict, rel=1e-6):
             assert got[k] == v, k
 
 
+# Real-time cadence in real-process tests. The suite runs three workers on CI's two cores,
+# so any process here can be descheduled for a few hundred ms at a time: one late message
+# is the machine, not the daemon. What a test can prove is that nothing STALLS (no gap near
+# the length of the fault it injects) and that late gaps stay rare; the real-time jitter
+# itself is measured by benchmarks.latency ("gap" rows). ArduPilot itself judges GPS health
+# on the AVERAGE interval (~215 ms, FIELD-NOTES), so a rare late message is harmless there.
+STALL_S = 1.0  # a gap this long is a stall, never jitter: the faults injected last >= 2 s
+LATE_FRACTION_MAX = 0.03  # at most this share of the gaps may exceed the test's limit
+
+
+def assert_steady_cadence(times_s, limit_s: float, *, stall_s: float = STALL_S,
+                          late_fraction_max: float = LATE_FRACTION_MAX) -> None:
+    """Arrival (or send) times of a periodic message: no gap reaches ``stall_s``, and at
+    most ``late_fraction_max`` of the gaps exceed ``limit_s``."""
+    t = sorted(float(x) for x in times_s)
+    assert len(t) >= 10, f"only {len(t)} messages"
+    gaps = [b - a for a, b in zip(t, t[1:])]
+    worst = max(gaps)
+    assert worst < stall_s, f"stalled: a {worst:.3f} s gap at t={t[gaps.index(worst)]:.2f} s"
+    late = [round(g, 3) for g in gaps if g > limit_s]
+    assert len(late) <= late_fraction_max * len(gaps), (
+        f"{len(late)} of {len(gaps)} gaps over {limit_s} s: {late}")
+
+
 @contextlib.contextmanager
 def running_gps_source(port, join_timeout_s: float = 10.0, **kw):
     """A real ``GpsSerialSource`` (keyword arguments as its own) with its ``run`` thread

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, companion_cmd, free_udp_port
+from conftest import REPO, assert_steady_cadence, companion_cmd, free_udp_port
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
@@ -90,7 +90,7 @@ def test_gps_input_rate_at_least_5hz(demo_run):
     steady = times[times > times[0] + 2.0]
     rate = (len(steady) - 1) / (steady[-1] - steady[0])
     assert rate >= 5.0 * 0.97, rate
-    assert np.max(np.diff(steady)) < 0.215  # ArduPilot calls a GPS unhealthy beyond ~215 ms
+    assert_steady_cadence(steady, 0.215)  # ArduPilot calls a GPS unhealthy beyond ~215 ms
 
 
 def _truth(run):

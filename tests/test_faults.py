@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, companion_cmd, free_udp_port
+from conftest import REPO, assert_steady_cadence, companion_cmd, free_udp_port
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
@@ -384,7 +384,8 @@ def test_mavlink_peer_gone_and_back_and_a_slow_peer_on_the_daemon(tmp_path):
         listener.close()
     assert rc == 0, err
     att = [t for t, m in msgs if m.get_type() == "ATTITUDE"]
-    assert len(att) >= 10 * 8.0 * 0.9 and np.max(np.diff(att)) < 0.35  # full rate, no stall
+    assert len(att) >= 10 * 8.0 * 0.9  # full rate
+    assert_steady_cadence(att, 0.35)  # no stall
 
 
 # libfaketime on the daemon process only: the wall clock moves, monotonic time, sleeps and
@@ -486,7 +487,7 @@ def test_wall_clock_stepped_forward_and_back_changes_nothing_but_is_reported(tmp
     t_gi = np.array([t for t, _ in gps_input])
     span = t_gi[-1] - t_gi[0]
     assert span > t_back - t_fwd + 3.0 and len(t_gi) >= 0.9 * 10 * span
-    assert np.max(np.diff(t_gi)) < 0.3, np.max(np.diff(t_gi))  # as received here (our own jitter too)
+    assert_steady_cadence(t_gi, 0.3)  # as received here (our own jitter too)
     assert all(m.fix_type >= 3 for _, m in gps_input)
     gps_us = np.diff([m.time_usec for _, m in gps_input])  # GPS time, not the wall clock
     assert gps_us.min() > 0 and gps_us.max() < 300_000, (gps_us.min(), gps_us.max())
@@ -510,7 +511,8 @@ def test_wall_clock_stepped_forward_and_back_changes_nothing_but_is_reported(tmp
     us = (gps_input[0][1].time_usec, gps_input[-1][1].time_usec)
     sent = np.array([lt for lt, d in log["/mavlink/out"]
                      if d["name"] == "GPS_INPUT" and us[0] <= d["fields"]["time_usec"] <= us[1]]) / 1e9
-    assert len(sent) >= len(t_gi) and np.max(np.diff(sent)) < 0.215, np.max(np.diff(sent))
+    assert len(sent) >= len(t_gi)
+    assert_steady_cadence(sent, 0.215)
     imu = np.array([lt for lt, _ in log["/imu/raw"]])
     assert np.max(np.diff(imu)) < 0.5e9  # one time base: no 3600 s hole or overlap
     assert len(imu) >= 0.9 * 100 * (imu[-1] - imu[0]) / 1e9

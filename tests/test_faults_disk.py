@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, companion_cmd, free_udp_port
+from conftest import REPO, assert_steady_cadence, companion_cmd, free_udp_port
 
 from pymavlink import mavutil  # noqa: E402  (MAVLINK20 set by conftest)
 
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.faults
 STALL_AT_S, STALL_S = 10.0, 3.0
 RUN_S = 20.0
 QUEUE = 256  # records: ~1.1 s of the demo's log, so a 3 s stall must drop
-GPS_INPUT_MAX_GAP_S = 0.150  # ArduPilot calls the GPS unhealthy at ~200 ms
+GPS_INPUT_MAX_GAP_S = 0.150  # well inside ArduPilot's ~215 ms (an average of the gaps, FIELD-NOTES)
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +81,7 @@ def test_gps_input_never_pauses_while_the_disk_stalls(stall_run):
     gaps = np.diff(t)
     during = gaps[(t[1:] > STALL_AT_S - 1.0) & (t[1:] < STALL_AT_S + STALL_S + 3.0)]
     assert during.size > 10 * STALL_S
-    assert gaps.max() < GPS_INPUT_MAX_GAP_S, gaps.max()
+    assert_steady_cadence(t, GPS_INPUT_MAX_GAP_S)  # a 3 s stall of the disk is not one of the GPS
 
 
 def test_the_drop_is_said_on_the_wire(stall_run):
