@@ -1,6 +1,7 @@
 """Latency from the estimate's sample instant to the MAVLink message leaving the socket.
 
     python -m benchmarks.latency [--duration S] [--imu-rate HZ ...] [--profile paper|robust]
+                                 [--fault KIND@T+D ...]
 
 Runs ``companion demo`` as a subprocess (simulated vehicle, real time) sending to a
 pymavlink ``udpin`` listener in this process, with the MCAP recorder on. The listener
@@ -152,14 +153,18 @@ def _stats(values_ns: list[int]) -> dict:
 
 
 def run_one(duration_s: float = 20.0, imu_rate_hz: float = 1000.0, gps_rate_hz: float = 10.0,
-            profile: str = "robust", skip_s: float = 5.0) -> dict:
-    """One demo run; latencies of messages received after ``skip_s`` s of the run."""
+            profile: str = "robust", skip_s: float = 5.0, faults: tuple[str, ...] = ()) -> dict:
+    """One demo run; latencies of messages received after ``skip_s`` s of the run.
+    ``faults``: ``companion demo --fault`` specs (``disk_stall@8+3``: the cadence while the
+    log's writes block)."""
     port = _free_udp_port()
     lst = Listener(port)
     tmp = tempfile.TemporaryDirectory(prefix="bench-lat-")
     argv = ["demo", "--duration", f"{duration_s:g}", "--imu-rate", f"{imu_rate_hz:g}",
             "--gps-rate", f"{gps_rate_hz:g}", "--profile", profile,
             "--endpoint", f"udpout:127.0.0.1:{port}", "--log-dir", tmp.name]
+    for f in faults:
+        argv += ["--fault", f]
     t0 = time.monotonic_ns()
     proc = subprocess.run([sys.executable, "-m", "companion.cli", *argv], capture_output=True, text=True,
                           cwd=str(Path(__file__).resolve().parents[1]))
@@ -167,7 +172,8 @@ def run_one(duration_s: float = 20.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
     logs = sorted(Path(tmp.name).glob("*.mcap"))
     res: dict = {"benchmark": "latency", "profile": profile, "imu_rate_hz": imu_rate_hz,
                  "gps_rate_hz": gps_rate_hz, "duration_s": duration_s, "rc": proc.returncode,
-                 "command": " ".join(["companion", *argv[:-2]]) + " --log-dir DIR",
+                 "faults": list(faults),
+                 "command": " ".join("DIR" if a == tmp.name else a for a in ["companion", *argv]),
                  "received": {}, "messages": {}}
     if proc.returncode != 0 or not logs:
         res["stderr_tail"] = proc.stderr.splitlines()[-20:]
@@ -213,9 +219,9 @@ def run_one(duration_s: float = 20.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
 
 
 def run(duration_s: float = 20.0, rates: tuple[float, ...] = (100.0, 1000.0), gps_rate_hz: float = 10.0,
-        profile: str = "robust", skip_s: float = 5.0) -> dict:
+        profile: str = "robust", skip_s: float = 5.0, faults: tuple[str, ...] = ()) -> dict:
     return {"benchmark": "latency", "targets_p99_ms": TARGET_P99_MS,
-            "runs": [run_one(duration_s, r, gps_rate_hz, profile, skip_s) for r in rates]}
+            "runs": [run_one(duration_s, r, gps_rate_hz, profile, skip_s, faults) for r in rates]}
 
 
 def _fmt(v) -> str:
@@ -242,9 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", choices=("paper", "robust"), default="robust",
                     help="fusion profile (default robust, the daemon's)")
     ap.add_argument("--skip", type=float, default=5.0, help="ignore messages of the first S s (calibration)")
+    ap.add_argument("--fault", action="append", default=[], metavar="KIND@T+D",
+                    help="a companion demo fault, repeatable (e.g. disk_stall@8+3)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    res = run(args.duration, tuple(args.imu_rate or (100.0, 1000.0)), args.gps_rate, args.profile, args.skip)
+    res = run(args.duration, tuple(args.imu_rate or (100.0, 1000.0)), args.gps_rate, args.profile, args.skip,
+              tuple(args.fault))
     print_table(res)
     print(json.dumps(res))
     if args.json:

@@ -3,7 +3,8 @@
     python -m benchmarks.run_all [--quick] [--out PATH]
 
 Runs ``benchmarks.speed``, ``benchmarks.daemon_load`` (100 Hz and 1 kHz IMU, 10 Hz GPS),
-``benchmarks.latency`` (same rates), ``benchmarks.replay_speed`` (``companion replay``
+``benchmarks.latency`` (same rates; and GPS_INPUT's arrival gaps at 100 Hz while a
+``disk_stall`` fault blocks the log's writes for 3 s), ``benchmarks.replay_speed`` (``companion replay``
 throughput over a 10-minute 100 Hz log made at accelerated time; marked "not available"
 if ``companion replay --help`` does not exit 0), ``benchmarks.consistency`` (reported
 accuracy against the real error: simulated scenarios x seeds, and comma2k19 when present)
@@ -14,8 +15,8 @@ Each row: name, value, unit, target, pass/fail ("-" when the issue sets no targe
 the command that reproduces it. Full (default): daemon runs of 30 s, latency runs of
 20 s, 5 speed repetitions, a 10-minute replay log timed twice, consistency over 5 seeds x
 180 s; ``--quick``: 10 s, 10 s, 3 repetitions, a 2-minute replay log timed once, one BROAD
-trial, consistency over 2 seeds x 90 s. Both finish well
-under 10 minutes on a 2-core machine (full: ~5 min, of which replay ~1.5).
+trial, consistency over 2 seeds x 90 s. On a 2-core machine the full run took 608 s on
+2026-12-17 (before the disk-stall run, ~20 s more was added).
 """
 
 from __future__ import annotations
@@ -147,6 +148,24 @@ def latency_rows(duration: float) -> tuple[list[dict], dict]:
                                  note=f"p99 {g['p99_ms']:.1f} ms; {g['late']} of {g['n']} gaps over "
                                       f"{latency.LATE_GAP_MS:g} ms (ArduPilot's GPS limit, on the average)"))
     return rows, res
+
+
+DISK_STALL_FAULT = "disk_stall@8+3"  # issue 12: the log's writes block for 3 s
+DISK_STALL_GAP_MAX_MS = 150.0  # issue 12: GPS_INPUT gaps stay under this meanwhile
+
+
+def disk_stall_rows(duration: float) -> tuple[list[dict], dict]:
+    """GPS_INPUT's arrival cadence while the log's writes block (the default log queue)."""
+    from benchmarks import latency
+
+    r = latency.run_one(duration_s=max(duration, 16.0), imu_rate_hz=100.0, faults=(DISK_STALL_FAULT,))
+    cmd = f"{PY} -m benchmarks.latency --duration {max(duration, 16.0):g} --imu-rate 100 --fault {DISK_STALL_FAULT}"
+    g = r.get("messages", {}).get("GPS_INPUT", {}).get("arrival_gap", {"n": 0})
+    name = f"GPS_INPUT arrival gap max, {DISK_STALL_FAULT} @100 Hz"
+    if not g["n"]:
+        return [_row(name, None, "ms", f"< {DISK_STALL_GAP_MAX_MS:g}", False, cmd, f"no GPS_INPUT (rc {r['rc']})")], r
+    return [_row(name, _r(g["max_ms"], 3), "ms", f"< {DISK_STALL_GAP_MAX_MS:g}", g["max_ms"] < DISK_STALL_GAP_MAX_MS,
+                 cmd, f"p99 {g['p99_ms']:.1f} ms over {g['n']} gaps, the default log queue")], r
 
 
 def accuracy_rows(quick: bool) -> tuple[list[dict], dict]:
@@ -331,7 +350,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     raw: dict = {}
     for key, fn in (("speed", lambda: speed_rows(reps)), ("daemon_load", lambda: load_rows(load_s)),
-                    ("latency", lambda: latency_rows(lat_s)), ("replay", lambda: replay_rows(args.quick)),
+                    ("latency", lambda: latency_rows(lat_s)),
+                    ("disk stall", lambda: disk_stall_rows(lat_s)), ("replay", lambda: replay_rows(args.quick)),
                     ("accuracy", lambda: accuracy_rows(args.quick)),
                     ("consistency", lambda: consistency_rows(args.quick))):
         print(f"[run_all] {key} ...", file=sys.stderr, flush=True)
