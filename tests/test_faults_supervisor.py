@@ -64,7 +64,7 @@ def test_a_crashing_imu_thread_is_restarted_then_given_up(tmp_path):
             if m is not None and m.get_type() == "STATUSTEXT":
                 texts.append((now, m.text))
             elif m is not None and m.get_type() == "ATTITUDE":
-                att.append(now)
+                att.append(m.time_boot_ms / 1000.0)  # the daemon's clock, as the faults
             while True:
                 try:
                     data = ns.recv(4096).decode()
@@ -83,8 +83,12 @@ def test_a_crashing_imu_thread_is_restarted_then_given_up(tmp_path):
     restarted = [t for t, s in texts if s.startswith("IMU source restarted")]
     failed = [t for t, s in texts if s.startswith("IMU source failed")]
     assert restarted and failed, texts
-    # after the first (short) crash the IMU came back: attitude went out again
-    assert any(restarted[0] + 1.0 < t < CRASH_START_S + 3 for t in att), (restarted, att[-5:])
+    # after the first (short) crash the IMU came back: attitude went out again, well after
+    # the crash (past the restart and health.imu_stale_s) and before the second one. On the daemon's
+    # clock (time_boot_ms): this process's clock also holds the daemon's start-up, which
+    # took 1.7 s on a loaded machine and emptied a window drawn on it.
+    after = CRASH_START_S + SOURCE_RESTART_BACKOFF_INITIAL_S + 1.0
+    assert any(after < t < CRASH_START_S + 3 for t in att), (after, [t for t in att if t > CRASH_START_S][:5])
     wd = [t for t, d in notes if d.get("WATCHDOG") == "1"]
     assert wd and max(wd) < failed[0] + WATCHDOG_USEC / 1e6, (wd[-3:], failed)  # pings stopped
     assert not [t for t in wd if t > failed[0] + 2.0]
