@@ -144,6 +144,7 @@ class _Data:
         # t, lat, lon, vn, ve, vd, roll, pitch, yaw (attitude NaN where not valid)
         self.nav: list[tuple] = []
         self.nav_q: list[tuple] = []  # per nav row: (quat or None, attitude ok, heading ok)
+        self.nav_acc: list[tuple[float, float]] = []  # per nav row: reported h_acc_m, yaw_std_rad
         self.health_status: dict | None = None  # the last /nav/health status (cumulative counters)
         self.health_prev: dict | None = None  # the previous /nav/health record
         self.daemon_counts: dict | None = None  # the last /nav/health "daemon" counters
@@ -193,6 +194,7 @@ class _Data:
             if topic == "/nav/state":
                 self.nav.append(row)
                 self.nav_q.append((q, att_ok, att_ok and d.get("heading_valid", True) is not False))
+                self.nav_acc.append((_f(d.get("h_acc_m")), _f(d.get("yaw_std_rad"))))
             else:
                 self.truth.append(row)
                 self.truth_q.append(q)
@@ -293,17 +295,25 @@ def _truth_at(d: _Data, t: int):
     return lat, lon, q
 
 
+COVER_SIGMAS = 2.0  # the honesty check: error <= this x the reported 1-sigma (issue 11)
+
+
 def _truth_errors(d: _Data) -> tuple[list[tuple[int, float, float, float]], dict | None]:
     """Per /nav/state row: (t, horizontal m, attitude deg, heading deg), NaN where not
     scored (attitude: only while the estimate's attitude is valid; heading: while its
-    heading is valid, i.e. what GPS_INPUT.yaw carries); and the RMS/max of each."""
+    heading is valid, i.e. what GPS_INPUT.yaw carries); and the RMS/max of each. Also
+    whether the reported accuracy covered the error (``horizontal_cover``: error against
+    ``h_acc_m``; ``heading_cover``: against ``yaw_std_rad`` while the heading is valid):
+    the share within ``COVER_SIGMAS`` and the worst error / reported ratio, with its time."""
     if not d.truth or not d.nav:
         return [], None
     order = sorted(range(len(d.truth)), key=lambda i: d.truth[i][0])
     d._truth_sorted = [(d.truth[i], d.truth_q[i]) for i in order]
     d._truth_t = [r[0][0] for r in d._truth_sorted]
     out = []
-    for row, (q, att_ok, hdg_ok) in zip(d.nav, d.nav_q):
+    ratios: dict[str, list[tuple[float, int]]] = {"horizontal_cover": [], "heading_cover": []}
+    acc = d.nav_acc if len(d.nav_acc) == len(d.nav) else [(math.nan, math.nan)] * len(d.nav)
+    for row, (q, att_ok, hdg_ok), (h_acc, yaw_std) in zip(d.nav, d.nav_q, acc):
         tr = _truth_at(d, row[0])
         if tr is None or not (math.isfinite(row[1]) and math.isfinite(row[2])):
             continue
@@ -315,6 +325,10 @@ def _truth_errors(d: _Data) -> tuple[list[tuple[int, float, float, float]], dict
             att = math.degrees(2.0 * math.acos(min(1.0, dot)))
             if hdg_ok and math.isfinite(row[8]):
                 hdg = abs(_wrap180(math.degrees(row[8] - _yaw_of(tr[2]))))
+                if math.isfinite(yaw_std) and yaw_std > 0.0:
+                    ratios["heading_cover"].append((hdg / math.degrees(yaw_std), row[0]))
+        if math.isfinite(h_acc) and h_acc > 0.0:
+            ratios["horizontal_cover"].append((h / h_acc, row[0]))
         out.append((row[0], h, att, hdg))
     if not out:
         return [], None
@@ -325,8 +339,15 @@ def _truth_errors(d: _Data) -> tuple[list[tuple[int, float, float, float]], dict
             return None
         return {"rms": math.sqrt(sum(x * x for x in v) / len(v)), "max": max(v), "n": len(v)}
 
+    def cover(v):
+        if not v:
+            return None
+        worst, t_worst = max(v)
+        return {"within_pct": 100.0 * sum(r <= COVER_SIGMAS for r, _ in v) / len(v), "n": len(v),
+                "worst_ratio": worst, "worst_t_s": (t_worst - (d.t_first or 0)) / 1e9}
+
     return out, {"horizontal_m": stats(1), "attitude_deg": stats(2), "heading_deg": stats(3),
-                 "estimates": len(d.nav)}
+                 "estimates": len(d.nav), **{k: cover(v) for k, v in ratios.items()}}
 
 
 def _flatten(prefix: str, value, out: dict[str, str]) -> None:
@@ -490,6 +511,14 @@ def _summary(d: _Data, truncated: bool, read_stop: str | None, walk: WalkResult 
                          f"({st['n']} of {truth['estimates']} estimates)"
                          if st else "no heading claimed (heading_valid never set)"
                          if key == "heading_deg" else "no estimate to score"))
+        for key, label, what in (("horizontal_cover", "horizontal", "h_acc_m"),
+                                 ("heading_cover", "heading", "yaw_std_rad, heading valid")):
+            c = truth.get(key)
+            rows.append((f"Reported accuracy vs truth: {label}",
+                         f"error <= {COVER_SIGMAS:g}x the reported 1-sigma ({what}) in "
+                         f"{c['within_pct']:.1f} % of {c['n']} estimates; worst "
+                         f"{c['worst_ratio']:.1f}x at {c['worst_t_s']:.1f} s" if c
+                         else f"nothing to score (no {what.split(',')[0]} with an error)"))
     # MAVLink rates
     if d.mav_t:
         for name in sorted(d.mav_t):

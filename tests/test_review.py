@@ -21,7 +21,8 @@ ROWS = ("Duration", "Profile", "Calibration", "Damaged chunks",
         "Filter resets", "Dropped samples",
         "IMU samples lost before the daemon (gaps in /imu/raw seq)", "MAVLink GPS_INPUT rate",
         "Error vs truth: horizontal position", "Error vs truth: attitude",
-        "Error vs truth: heading",
+        "Error vs truth: heading", "Reported accuracy vs truth: horizontal",
+        "Reported accuracy vs truth: heading",
         "Messages /imu/raw", "Messages /nav/state", "Messages /mavlink/out")
 # a GPS unplug and an IMU that stops answering for 1 s (the driver loses ~100 samples:
 # gaps in the seq, which the daemon does not count as dropped)
@@ -139,6 +140,10 @@ def test_error_against_truth_matches_the_daemon(demo_run, tmp_path):
     rows = dict(rep.summary)
     assert rows["Error vs truth: heading"] == "no heading claimed (heading_valid never set)"
     assert rows["Error vs truth: attitude"].startswith("RMS ")
+    assert te["heading_cover"] is None
+    assert rows["Reported accuracy vs truth: heading"] == "nothing to score (no yaw_std_rad with an error)"
+    # the demo's own reported accuracy covers its error (issue 11's honesty, on this log)
+    assert te["horizontal_cover"]["within_pct"] >= 95.0, te["horizontal_cover"]
     text = (tmp_path / "r.html").read_text()
     assert 'id="fig-truth-error"' in text and "no /sim/truth" not in text
 
@@ -219,3 +224,51 @@ def test_damaged_middle_chunk_is_reported_and_skipped(demo_log, tmp_path):
     check_html(tmp_path / "bad.html")  # every figure and row still there
     # the walk went on past the damaged chunk: the daemon's closing summary is there
     assert any(x.startswith("info: summary: ") for _t, _s, x in rep.events)
+
+
+def _quat_yaw(yaw_rad):
+    return [math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]
+
+
+def test_reported_accuracy_against_truth_finds_the_overconfident_estimate(tmp_path):
+    """A hand-made log: ten estimates 1 m off with h_acc 1 m, then one 3 m off with h_acc
+    1 m; a valid heading 1 deg off with a 2 deg sigma, then 10 deg off with the same sigma.
+    The review says what share the reported 1-sigma covered at 2x, and the worst ratio."""
+    import pymap3d  # an independent geodesy, not the review's fusion.geodesy
+    from mcap.writer import Writer
+
+    lat0, lon0 = 37.5, 127.0
+    path = tmp_path / "hand.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("json", "jsonschema", b"{}")
+        ch = {t: w.register_channel(t, "json", sid) for t in ("/nav/state", "/sim/truth")}
+        t0 = 1_000_000_000
+        for i in range(12):
+            t = t0 + i * 100_000_000
+            truth = {"lat_deg": lat0, "lon_deg": lon0, "vel_ned_m_s": [0, 0, 0], "roll_rad": 0.0,
+                     "pitch_rad": 0.0, "yaw_rad": 0.0, "quat_wxyz": _quat_yaw(0.0)}
+            w.add_message(ch["/sim/truth"], t, json.dumps(truth).encode(), t)
+            if i == 11:
+                continue  # the last truth sample closes the interpolation window
+            off_m = 3.0 if i == 10 else 1.0
+            yaw = math.radians(10.0 if i == 10 else 1.0)
+            lat, lon, _ = pymap3d.ned2geodetic(off_m, 0.0, 0.0, lat0, lon0, 0.0)
+            est = {"lat_deg": lat, "lon_deg": lon, "vel_ned_m_s": [0, 0, 0], "roll_rad": 0.0,
+                   "pitch_rad": 0.0, "yaw_rad": yaw, "quat_wxyz": _quat_yaw(yaw),
+                   "attitude_valid": True, "heading_valid": True, "h_acc_m": 1.0,
+                   "yaw_std_rad": math.radians(2.0)}
+            w.add_message(ch["/nav/state"], t, json.dumps(est).encode(), t)
+        w.finish()
+    rep = review(path, tmp_path / "r.html", progress=False)
+    h, y = rep.truth_error["horizontal_cover"], rep.truth_error["heading_cover"]
+    assert h["n"] == 11 and h["within_pct"] == pytest.approx(100 * 10 / 11)
+    assert h["worst_ratio"] == pytest.approx(3.0, rel=1e-3) and h["worst_t_s"] == pytest.approx(1.0)
+    assert y["n"] == 11 and y["within_pct"] == pytest.approx(100 * 10 / 11)
+    assert y["worst_ratio"] == pytest.approx(5.0, rel=1e-3)
+    rows = dict(rep.summary)
+    assert rows["Reported accuracy vs truth: horizontal"] == (
+        "error <= 2x the reported 1-sigma (h_acc_m) in 90.9 % of 11 estimates; worst 3.0x at 1.0 s")
+    assert rows["Reported accuracy vs truth: heading"].startswith(
+        "error <= 2x the reported 1-sigma (yaw_std_rad, heading valid) in 90.9 % of 11")
