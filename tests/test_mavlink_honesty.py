@@ -222,9 +222,11 @@ def _listen(cmd, run_s: float, port: int, cwd=REPO):
 @pytest.mark.slow
 def test_daemon_heartbeat_follows_health_and_gps_unplug_zeroes_satellites(tmp_path):
     port = free_udp_port()
-    msgs, out = _listen(companion_cmd("demo", "--duration", "16", "--endpoint",
+    # back at 13 s; "GPS regained" waits for the reopen backoff (up to 2 s after a 5 s
+    # unplug), a fix and the health check: 20 s leaves room on a loaded machine (16 s left 3)
+    msgs, out = _listen(companion_cmd("demo", "--duration", "20", "--endpoint",
                                       f"udpout:127.0.0.1:{port}", "--no-log",
-                                      "--fault", "gps_unplug@8+5"), 16, port)
+                                      "--fault", "gps_unplug@8+5"), 20, port)
     hb = [m.system_status for _, m in msgs if m.get_type() == "HEARTBEAT"]
     assert hb[0] == MavState.STANDBY  # calibrating at start
     assert MavState.ACTIVE in hb
