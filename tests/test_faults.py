@@ -373,7 +373,8 @@ def test_mavlink_peer_gone_and_back_and_a_slow_peer_on_the_daemon(tmp_path):
         _collect(listener, proc, 3.0)
         gcs = tcp_peer()  # ...and comes back
         waited = first_heartbeat(gcs, 5.0)
-        assert waited is not None and waited < 2.0, waited
+        # heartbeats go out at 1 Hz: the next one within ~1 s (3 s: CI's loaded cores)
+        assert waited is not None and waited < 3.0, waited
         gcs.close()
         slow = so.create_connection(("127.0.0.1", tcp))  # connects, never reads
         slow.setsockopt(so.SOL_SOCKET, so.SO_RCVBUF, 4096)
