@@ -666,6 +666,16 @@ class ErrorStateEkf:
             self.P[:, i] = 0.0
             self.P[i, i] = var_rad2
 
+    def reset_accel_bias(self, ba_m_s2: tuple[float, float, float], var_m2_s4: float) -> None:
+        """Set the accelerometer bias and restart its error states decorrelated at
+        ``var_m2_s4`` (with ``reset_tilt``: the re-alignment after a wrong tilt)."""
+        self.flush_covariance()
+        for i in range(IBA, IBA + 3):
+            self.P[i, :] = 0.0
+            self.P[:, i] = 0.0
+            self.P[i, i] = var_m2_s4
+        self.ba = [float(x) for x in ba_m_s2]
+
     def _reset_block(self, i0: int, values: tuple[float, float, float], var: tuple[float, float, float]) -> None:
         self.flush_covariance()
         sl = slice(i0, i0 + 3)

@@ -183,6 +183,7 @@ class RobustSettings:
     zupt_std_m_s: float = 0.02
     zaru_std_rad_s: float = 0.005
     zupt_interval_s: float = 0.1
+    zupt_reset_s: float = 1.0  # at rest with every ZUPT gated this long: velocity reset to 0
     # --- accelerometer tilt (gravity) update
     gravity_std_m_s2: float = 0.7
     gravity_update_interval_s: float = 0.02
@@ -201,6 +202,9 @@ class RobustSettings:
     unaided_gravity_corrects_accel_bias: bool = False  # no GPS: tilt is not "explained" as ba
     rest_speed_check_unaided: bool = False  # False: no GPS, the accel axes' std replaces the speed test
     gravity_recovery_s: float = 5.0  # gravity gated this long with |a_lp| ~ g: re-level (tilt reset)
+    # ... or passing the gate but this far from the state's tilt for as long (an
+    # over-confident tilt whose gain is too small to bring it back)
+    tilt_recovery_rad: float = math.radians(10.0)
     tilt_reset_std_rad: float = 0.1  # tilt std after such a re-level
 
     def __post_init__(self) -> None:
@@ -249,6 +253,8 @@ class RobustSettings:
             "unaided_vel_std_m_s",
             "accel_lp_tau_s",
             "gravity_recovery_s",
+            "tilt_recovery_rad",
+            "zupt_reset_s",
             "tilt_reset_std_rad",
         ):
             if not _pos(getattr(self, name)):
@@ -306,6 +312,7 @@ class RobustHealth:
     gravity_rejected: int  # accel-rejected plus gated tilt updates
     zupt_updates: int
     zupt_gated: int
+    zupt_resets: int  # velocity reset to zero after zupt_reset_s of gated ZUPTs at rest
     filter_resets: int
     tilt_resets: int  # re-levelings after gravity_recovery_s of gated tilt updates
     last_reset_reason: str
@@ -442,6 +449,8 @@ class RobustNavigator(NavigatorCounters):
         self._n_pos_gated = self._n_vel_gated = self._n_gps_resets = self._n_late = 0
         self._n_mag_gated = self._n_mag_dist = 0
         self._n_grav = self._n_grav_rej = self._n_zupt = self._n_zupt_gated = 0
+        self._n_zupt_resets = 0
+        self._t_zupt_gated_ns: int | None = None  # first of the current run of gated ZUPTs
         self._n_tilt_resets = 0
         self._reset_reason = ""
         self._n_att_restarts = self._n_yaw_resets_gps = self._n_yaw_resets_mag = 0
@@ -463,7 +472,7 @@ class RobustNavigator(NavigatorCounters):
         # rotation-compensated low-pass of the bias-corrected specific force (body)
         self._f_lp: list[float] | None = None
         self._f_lp_t_s = 0.0  # time since the low-pass (re)started
-        self._t_grav_gated_ns: int | None = None  # first of the current run of gated tilt updates
+        self._t_grav_gated_ns: int | None = None  # first of the current run of gated (or far) tilt updates
 
     # ------------------------------------------------------------ status
     @property
@@ -499,6 +508,7 @@ class RobustNavigator(NavigatorCounters):
             gravity_rejected=self._n_grav_rej,
             zupt_updates=self._n_zupt,
             zupt_gated=self._n_zupt_gated,
+            zupt_resets=self._n_zupt_resets,
             filter_resets=self._n_resets,
             tilt_resets=self._n_tilt_resets,
             last_reset_reason=self._reset_reason,
@@ -711,13 +721,17 @@ class RobustNavigator(NavigatorCounters):
             # (decorrelated) instead of letting the first ZUPT "explain" it as tilt / ba.
             ekf.reset_velocity((0.0, 0.0, 0.0), (s.zupt_std_m_s**2,) * 3)
         self._at_rest = at_rest
+        if not at_rest:
+            self._t_zupt_gated_ns = None  # a run of gated ZUPTs must be continuous
         if at_rest and (t_ns - self._t_last_zupt) * _NS >= s.zupt_interval_s:
             self._t_last_zupt = t_ns
             r = ekf.fuse_zero_velocity(s.zupt_std_m_s**2, self._gate_pos[3])
             if r.accepted:
                 self._n_zupt += 1
+                self._t_zupt_gated_ns = None
             else:
                 self._n_zupt_gated += 1
+                self._zupt_recovery(t_ns)
             ekf.fuse_zero_rate(w, s.zaru_std_rad_s**2, self._gate_grav)
         # Non-holonomic constraint (ground vehicles, optional).
         if (
@@ -755,25 +769,61 @@ class RobustNavigator(NavigatorCounters):
                     self._t_grav_gated_ns = None  # accelerating: the gate is not to blame
                 else:
                     z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]) if lp_tilt else a
+                    # where the accelerometer is the tilt sensor (no GPS, or at rest), an
+                    # update that passes the gate can still be far from the state's tilt
+                    far = (not self._navigating or at_rest) and self._tilt_far(flp if lp_tilt else (fx, fy, fz))
                     r = ekf.fuse_gravity(
                         z, s.gravity_std_m_s2**2, self._gate_grav,
                         correct_accel_bias=not lp_tilt or s.unaided_gravity_corrects_accel_bias,
                     )  # fmt: skip
                     if r.accepted:
                         self._n_grav += 1
-                        self._t_grav_gated_ns = None
                     else:
                         self._n_grav_rej += 1
+                    if r.accepted and not far:
+                        self._t_grav_gated_ns = None
+                    else:
                         self._gravity_recovery(t_ns, flp)
             if not self._navigating and (t_ns - self._t_last_zupt) * _NS >= max(s.zupt_interval_s, 0.05):
                 self._t_last_zupt = t_ns
                 ekf.fuse_pseudo_velocity(s.unaided_vel_std_m_s**2, s.unaided_vel_corrects_attitude)
 
+    def _zupt_recovery(self, t_ns: int) -> None:
+        """At rest, every zero-velocity update gated for ``zupt_reset_s``: the velocity is
+        wrong and over-confident (a tilt error integrated while the ZUPT could not pull
+        it back), not the rest detection. Reset it to zero, decorrelated, at the ZUPT's
+        variance (``health.zupt_resets``): the ZUPT analogue of the GPS reset policy."""
+        if self._t_zupt_gated_ns is None:
+            self._t_zupt_gated_ns = t_ns
+            return
+        if (t_ns - self._t_zupt_gated_ns) * _NS < self.settings.zupt_reset_s:
+            return
+        self.ekf.reset_velocity((0.0, 0.0, 0.0), (self.settings.zupt_std_m_s**2,) * 3)
+        self._n_zupt_resets += 1
+        self._t_zupt_gated_ns = None
+
+    def _tilt_far(self, f: tuple[float, float, float] | list[float]) -> bool:
+        """The bias-corrected specific force ``f`` points more than ``tilt_recovery_rad``
+        away from the state's "up" (``-R^T (0, 0, 1)``, the model ``fuse_gravity`` uses)."""
+        n = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        if n <= 0.0:
+            return False
+        rot = rotmat_from_quat(*self.ekf.q)
+        cos_up = -(f[0] * rot[6] + f[1] * rot[7] + f[2] * rot[8]) / n
+        return cos_up < math.cos(self.settings.tilt_recovery_rad)
+
     def _gravity_recovery(self, t_ns: int, flp: list[float]) -> None:
-        """Gravity updates gated by their NIS while ``|a_lp| ~ g`` (the accelerometer looks
-        like gravity, the filter's tilt disagrees) for ``gravity_recovery_s``: the tilt is
-        wrong and over-confident, not the accelerometer. Re-level from the low-passed
-        specific force and restart the tilt covariance at ``tilt_reset_std_rad``
+        """Gravity updates gated by their NIS, or (no GPS, or at rest) passing it but more
+        than ``tilt_recovery_rad`` from the state's tilt (``_tilt_far``), while ``|a_lp| ~
+        g`` (the accelerometer looks like gravity, the filter's tilt disagrees) for
+        ``gravity_recovery_s``: the tilt is wrong and over-confident, not the accelerometer.
+        A tilt inside the gate is corrected only as fast as its covariance lets it (10 deg
+        off with a settled covariance: still 7.8 deg after 20 s). Re-align as at the start
+        (``_finish_calibration``): level from the low-passed accelerometer as measured
+        (``flp + ba``), restart the tilt covariance at ``tilt_reset_std_rad`` and the
+        accelerometer bias along gravity only, at its initial std (what it learned beside
+        the wrong tilt is suspect: at rest a tilt error and a horizontal bias are one
+        unknown, 1.5 deg of a 15 deg error stayed in ``ba`` otherwise)
         (``health.tilt_resets``), the gravity analogue of the GPS reset policy."""
         f2 = flp[0] * flp[0] + flp[1] * flp[1] + flp[2] * flp[2]
         if abs(math.sqrt(f2) - self._g) > self.settings.accel_reject_m_s2:
@@ -784,9 +834,15 @@ class RobustNavigator(NavigatorCounters):
             return
         if (t_ns - self._t_grav_gated_ns) * _NS < self.settings.gravity_recovery_s:
             return
-        roll, pitch = roll_pitch_from_accel(np.asarray(flp, float))
-        if math.isfinite(roll) and math.isfinite(pitch):
+        ba = self.ekf.ba
+        raw = np.array([flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]])
+        roll, pitch = roll_pitch_from_accel(raw)
+        fn = float(np.linalg.norm(raw))
+        if math.isfinite(roll) and math.isfinite(pitch) and fn > 0.0:
             self.ekf.reset_tilt(roll, pitch, self.settings.tilt_reset_std_rad**2)
+            ba_up = raw / fn * (fn - self._g)  # as _finish_calibration: along gravity only
+            self.ekf.reset_accel_bias(tuple(float(x) for x in ba_up),
+                                      self.settings.ekf.init_accel_bias_std_m_s2**2)
             self._n_tilt_resets += 1
         self._t_grav_gated_ns = None
 

@@ -461,26 +461,56 @@ def _static_imu(nav: RobustNavigator, t0_s: float, t1_s: float, fs: float = 100.
         nav.on_imu(int(1e9 + k * 1e9 / fs), np.array([0.0, 0.0, -g]), np.zeros(3))
 
 
-def test_tilt_recovery_after_persistent_gravity_rejection():
-    """A wrong, over-confident tilt (gravity updates gated by their NIS while |a| = g)
-    is re-levelled after gravity_recovery_s and counted in health.tilt_resets."""
+@pytest.mark.parametrize("roll_deg, gated", [(60.0, True), (15.0, False)])
+def test_tilt_recovery_after_persistent_gravity_rejection(roll_deg, gated):
+    """A wrong, over-confident tilt is re-levelled after gravity_recovery_s and counted in
+    health.tilt_resets: 60 deg off, the gravity updates are gated by their NIS; 15 deg off
+    they pass the gate (gravity_std_m_s2 covers a translation's residual acceleration)
+    but with a gain too small to bring the tilt back in any useful time (at 0.7 m/s^2 a
+    10 deg error was still 7.8 deg after 20 s), so the distance itself (more than
+    tilt_recovery_rad for as long) is the trigger."""
     s = RobustSettings(gps_latency_s=0.0, use_mag=False)
     nav = RobustNavigator(s)
     _static_imu(nav, 0.0, 6.0)  # rest calibration, then level at rest (low-pass settled)
     assert nav.phase == "waiting_gps" and nav.health.tilt_resets == 0
     ekf = nav.ekf
-    ekf.q = [float(x) for x in euler_to_quat(math.radians(30.0), 0.0, 0.0)]
+    ekf.q = [float(x) for x in euler_to_quat(math.radians(roll_deg), 0.0, 0.0)]
     ekf.P[6:8, :] = 0.0
     ekf.P[:, 6:8] = 0.0
-    ekf.P[6, 6] = ekf.P[7, 7] = 1e-10  # "certain" of the wrong tilt: every update is gated
+    ekf.P[6, 6] = ekf.P[7, 7] = 1e-10  # "certain" of the wrong tilt
     _static_imu(nav, 6.0, 6.0 + s.gravity_recovery_s - 0.5)
     assert nav.health.tilt_resets == 0  # not before gravity_recovery_s
-    assert nav.health.gravity_rejected > 0
+    roll, _, _ = quat_to_euler(np.array(nav.attitude_wxyz()))
+    assert abs(math.degrees(roll)) > roll_deg - 3.0  # still wrong: no quick way back
+    assert (nav.health.gravity_rejected > 0) == gated
     _static_imu(nav, 6.0 + s.gravity_recovery_s - 0.5, 20.0)
     h = nav.health
     assert h.tilt_resets == 1
     roll, pitch, _ = quat_to_euler(np.array(nav.attitude_wxyz()))
-    assert abs(math.degrees(roll)) < 1.0 and abs(math.degrees(pitch)) < 1.0
+    # re-aligned: the accelerometer bias learned beside the wrong tilt went with it
+    assert abs(math.degrees(roll)) < 0.2 and abs(math.degrees(pitch)) < 0.2
+    assert max(abs(x) for x in nav.ekf.ba) < 0.05
+    assert math.hypot(*nav.ekf.v) < 0.05  # the velocity it integrated meanwhile, reset too
+
+
+def test_zupt_recovery_resets_an_over_confident_velocity_at_rest():
+    """At rest with a velocity the filter is "certain" of, every ZUPT is gated by its NIS:
+    after zupt_reset_s the velocity is reset to zero (health.zupt_resets), not left to
+    integrate (the velocity analogue of the tilt re-level)."""
+    s = RobustSettings(gps_latency_s=0.0, use_mag=False)
+    nav = RobustNavigator(s)
+    _static_imu(nav, 0.0, 6.0)
+    ekf = nav.ekf
+    ekf.v = [0.0, 0.8, -1.5]
+    ekf.P[3:6, :] = 0.0
+    ekf.P[:, 3:6] = 0.0
+    ekf.P[3, 3] = ekf.P[4, 4] = ekf.P[5, 5] = 1e-10
+    _static_imu(nav, 6.0, 6.0 + s.zupt_reset_s - 0.3)
+    assert nav.health.zupt_resets == 0 and nav.health.zupt_gated > 0
+    assert math.hypot(*ekf.v) > 1.0  # the gated ZUPTs did not bring it back
+    _static_imu(nav, 6.0 + s.zupt_reset_s - 0.3, 10.0)
+    assert nav.health.zupt_resets == 1
+    assert math.hypot(*ekf.v) < 0.01
 
 
 def test_unaided_translation_does_not_tilt():
