@@ -669,12 +669,7 @@ class ErrorStateEkf:
     def reset_accel_bias(self, ba_m_s2: tuple[float, float, float], var_m2_s4: float) -> None:
         """Set the accelerometer bias and restart its error states decorrelated at
         ``var_m2_s4`` (with ``reset_tilt``: the re-alignment after a wrong tilt)."""
-        self.flush_covariance()
-        for i in range(IBA, IBA + 3):
-            self.P[i, :] = 0.0
-            self.P[:, i] = 0.0
-            self.P[i, i] = var_m2_s4
-        self.ba = [float(x) for x in ba_m_s2]
+        self._reset_block(IBA, ba_m_s2, (var_m2_s4,) * 3)
 
     def _reset_block(self, i0: int, values: tuple[float, float, float], var: tuple[float, float, float]) -> None:
         self.flush_covariance()
@@ -683,7 +678,7 @@ class ErrorStateEkf:
         self.P[:, sl] = 0.0
         for k in range(3):
             self.P[i0 + k, i0 + k] = var[k]
-        tgt = self.p if i0 == IP else self.v
+        tgt = {IP: self.p, IV: self.v, IBA: self.ba}[i0]
         for k in range(3):
             tgt[k] = float(values[k])
 
