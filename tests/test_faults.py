@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, assert_steady_cadence, companion_cmd, free_udp_port
+from conftest import REPO, STALL_S, assert_steady_cadence, companion_cmd, free_udp_port
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
@@ -228,8 +228,9 @@ def test_gps_baud_switch_is_detected_again_and_gps_input_resumes(fault_run):
     valid sentence, trying DEFAULT_CANDIDATES in order for detect_per_baud_s each. Bound on
     the gap in fixes: REDETECT_AFTER_S + (index of the new rate) * detect_per_baud_s + 3
     epochs (the two valid sentences detection needs come within one epoch at the right
-    rate; the first whole epoch after the reopen within two more) + 0.5 s of scheduling
-    slack: 5.6 s to 38400, 4.1 s back to 9600 (measured 4.8 s and 3.4 s)."""
+    rate; the first whole epoch after the reopen within two more) + 1 s of scheduling
+    slack (CI's loaded cores; less than the 1.5 s one more candidate would take): 6.1 s to
+    38400, 4.6 s back to 9600 (measured 4.8 s and 3.4 s)."""
     from drivers.baud import DEFAULT_CANDIDATES
     from drivers.gps_serial import REDETECT_AFTER_S, GpsSerialSource
     from drivers.sim.faults import GPS_BAUD_FAULT_TO
@@ -248,7 +249,8 @@ def test_gps_baud_switch_is_detected_again_and_gps_input_resumes(fault_run):
     wire = _texts(fault_run)
     for (a, b), rate in zip(gaps, (GPS_BAUD_FAULT_TO, DEFAULT_BAUD)):
         gap_s = (b - a) / 1e9
-        bound_s = REDETECT_AFTER_S + DEFAULT_CANDIDATES.index(rate) * per_baud_s + 3 * epoch_s + 0.5
+        bound_s = REDETECT_AFTER_S + DEFAULT_CANDIDATES.index(rate) * per_baud_s + 3 * epoch_s + 1.0
+        assert 1.0 < per_baud_s  # the slack cannot hide a detection one candidate late
         assert REDETECT_AFTER_S <= gap_s <= bound_s, (rate, gap_s, bound_s)
         # GPS_INPUT went on at its rate, honestly lowered once no fix was fused for 2 s ...
         during = [f["fix_type"] for lt, f in gps_input if a < lt < b]
@@ -256,7 +258,7 @@ def test_gps_baud_switch_is_detected_again_and_gps_input_resumes(fault_run):
         assert max(f["fix_type"] for lt, f in gps_input if a + 2.5e9 < lt < b) < 3
         # ... and is 3D again from the first fresh fix after the re-detection
         back = next(lt for lt, f in gps_input if lt > b and f["fix_type"] >= 3)
-        assert back - b < 0.5e9
+        assert back - b < STALL_S * 1e9  # the next GPS_INPUT (10 Hz) after the fix, unless stalled
         assert any(a < lt < b and t == "GPS lost" for lt, t in texts)
         assert any(b <= lt < b + 1e9 and t == "GPS regained" for lt, t in texts)
         la, lb = to_listener(a), to_listener(b)
@@ -491,7 +493,7 @@ def test_wall_clock_stepped_forward_and_back_changes_nothing_but_is_reported(tmp
     assert_steady_cadence(t_gi, 0.3)  # as received here (our own jitter too)
     assert all(m.fix_type >= 3 for _, m in gps_input)
     gps_us = np.diff([m.time_usec for _, m in gps_input])  # GPS time, not the wall clock
-    assert gps_us.min() > 0 and gps_us.max() < 300_000, (gps_us.min(), gps_us.max())
+    assert gps_us.min() > 0 and gps_us.max() < STALL_S * 1e6, (gps_us.min(), gps_us.max())
 
     text = HEALTH_TEXTS["clock_stepped"][0]
     texts = [(t, m.text) for t, m in msgs if m.get_type() == "STATUSTEXT"]

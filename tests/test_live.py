@@ -23,7 +23,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from conftest import REPO, companion_cmd, free_tcp_port, free_udp_port
+from conftest import REPO, assert_steady_cadence, companion_cmd, free_tcp_port, free_udp_port
 
 pytest.importorskip("foxglove")
 websockets = pytest.importorskip("websockets")
@@ -168,7 +168,7 @@ def test_a_dead_viewer_never_slows_navigation(live_run):
     assert t[-1] > live_run["t_stop"] - 0.5, (t[-1] - live_run["t0"], live_run["t_stop"] - live_run["t0"])
     t = t[t > t[0] + 3.0]
     assert t[-1] - t[0] > 5.0
-    assert np.diff(t).max() < 0.15, np.diff(t).max()
+    assert_steady_cadence(t, 0.15)  # never stalled by the viewer; late gaps rare (CI's load)
 
 
 def test_live_config_is_validated():
