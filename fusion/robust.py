@@ -333,6 +333,30 @@ class RobustHealth:
     nis_zupt: float
 
 
+class _Persistence:
+    """How long a condition (an aiding rejected, two estimates disagreeing) has held
+    without a break: each recovery trigger of the reset policy ("rejected for too long")
+    is one of these. ``lasted`` marks the condition at ``t_ns`` and says whether it has
+    held for ``hold_s`` (it then starts over); ``clear`` ends the run."""
+
+    __slots__ = ("t0_ns",)
+
+    def __init__(self) -> None:
+        self.t0_ns: int | None = None
+
+    def clear(self) -> None:
+        self.t0_ns = None
+
+    def lasted(self, t_ns: int, hold_s: float) -> bool:
+        if self.t0_ns is None:
+            self.t0_ns = t_ns
+            return False
+        if (t_ns - self.t0_ns) * _NS < hold_s:
+            return False
+        self.t0_ns = None
+        return True
+
+
 class _RestDetector:
     """Variances of the gyro axes, of |a| and of the accelerometer axes over a sliding time
     window (running sums). The axes matter: a horizontal translation at constant attitude
@@ -397,6 +421,7 @@ class RobustNavigator(NavigatorCounters):
         self.ekf.g = self._g
         self._gate_pos = {k: chi2_ppf(s.gps_gate_prob, k) for k in (2, 3)}
         self._gate_mag = chi2_ppf(s.mag_gate_prob, 1)
+        self._cos_tilt_recovery = math.cos(s.tilt_recovery_rad)
         self._gate_grav = chi2_ppf(s.gravity_gate_prob, 3)
         self._delay_ns = int(round(s.delay_s * 1e9))
         self._latency_ns = int(round(s.gps_latency_s * 1e9))
@@ -450,7 +475,7 @@ class RobustNavigator(NavigatorCounters):
         self._n_mag_gated = self._n_mag_dist = 0
         self._n_grav = self._n_grav_rej = self._n_zupt = self._n_zupt_gated = 0
         self._n_zupt_resets = 0
-        self._t_zupt_gated_ns: int | None = None  # first of the current run of gated ZUPTs
+        self._zupt_gated = _Persistence()  # every ZUPT gated at rest
         self._n_tilt_resets = 0
         self._reset_reason = ""
         self._n_att_restarts = self._n_yaw_resets_gps = self._n_yaw_resets_mag = 0
@@ -458,12 +483,12 @@ class RobustNavigator(NavigatorCounters):
         self._last_yaw_reset = ""
         # GPS-velocity yaw estimator (EKF-GSF, ``fusion.yaw_gsf``), when enabled
         self._gsf = YawGsf(YawGsfSettings()) if s.yaw_gsf else None
-        self._t_mag_rej_ns: int | None = None  # start of a run of gated mag yaw updates
+        self._mag_rejected = _Persistence()  # mag yaw updates gated
         self._t_mag_disagree_ns: int | None = None  # mag vs GPS yaw estimator
         self._t_mag_agree_ns: int | None = None
         self._t_mag_verified_ns: int | None = None  # mag last agreed with a valid GPS estimate
-        self._t_yaw_disagree_ns: int | None = None  # state yaw vs GPS yaw estimator
-        self._t_vel_rej_ns: int | None = None  # start of a run of gated GPS velocities
+        self._yaw_disagrees_gsf = _Persistence()  # state yaw vs GPS yaw estimator
+        self._vel_rejected = _Persistence()  # GPS velocities gated
         self._mag_inconsistent = False
         self._n_mag_inconsistent = 0
         self._n_vel_resets = 0
@@ -472,7 +497,7 @@ class RobustNavigator(NavigatorCounters):
         # rotation-compensated low-pass of the bias-corrected specific force (body)
         self._f_lp: list[float] | None = None
         self._f_lp_t_s = 0.0  # time since the low-pass (re)started
-        self._t_grav_gated_ns: int | None = None  # first of the current run of gated (or far) tilt updates
+        self._tilt_rejected = _Persistence()  # tilt updates gated (or far from the state's tilt)
 
     # ------------------------------------------------------------ status
     @property
@@ -722,16 +747,22 @@ class RobustNavigator(NavigatorCounters):
             ekf.reset_velocity((0.0, 0.0, 0.0), (s.zupt_std_m_s**2,) * 3)
         self._at_rest = at_rest
         if not at_rest:
-            self._t_zupt_gated_ns = None  # a run of gated ZUPTs must be continuous
+            self._zupt_gated.clear()  # a run of gated ZUPTs must be continuous
         if at_rest and (t_ns - self._t_last_zupt) * _NS >= s.zupt_interval_s:
             self._t_last_zupt = t_ns
             r = ekf.fuse_zero_velocity(s.zupt_std_m_s**2, self._gate_pos[3])
             if r.accepted:
                 self._n_zupt += 1
-                self._t_zupt_gated_ns = None
+                self._zupt_gated.clear()
             else:
                 self._n_zupt_gated += 1
-                self._zupt_recovery(t_ns)
+                if self._zupt_gated.lasted(t_ns, s.zupt_reset_s):
+                    # the velocity is wrong and over-confident (a tilt error integrated
+                    # while the ZUPT could not pull it back), not the rest detection:
+                    # zero, decorrelated, at the ZUPT's variance (the GPS reset policy's
+                    # analogue)
+                    ekf.reset_velocity((0.0, 0.0, 0.0), (s.zupt_std_m_s**2,) * 3)
+                    self._n_zupt_resets += 1
             ekf.fuse_zero_rate(w, s.zaru_std_rad_s**2, self._gate_grav)
         # Non-holonomic constraint (ground vehicles, optional).
         if (
@@ -761,12 +792,12 @@ class RobustNavigator(NavigatorCounters):
                 or (s.gravity_in_dead_reckoning and dead)
             )
             if not use:
-                self._t_grav_gated_ns = None  # a run of gated updates must be continuous
+                self._tilt_rejected.clear()  # a run of gated updates must be continuous
             else:
                 self._t_last_grav = t_ns
                 if self._accel_rejected:
                     self._n_grav_rej += 1
-                    self._t_grav_gated_ns = None  # accelerating: the gate is not to blame
+                    self._tilt_rejected.clear()  # accelerating: the gate is not to blame
                 else:
                     z = (flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]) if lp_tilt else a
                     # where the accelerometer is the tilt sensor (no GPS, or at rest), an
@@ -781,26 +812,12 @@ class RobustNavigator(NavigatorCounters):
                     else:
                         self._n_grav_rej += 1
                     if r.accepted and not far:
-                        self._t_grav_gated_ns = None
+                        self._tilt_rejected.clear()
                     else:
                         self._gravity_recovery(t_ns, flp)
             if not self._navigating and (t_ns - self._t_last_zupt) * _NS >= max(s.zupt_interval_s, 0.05):
                 self._t_last_zupt = t_ns
                 ekf.fuse_pseudo_velocity(s.unaided_vel_std_m_s**2, s.unaided_vel_corrects_attitude)
-
-    def _zupt_recovery(self, t_ns: int) -> None:
-        """At rest, every zero-velocity update gated for ``zupt_reset_s``: the velocity is
-        wrong and over-confident (a tilt error integrated while the ZUPT could not pull
-        it back), not the rest detection. Reset it to zero, decorrelated, at the ZUPT's
-        variance (``health.zupt_resets``): the ZUPT analogue of the GPS reset policy."""
-        if self._t_zupt_gated_ns is None:
-            self._t_zupt_gated_ns = t_ns
-            return
-        if (t_ns - self._t_zupt_gated_ns) * _NS < self.settings.zupt_reset_s:
-            return
-        self.ekf.reset_velocity((0.0, 0.0, 0.0), (self.settings.zupt_std_m_s**2,) * 3)
-        self._n_zupt_resets += 1
-        self._t_zupt_gated_ns = None
 
     def _tilt_far(self, f: tuple[float, float, float] | list[float]) -> bool:
         """The bias-corrected specific force ``f`` points more than ``tilt_recovery_rad``
@@ -810,7 +827,7 @@ class RobustNavigator(NavigatorCounters):
             return False
         rot = rotmat_from_quat(*self.ekf.q)
         cos_up = -(f[0] * rot[6] + f[1] * rot[7] + f[2] * rot[8]) / n
-        return cos_up < math.cos(self.settings.tilt_recovery_rad)
+        return cos_up < self._cos_tilt_recovery
 
     def _gravity_recovery(self, t_ns: int, flp: list[float]) -> None:
         """Gravity updates gated by their NIS, or (no GPS, or at rest) passing it but more
@@ -827,12 +844,9 @@ class RobustNavigator(NavigatorCounters):
         (``health.tilt_resets``), the gravity analogue of the GPS reset policy."""
         f2 = flp[0] * flp[0] + flp[1] * flp[1] + flp[2] * flp[2]
         if abs(math.sqrt(f2) - self._g) > self.settings.accel_reject_m_s2:
-            self._t_grav_gated_ns = None  # the low-passed |a| is not gravity: no re-level
+            self._tilt_rejected.clear()  # the low-passed |a| is not gravity: no re-level
             return
-        if self._t_grav_gated_ns is None:
-            self._t_grav_gated_ns = t_ns
-            return
-        if (t_ns - self._t_grav_gated_ns) * _NS < self.settings.gravity_recovery_s:
+        if not self._tilt_rejected.lasted(t_ns, self.settings.gravity_recovery_s):
             return
         ba = self.ekf.ba
         raw = np.array([flp[0] + ba[0], flp[1] + ba[1], flp[2] + ba[2]])
@@ -844,7 +858,6 @@ class RobustNavigator(NavigatorCounters):
             self.ekf.reset_accel_bias(tuple(float(x) for x in ba_up),
                                       self.settings.ekf.init_accel_bias_std_m_s2**2)
             self._n_tilt_resets += 1
-        self._t_grav_gated_ns = None
 
     def _fuse_due(self, t_ns: int) -> None:
         ev = self._events
@@ -908,7 +921,7 @@ class RobustNavigator(NavigatorCounters):
         bgs = s.ekf.init_gyro_bias_std_rad_s * (10.0 if moving else 1.0)
         self.ekf.reset(q=tuple(q), bg=cal.gyro_bias_rad_s, ba=ba, gyro_bias_std_rad_s=bgs)
         self._f_lp = None  # restarts (running mean) with the first filtered sample
-        self._t_grav_gated_ns = None
+        self._tilt_rejected.clear()
         if self._mag_cal_n > 0:
             m = self._mag_cal_sum / self._mag_cal_n
             self._learn_mag_ref([m])
@@ -932,7 +945,7 @@ class RobustNavigator(NavigatorCounters):
         self.ekf.reset(q=tuple(euler_to_quat(roll, pitch, 0.0)), bg=bg)
         self._gsf_restart()
         self._f_lp = None
-        self._t_grav_gated_ns = None
+        self._tilt_rejected.clear()
         self._att_needs_init = False
         self._heading_source = "none"
         self._rest.clear()
@@ -964,7 +977,7 @@ class RobustNavigator(NavigatorCounters):
         ekf.P[ITH, ITH] = ekf.P[ITH + 1, ITH + 1] = tilt_var
         ekf.P[ITH + 2, ITH + 2] = s.ekf.init_yaw_std_rad**2
         self._f_lp = None  # the tilt low-pass restarts too (it missed the gap)
-        self._t_grav_gated_ns = None
+        self._tilt_rejected.clear()
         self._n_att_restarts += 1
         self._heading_lost(reason)
         self._gsf_restart()  # its attitude bank missed the gap as well
@@ -1060,19 +1073,16 @@ class RobustNavigator(NavigatorCounters):
             return
         r = ekf.fuse_yaw(h, s.mag_yaw_std_rad**2, self._gate_mag)
         if r.accepted:
-            self._t_mag_rej_ns = None
+            self._mag_rejected.clear()
             if self._heading_source != "mag":
                 self._heading_source = "mag"
             return
         self._n_mag_gated += 1
-        if self._t_mag_rej_ns is None:
-            self._t_mag_rej_ns = t_ns
-        elif (t_ns - self._t_mag_rej_ns) * _NS >= s.mag_reject_reset_s:
+        if self._mag_rejected.lasted(t_ns, s.mag_reject_reset_s):
             # An undisturbed magnetometer (field norm and dip as learned) that the state's
             # yaw contradicts for this long, with no GPS yaw estimate against it: the state
             # is wrong, not the magnetometer (a magnetometer the GPS yaw estimator contradicts
             # is flagged above instead).
-            self._t_mag_rej_ns = None
             self._heading_lost(f"magnetometer rejected for {s.mag_reject_reset_s:g} s")
             ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
             self._heading_set("mag")
@@ -1110,7 +1120,7 @@ class RobustNavigator(NavigatorCounters):
             if not self._mag_inconsistent and (t_ns - self._t_mag_disagree_ns) * _NS >= s.mag_inconsistent_after_s:
                 self._mag_inconsistent = True
                 self._n_mag_inconsistent += 1
-                self._t_mag_rej_ns = None
+                self._mag_rejected.clear()
                 yaw_var = self.ekf.yaw_std_rad() ** 2
                 if self._heading_source == "none" or self._yaw_disagrees(self.ekf.yaw_rad, gsf, yaw_var):
                     self._yaw_from_gsf("magnetometer disagrees with GPS")
@@ -1133,7 +1143,7 @@ class RobustNavigator(NavigatorCounters):
         if self._heading_source != "none":
             self._heading_lost(reason)  # (a first alignment, from "none", is no reset)
         self.ekf.reset_yaw(gsf[0], max(gsf[1], self.settings.gsf_yaw_min_var_rad2))
-        self._t_yaw_disagree_ns = None
+        self._yaw_disagrees_gsf.clear()
         self._heading_set("gps_yaw")
         return True
 
@@ -1242,15 +1252,12 @@ class RobustNavigator(NavigatorCounters):
             wb = tuple(self._last_gyro_filt()[i] - ekf.bg[i] for i in range(3))
             rv = ekf.fuse_velocity(vel, var_v, self._gate_pos[3 if vel[2] is not None else 2], lever, wb, correct_rows=rows)
             if rv.accepted:
-                self._t_vel_rej_ns = None
+                self._vel_rejected.clear()
             else:
                 self._n_vel_gated += 1
-                if self._t_vel_rej_ns is None:
-                    self._t_vel_rej_ns = fix.t_mono_ns
-                elif (fix.t_mono_ns - self._t_vel_rej_ns) * _NS >= s.gps_reset_after_s:
+                if self._vel_rejected.lasted(fix.t_mono_ns, s.gps_reset_after_s):
                     # GPS velocity rejected this long: the state's velocity (and often
                     # its yaw: the accelerations went the wrong way) is wrong
-                    self._t_vel_rej_ns = None
                     self._n_vel_resets += 1
                     vv = (vel[0], vel[1], ekf.v[2] if vel[2] is None else vel[2])
                     ekf.reset_velocity(vv, var_v)
@@ -1267,7 +1274,7 @@ class RobustNavigator(NavigatorCounters):
         s = self.settings
         gsf = self._gsf_heading()
         if gsf is None or not self._navigating:
-            self._t_yaw_disagree_ns = None
+            self._yaw_disagrees_gsf.clear()
             return
         if self._heading_source == "none":
             if s.use_mag and not self._mag_inconsistent and self._mag_ref is not None and not self._mag_disturbed:
@@ -1275,11 +1282,9 @@ class RobustNavigator(NavigatorCounters):
             self._yaw_from_gsf("no heading")
             return
         if not self._yaw_disagrees(self.ekf.yaw_rad, gsf, self.ekf.yaw_std_rad() ** 2):
-            self._t_yaw_disagree_ns = None
+            self._yaw_disagrees_gsf.clear()
             return
-        if self._t_yaw_disagree_ns is None:
-            self._t_yaw_disagree_ns = t_ns
-        elif (t_ns - self._t_yaw_disagree_ns) * _NS >= s.yaw_gsf_reset_s:
+        if self._yaw_disagrees_gsf.lasted(t_ns, s.yaw_gsf_reset_s):
             self._yaw_from_gsf(f"yaw disagreed with GPS for {s.yaw_gsf_reset_s:g} s")
 
     def _last_gyro_filt(self) -> tuple[float, float, float]:
