@@ -143,8 +143,8 @@ class _Data:
         self.gps: list[tuple[int, int, float, float]] = []  # t, fix_type, lat, lon
         # t, lat, lon, vn, ve, vd, roll, pitch, yaw (attitude NaN where not valid)
         self.nav: list[tuple] = []
-        self.nav_q: list[tuple] = []  # per nav row: (quat or None, attitude ok, heading ok)
-        self.nav_acc: list[tuple[float, float]] = []  # per nav row: reported h_acc_m, yaw_std_rad
+        # per nav row: (quat or None, attitude ok, heading ok, reported h_acc_m, yaw_std_rad)
+        self.nav_q: list[tuple] = []
         self.health_status: dict | None = None  # the last /nav/health status (cumulative counters)
         self.health_prev: dict | None = None  # the previous /nav/health record
         self.daemon_counts: dict | None = None  # the last /nav/health "daemon" counters
@@ -193,8 +193,8 @@ class _Data:
             q = tuple(_f(x) for x in q[:4]) if isinstance(q, list) and len(q) >= 4 else None
             if topic == "/nav/state":
                 self.nav.append(row)
-                self.nav_q.append((q, att_ok, att_ok and d.get("heading_valid", True) is not False))
-                self.nav_acc.append((_f(d.get("h_acc_m")), _f(d.get("yaw_std_rad"))))
+                self.nav_q.append((q, att_ok, att_ok and d.get("heading_valid", True) is not False,
+                                   _f(d.get("h_acc_m")), _f(d.get("yaw_std_rad"))))
             else:
                 self.truth.append(row)
                 self.truth_q.append(q)
@@ -312,8 +312,7 @@ def _truth_errors(d: _Data) -> tuple[list[tuple[int, float, float, float]], dict
     d._truth_t = [r[0][0] for r in d._truth_sorted]
     out = []
     ratios: dict[str, list[tuple[float, int]]] = {"horizontal_cover": [], "heading_cover": []}
-    acc = d.nav_acc if len(d.nav_acc) == len(d.nav) else [(math.nan, math.nan)] * len(d.nav)
-    for row, (q, att_ok, hdg_ok), (h_acc, yaw_std) in zip(d.nav, d.nav_q, acc):
+    for row, (q, att_ok, hdg_ok, h_acc, yaw_std) in zip(d.nav, d.nav_q):
         tr = _truth_at(d, row[0])
         if tr is None or not (math.isfinite(row[1]) and math.isfinite(row[2])):
             continue

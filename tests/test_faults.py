@@ -237,6 +237,7 @@ def test_gps_baud_switch_is_detected_again_and_gps_input_resumes(fault_run):
     from drivers.sim.gps_receiver import DEFAULT_BAUD
 
     per_baud_s = inspect.signature(GpsSerialSource).parameters["detect_per_baud_s"].default
+    assert 1.0 < per_baud_s  # the 1 s slack below cannot hide a detection one candidate late
     epoch_s = 1.0 / 5.0  # the demo's receiver rate (--gps-rate default)
     log = fault_run["log"]
     fixes = [lt for lt, _ in log["/gps/fix"]]
@@ -250,7 +251,6 @@ def test_gps_baud_switch_is_detected_again_and_gps_input_resumes(fault_run):
     for (a, b), rate in zip(gaps, (GPS_BAUD_FAULT_TO, DEFAULT_BAUD)):
         gap_s = (b - a) / 1e9
         bound_s = REDETECT_AFTER_S + DEFAULT_CANDIDATES.index(rate) * per_baud_s + 3 * epoch_s + 1.0
-        assert 1.0 < per_baud_s  # the slack cannot hide a detection one candidate late
         assert REDETECT_AFTER_S <= gap_s <= bound_s, (rate, gap_s, bound_s)
         # GPS_INPUT went on at its rate, honestly lowered once no fix was fused for 2 s ...
         during = [f["fix_type"] for lt, f in gps_input if a < lt < b]
