@@ -27,15 +27,18 @@ ROWS = ("Duration", "Profile", "Calibration", "Damaged chunks",
 # a GPS unplug and an IMU that stops answering for 1 s (the driver loses ~100 samples:
 # gaps in the seq, which the daemon does not count as dropped)
 # the unplug lasts 1 s beyond the 2 s staleness limit (at +2 s a loaded machine could
-# deliver the fixes either side of the gap close enough that "GPS lost" never fired)
-FAULTS = ("--fault", "gps_unplug@5+3", "--fault", "imu_unresponsive@9+1")
+# deliver the fixes either side of the gap close enough that "GPS lost" never fired). It
+# starts at 7 s: a loaded CI run once logged no "GPS lost" for an unplug at 5 s (cause not
+# established; a late first fix on a slow start-up is the candidate), and the events are
+# printed when it recurs.
+FAULTS = ("--fault", "gps_unplug@7+3", "--fault", "imu_unresponsive@12+1")
 
 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory) -> tuple[Path, str]:
     logdir = tmp_path_factory.mktemp("review")
-    # 18 s: the GPS is back at 8 s; a loaded CI run once ended a 14 s demo without "GPS regained"
-    r = subprocess.run(demo_cmd(logdir, 18) + list(FAULTS), cwd=REPO, capture_output=True,
+    # 20 s: the GPS is back at 10 s; a loaded CI run once ended a 14 s demo without "GPS regained"
+    r = subprocess.run(demo_cmd(logdir, 20) + list(FAULTS), cwd=REPO, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
     logs = list(logdir.glob("*.mcap"))
@@ -134,7 +137,7 @@ def test_error_against_truth_matches_the_daemon(demo_run, tmp_path):
     assert te["horizontal_m"]["rms"] == pytest.approx(daemon["h_rms"], rel=0.15, abs=0.1)
     assert te["attitude_deg"]["max"] == pytest.approx(daemon["att_max"], rel=0.15, abs=0.3)
     assert te["attitude_deg"]["n"] < te["estimates"]  # the IMU outage is not scored
-    # an 18 s walk has not turned yet: nothing has confirmed the magnetometer, so no heading
+    # a 20 s walk has not turned yet: nothing has confirmed the magnetometer, so no heading
     # was claimed (heading_valid) and there is no heading error to score
     assert te["heading_deg"] is None
     rows = dict(rep.summary)
@@ -154,13 +157,13 @@ def test_events_table_profile_calibration_and_config(demo_log, tmp_path):
     assert ev == sorted(ev, key=lambda e: e[0]) and all(e[0] >= 0 for e in ev)
     texts = [(src, text) for _t, src, text in ev]
     assert ("STATUSTEXT sent", "[ERROR] calibration missing") in texts
-    assert ("STATUSTEXT sent", "[WARNING] GPS lost") in texts
+    assert ("STATUSTEXT sent", "[WARNING] GPS lost") in texts, ev
     assert ("STATUSTEXT sent", "[CRITICAL] IMU lost: attitude not published") in texts
-    assert ("log", "warning: GPS regained") in texts
+    assert ("log", "warning: GPS regained") in texts, ev
     assert ("health", "IMU lost") in texts and ("health", "IMU ok") in texts
     assert any(src == "health" and t.startswith("navigator phase navigating") for src, t in texts)
     t_lost = [t for t, src, x in ev if x == "[WARNING] GPS lost"][0]
-    assert 5.0 < t_lost < 10.0  # the unplug at 5 s, the 2 s staleness limit
+    assert 7.0 < t_lost < 12.0  # the unplug at 7 s, the 2 s staleness limit
     rows = dict(rep.summary)
     assert rows["Profile"].startswith("fusion robust at 100.0 Hz, MAVLink ardupilot")
     assert rows["Calibration"].startswith("missing: ")
