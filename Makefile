@@ -12,11 +12,11 @@ $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 
-$(STAMP): pyproject.toml | $(PY)
+$(STAMP): pyproject.toml setup.py fusion/_navcore.c | $(PY)
 	$(PY) -m pip install --quiet -e .
 	touch $@
 
-$(DEVSTAMP): pyproject.toml | $(PY)
+$(DEVSTAMP): pyproject.toml setup.py fusion/_navcore.c | $(PY)
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $@ $(STAMP)
 

@@ -48,6 +48,10 @@ in the small injected angle).
 
 Pure: no clocks, no I/O; dt is given by the caller. Hot path on Python floats; numpy only
 for the 15x15 covariance.
+
+Compiled core (``core`` at construction, ``fusion.navcore``): the nominal step, the
+covariance propagation and the update's algebra run in ``fusion._navcore`` (C) where it
+was built; the Python code here is the reference that tests/test_navcore.py holds it to.
 """
 
 from __future__ import annotations
@@ -56,6 +60,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from fusion import navcore
 
 N_STATES = 15  # 17 with EkfSettings.mount_states (ErrorStateEkf.n)
 IP, IV, ITH, IBG, IBA = 0, 3, 6, 9, 12  # first index of each error-state block
@@ -262,9 +268,17 @@ class ErrorStateEkf:
     (lists of floats), error covariance ``P`` (15x15), last update diagnostics in
     ``last``. See the module docstring for the models."""
 
-    def __init__(self, settings: EkfSettings | None = None) -> None:
+    def __init__(self, settings: EkfSettings | None = None, *, core: str = "auto") -> None:
         self.settings = settings or EkfSettings()
         s = self.settings
+        # the compiled kernels (built-in functions: a filter stays copyable and picklable),
+        # or None for the Python reference
+        mod = navcore.resolve(core)
+        self.core = "reference" if mod is None else "compiled"
+        self._k_integrate = None if mod is None else mod.integrate_nominal
+        self._k_cov = None if mod is None else mod.cov_propagate
+        self._k_update = None if mod is None else mod.joseph_update
+        self._keep_cache: dict = {}
         self._sg2 = s.gyro_noise_rad_s_rthz**2
         self._sa2 = s.accel_noise_m_s2_rthz**2
         self._swg2 = s.gyro_bias_rw_rad_s2_rthz**2
@@ -369,7 +383,11 @@ class ErrorStateEkf:
         fx = accel_body_m_s2[0] - ba[0]
         fy = accel_body_m_s2[1] - ba[1]
         fz = accel_body_m_s2[2] - ba[2]
-        fn, fe, fd = integrate_nominal(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
+        k_integrate = self._k_integrate
+        if k_integrate is not None:
+            fn, fe, fd = k_integrate(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
+        else:
+            fn, fe, fd = integrate_nominal(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
         acc = self._acc_f
         acc[0] += fn * dt_s
         acc[1] += fe * dt_s
@@ -387,6 +405,15 @@ class ErrorStateEkf:
             return
         acc = self._acc_f
         fn, fe, fd = acc[0] / dt, acc[1] / dt, acc[2] / dt
+        if self._k_cov is not None:
+            P = np.empty_like(self.P)
+            self._k_cov(self.P, P, self.n, self.q, fn, fe, fd, dt,
+                                     self._sa2, self._sg2, self._swg2, self._swa2, self._swm2)
+            self.P = P
+            self._acc_n = 0
+            self._acc_dt = 0.0
+            acc[0] = acc[1] = acc[2] = 0.0
+            return
         r = rotmat_from_quat(*self.q)
         F = self._F
         # dp' = dv
@@ -443,6 +470,8 @@ class ErrorStateEkf:
         self.flush_covariance()
         self.H_last = H
         P = self.P
+        if self._k_update is not None:
+            return self._update_compiled(kind, y, H, R, gate, correct_rows, force)
         PHt = P @ H.T
         S = H @ PHt + R
         try:
@@ -469,9 +498,42 @@ class ErrorStateEkf:
         self.last[kind] = res
         return res
 
-    def _inject(self, dx: np.ndarray) -> None:
+    def _keep_flags(self, correct_rows: slice | np.ndarray) -> bytes:
+        """``update``'s ``correct_rows`` as n flag bytes (cached: the callers pass a few
+        fixed slices and index arrays)."""
+        key = ((correct_rows.start, correct_rows.stop, correct_rows.step)
+               if isinstance(correct_rows, slice) else tuple(np.asarray(correct_rows).tolist()))
+        flags = self._keep_cache.get(key)
+        if flags is None:
+            keep = np.zeros(self.n, dtype=np.uint8)
+            keep[correct_rows] = 1
+            flags = self._keep_cache[key] = keep.tobytes()
+        return flags
+
+    def _update_compiled(self, kind: str, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float,
+                         correct_rows: slice | np.ndarray | None, force: bool) -> UpdateResult:
+        """``update`` through ``fusion._navcore.joseph_update`` (the same gate, the same
+        Joseph form and symmetrisation; the reference is the code of ``update``)."""
+        y = np.ascontiguousarray(y, dtype=float)
+        keep = None if correct_rows is None else self._keep_flags(correct_rows)
+        P_new = np.empty_like(self.P)
+        code, nis, dx = self._k_update(
+            self.P, P_new, self.n, np.ascontiguousarray(H, dtype=float),
+            np.ascontiguousarray(R, dtype=float), y, len(y), float(gate), force, keep)
+        innovation = tuple(y.tolist())
+        if code <= 0:
+            res = UpdateResult(False, nis if math.isfinite(nis) else math.inf, innovation, gate)
+            self.last[kind] = res
+            return res
+        self.P = P_new
+        self._inject(dx)
+        res = UpdateResult(True, nis, innovation, gate)
+        self.last[kind] = res
+        return res
+
+    def _inject(self, dx: np.ndarray | list) -> None:
         s = self.settings
-        d = dx.tolist()
+        d = dx if isinstance(dx, list) else dx.tolist()
         for i in range(3):
             self.p[i] += d[i]
             self.v[i] += d[3 + i]

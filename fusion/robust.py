@@ -409,13 +409,16 @@ class _RestDetector:
 class RobustNavigator(NavigatorCounters):
     """GPS/INS error-state EKF navigator (profile "robust"); API of ``PaperNavigator``."""
 
-    def __init__(self, settings: RobustSettings | None = None) -> None:
+    def __init__(self, settings: RobustSettings | None = None, *, core: str = "auto") -> None:
+        """``core``: the filters' hot kernels compiled (``"compiled"``), in the Python
+        reference (``"reference"``) or compiled where built (``"auto"``): ``fusion.navcore``."""
         self.settings = settings or RobustSettings()
         s = self.settings
         ekf_settings = s.ekf
         if s.nonholonomic_std_m_s is not None and s.nonholonomic_mount_states and not ekf_settings.mount_states:
             ekf_settings = dataclasses.replace(ekf_settings, mount_states=True)
-        self.ekf = ErrorStateEkf(ekf_settings)
+        self.ekf = ErrorStateEkf(ekf_settings, core=core)
+        self.core = self.ekf.core
         self.ekf.nhc_angle_var = s.nonholonomic_angle_std_rad**2
         self._g = s.gravity_m_s2 if s.gravity_m_s2 is not None else normal_gravity_m_s2(_PROVISIONAL_LAT_DEG, 0.0)
         self.ekf.g = self._g
@@ -482,7 +485,7 @@ class RobustNavigator(NavigatorCounters):
         self._yaw_reset_reason = ""  # non-empty: the yaw is being recovered (why)
         self._last_yaw_reset = ""
         # GPS-velocity yaw estimator (EKF-GSF, ``fusion.yaw_gsf``), when enabled
-        self._gsf = YawGsf(YawGsfSettings()) if s.yaw_gsf else None
+        self._gsf = YawGsf(YawGsfSettings(), core=core) if s.yaw_gsf else None
         self._mag_rejected = _Persistence()  # mag yaw updates gated
         self._t_mag_disagree_ns: int | None = None  # mag vs GPS yaw estimator
         self._t_mag_agree_ns: int | None = None

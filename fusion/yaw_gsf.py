@@ -78,6 +78,8 @@ from typing import Sequence
 
 import numpy as np
 
+from fusion import navcore
+
 from .frames import wrap_pi
 
 _TWO_PI = 2.0 * math.pi
@@ -173,8 +175,12 @@ class YawGsf:
     ``fuse_velocity`` at the GPS rate; read ``yaw_rad``, ``yaw_var_rad2``, ``is_valid``.
     """
 
-    def __init__(self, settings: YawGsfSettings | None = None) -> None:
+    def __init__(self, settings: YawGsfSettings | None = None, *, core: str = "auto") -> None:
         self.settings = settings if settings is not None else YawGsfSettings()
+        # the bank's prediction in fusion._navcore where built (fusion.navcore); None: this
+        # module's Python loop, the reference
+        mod = navcore.resolve(core)
+        self._k_predict = None if mod is None else mod.gsf_predict_models
         self._init_bias = np.zeros(3)
         self.n_rejected = 0  # non-finite / implausible inputs ignored (kept across reset)
         self.reset()
@@ -323,6 +329,15 @@ class YawGsf:
         an, ae = self._acc_ne
         g0 = s.gravity_m_s2
         kg0 = kg
+        if self._k_predict is not None:
+            self._k_predict(
+                self._R, self._gyro_bias, self._X, self._P, run_ekf, gps_acc,
+                (dt, dax, day, daz, dvx, dvy, dvz, inv_dt, ax0, ay0, az0, kg0, lim, bias_k,
+                 spin_max2, dvel_var, daz_var, an, ae, tas, g0, s.tilt_gain_1_s,
+                 s.accel_gain_zero_g_compensated, along))
+            if run_ekf:
+                self._cache = None
+            return
         for i in range(len(self._R)):
             kg = kg0
             r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._R[i]

@@ -21,9 +21,9 @@ def test_chi2_ppf_matches_scipy(dof, prob):
     assert chi2_ppf(prob, dof) == pytest.approx(chi2.ppf(prob, dof), rel=1e-9)
 
 
-def _ekf(seed=0) -> ErrorStateEkf:
+def _ekf(seed=0, core="auto") -> ErrorStateEkf:
     rng = np.random.default_rng(seed)
-    e = ErrorStateEkf()
+    e = ErrorStateEkf(core=core)
     q = euler_to_quat(0.3, -0.2, 1.1)
     e.reset(
         p=tuple(rng.normal(0, 5, 3)),
@@ -56,7 +56,8 @@ def _perturbed(e: ErrorStateEkf, i: int, eps: float) -> ErrorStateEkf:
 
 
 def test_F_matches_finite_differences():
-    e = _ekf(1)
+    # the reference's F (``_F``); the compiled propagation is held to it in test_navcore
+    e = _ekf(1, core="reference")
     gyro, accel, dt = (0.3, -0.2, 0.5), (1.0, 0.5, -9.0), 0.01
     base = copy.deepcopy(e)
     base.predict(gyro, accel, dt)
