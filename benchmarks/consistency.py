@@ -23,7 +23,8 @@ horizontal error the honest values are 63 % (1x) and 98 % (2x); targets: 2x >= 9
 Simulated scenarios (``drivers.sim.trajectory``: tennis_court, car_drive, static) run
 through ``benchmarks.tennis_court.run_sim`` (the real driver on the simulated vehicle at
 accelerated time, NMEA through ``drivers.gps_nmea``, robust defaults as ``companion demo
---profile robust`` builds them), for each seed; the ``all`` row pools the seeds.
+--profile robust`` builds them), for each seed; the ``all`` row pools the seeds. A row is
+reproducible to the bit for its seed (docs/benchmarks.md, "Determinism").
 
 comma2k19 (``benchmarks.comma2k19`` data and settings): the no-outage run scored after
 ``--settle`` s, and the 10 s / 30 s outages (starting 20 s after the first fix, as there)

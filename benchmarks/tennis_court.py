@@ -8,7 +8,10 @@ error, 0.9 m per horizontal axis, tau 45 s, plus 0.3 m white) runs on a *simulat
 the loop advances it by 5 ms, polls the driver, and feeds every GPS epoch's sentences
 (``drivers.gps_nmea``) at the epoch instant (the simulator has no output latency; the
 fix's ``t_mono_ns`` is the arrival of its first byte). So a run is much faster than real
-time and reproducible for a seed. This is the same data path as ``companion demo``
+time and reproducible to the bit for a seed: on the simulated clock the vehicle's UTC
+origin, which places the GPS epochs among the IMU samples, is the fixed
+``drivers.sim.gps_receiver.SIM_UTC_AT_T0``, not the wall clock (docs/benchmarks.md,
+"Determinism"; tests/test_determinism.py). This is the same data path as ``companion demo``
 (mounting ``chip_up_x_forward``, accel +-2 g, gyro 250 dps, 100 Hz, mag 50 Hz), without
 the threads, pty and MAVLink.
 

@@ -4,8 +4,13 @@ The real driver opens ``port_path`` (or the stable symlink ``link_path``) with p
 
 Epochs fall on whole multiples of the measurement period in UTC (as real receivers
 align them); the epoch at UTC ``u`` is measured at host time
-``t0_ns + (u - utc_at_t0)``, and its sentences carry ``u``. Each epoch writes, in this
-order, GGA, GSA, GST, RMC, VTG (so VTG ends the cycle), generated with pynmeagps.
+``t0_ns + (u - utc_at_t0)``, and its sentences carry ``u``. So ``utc_at_t0`` sets where
+the epochs fall between the IMU samples, not only the dates printed: on the real clock
+(``time.monotonic_ns``, the default) it is the wall clock's now; on an injected
+(simulated) clock it is ``SIM_UTC_AT_T0``, fixed, so that an accelerated run of a seed is
+reproducible to the bit (``default_utc_at_t0``; docs/benchmarks.md, "Determinism").
+Each epoch writes, in this order, GGA, GSA, GST, RMC, VTG (so VTG ends the cycle),
+generated with pynmeagps.
 
 Error model (per axis, NED): a first-order Gauss-Markov error (sigma 0.9 m north and
 east, i.e. 1.27 m horizontal; 2.5 m down; time constant 45 s) plus white noise (0.3 m
@@ -75,6 +80,10 @@ VDOP_OVER_HDOP = 1.5
 NO_FIX_DOP = 99.99
 EPOCH_UTC = datetime(1970, 1, 1, tzinfo=timezone.utc)
 DEFAULT_BAUD = 9600  # the NMEA 0183 rate: the simulated receiver's rate when the reader detects it
+# The UTC at t0 of a simulated (injected) clock: fixed, within the WMM-2025 life span, and
+# 37 ms past a whole second so that the epochs fall between the 5 ms ticks of the
+# accelerated loops (benchmarks.tennis_court, benchmarks.soak), as a real receiver's do.
+SIM_UTC_AT_T0 = datetime(2026, 1, 1, 0, 0, 0, 37_000, tzinfo=timezone.utc)
 
 
 def ned_to_geodetic(
@@ -121,6 +130,15 @@ class SimFixTruth:
     has_fix: bool
 
 
+def default_utc_at_t0(clock_ns: Callable[[], int]) -> datetime:
+    """The UTC at t0 when none is given: the wall clock's now on the real monotonic clock
+    (the demo: real time, the fixes' times are today's); ``SIM_UTC_AT_T0`` on any other
+    (injected, simulated) clock. Reading the wall clock there made the epoch phase (where
+    each GPS epoch falls among the IMU samples, ``utc_at_t0`` modulo the period) differ
+    from run to run, so no two runs of one seed were the same."""
+    return datetime.now(timezone.utc) if clock_ns is time.monotonic_ns else SIM_UTC_AT_T0
+
+
 def _utc_us(t: datetime) -> int:
     if t.tzinfo is None:
         raise ValueError("utc_at_t0 must be timezone-aware")
@@ -154,7 +172,7 @@ class SimGpsReceiver:
         self.origin = (float(origin_lat_deg), float(origin_lon_deg), float(origin_alt_m))
         self.clock_ns = clock_ns
         self.t0_ns = clock_ns() if t0_ns is None else int(t0_ns)
-        self.utc_at_t0 = utc_at_t0 if utc_at_t0 is not None else datetime.now(timezone.utc)
+        self.utc_at_t0 = utc_at_t0 if utc_at_t0 is not None else default_utc_at_t0(clock_ns)
         self.period_ms = round(MS_PER_S / rate_hz)
         self.rate_hz = MS_PER_S / self.period_ms
         self.talker = talker

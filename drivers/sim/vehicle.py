@@ -2,8 +2,12 @@
 an NMEA GPS on a pseudo-terminal, all on one injected monotonic clock.
 
 The truth time origin ``t0_ns`` is taken when the vehicle is constructed; the scenario's
-rest period starts then. The IMU rate is whatever the driver writes into the registers
-(``imu_rate_hz`` is only the suggested driver setting). ``gps_baud`` is the receiver's UART
+rest period starts then. Its UTC, ``utc_at_t0`` (when not given): the wall clock's now on
+the real clock, a fixed ``SIM_UTC_AT_T0`` on an injected clock
+(``drivers.sim.gps_receiver.default_utc_at_t0``): it places the GPS epochs among the IMU
+samples, so with it fixed a simulated-clock run of a seed is reproducible to the bit.
+The IMU rate is whatever the driver writes into the registers (``imu_rate_hz`` is only
+the suggested driver setting). ``gps_baud`` is the receiver's UART
 rate (``drivers.sim.gps_receiver``; None: no UART model, any reader speed gets NMEA).
 """
 
@@ -12,12 +16,12 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta
 from typing import Callable, Sequence
 
 import numpy as np
 
-from drivers.sim.gps_receiver import SimGpsReceiver
+from drivers.sim.gps_receiver import SimGpsReceiver, default_utc_at_t0
 from drivers.sim.rotations import euler_from_quat
 from drivers.sim.mpu9150_model import (
     DEFAULT_MAG_FIELD_NED_UT,
@@ -85,7 +89,7 @@ class SimVehicle:
         self.imu_rate_hz = float(imu_rate_hz)
         self.clock_ns = clock_ns
         self.t0_ns = int(clock_ns())
-        self.utc_at_t0 = utc_at_t0 if utc_at_t0 is not None else datetime.now(timezone.utc)
+        self.utc_at_t0 = utc_at_t0 if utc_at_t0 is not None else default_utc_at_t0(clock_ns)
         self.error_model = error_model if error_model is not None else ErrorModel.default(seed)
         self.i2c_bus: SimI2CBus = build_mpu9150_bus(
             self.trajectory,
