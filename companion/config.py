@@ -81,6 +81,10 @@ class FusionConfig:
     heading_max_std_deg: float = 5.0
     # installation calibration (`companion calibrate imu|mag`); "" = none
     calibration_file: str = "/var/lib/gps-ins-companion/calibration.json"
+    # robust: the filters' hot kernels compiled (fusion._navcore, built at install where a C
+    # compiler is found) or in the Python reference: "auto" (compiled where built),
+    # "compiled" (refuse to start without it), "reference"
+    core: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -155,6 +159,7 @@ _CHOICES: dict[str, tuple] = {
     "gps.protocol": ("nmea", "auto"),
     "fusion.profile": ("paper", "robust"),
     "fusion.declination_source": ("configured", "wmm"),
+    "fusion.core": ("auto", "compiled", "reference"),
     "mavlink.profile": ("ardupilot", "px4", "standalone"),
     "imu.accel_range_g": (2, 4, 8, 16),
     "imu.address": (0x68, 0x69),  # the MPU-9150's AD0 low / high
@@ -375,6 +380,19 @@ def check_devices(cfg: Config) -> None:
     if cfg.gps.backend == "dronecan":
         check_can_channel(cfg)
     check_signing_key(cfg)
+    check_navigation_core(cfg)
+
+
+def check_navigation_core(cfg: Config) -> str:
+    """The line saying which navigation core runs (``fusion.navcore``); ConfigError for
+    ``fusion.core = "compiled"`` where the compiled core was not built."""
+    from fusion import navcore
+
+    if cfg.fusion.core == "compiled" and not navcore.available():
+        raise ConfigError("fusion.core", (
+            f'"compiled", but {navcore.UNAVAILABLE_REASON}: reinstall with a C compiler and '
+            'Python headers (apt install gcc python3-dev), or set fusion.core = "auto"'))
+    return navcore.describe(cfg.fusion.core)
 
 
 def check_iio_device(cfg: Config) -> str:

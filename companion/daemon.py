@@ -72,15 +72,22 @@ CALIBRATION_METADATA = "companion.calibration"  # the installation calibration i
 
 
 def make_navigator(cfg: Config):
-    """The navigator of ``cfg.fusion.profile`` with the configured settings."""
+    """The navigator of ``cfg.fusion.profile`` with the configured settings. The robust
+    one says once, in the log, which navigation core runs (``fusion.core``): a warning
+    where the compiled core was not built and the Python reference stands in."""
     f = cfg.fusion
     if f.profile == "robust":
         from fusion.robust import RobustNavigator, RobustSettings
 
+        from companion.config import check_navigation_core
+
+        line = check_navigation_core(cfg)  # ConfigError: "compiled" where it was not built
+        (log.info if "compiled" in line or f.core == "reference" else log.warning)(line)
         return RobustNavigator(
             RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
                            gps_latency_s=f.gps_latency_s,
-                           heading_valid_max_std_rad=math.radians(f.heading_max_std_deg))
+                           heading_valid_max_std_rad=math.radians(f.heading_max_std_deg)),
+            core=f.core,
         )
     from fusion.navigator import PaperNavigator, PaperSettings
 

@@ -132,7 +132,7 @@ class Preflight:
     def run(self) -> list[CheckItem]:
         self._add(OK, "config", f"{self.config_path} (version {self.cfg.version})")
         for check in (self.check_imu, self.check_gps, self.check_endpoints, self.check_log_dir,
-                      self.check_calibration, self.check_signing, self.check_live):
+                      self.check_calibration, self.check_signing, self.check_live, self.check_core):
             try:
                 check()
             except ConfigError as exc:
@@ -380,6 +380,18 @@ class Preflight:
             " (reachable from the network: no authentication)"
         self._add(WARN if exposed else OK, "live.port",
                   f"ws://{lc.host}:{lc.port} can listen{exposed}")
+
+    # -- navigation core -----------------------------------------------------------------
+    def check_core(self) -> None:
+        from companion.config import check_navigation_core
+        from fusion import navcore
+
+        if self.cfg.fusion.profile != "robust":
+            self._add(SKIP, "fusion.core", "the paper profile has no compiled core")
+            return
+        line = check_navigation_core(self.cfg)  # ConfigError: "compiled" where not built
+        fallback = self.cfg.fusion.core == "auto" and not navcore.available()
+        self._add(WARN if fallback else OK, "fusion.core", line)
 
     # -- calibration ---------------------------------------------------------------------
     def check_calibration(self) -> None:

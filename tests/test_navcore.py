@@ -292,3 +292,53 @@ def test_simulated_run_agrees():
     assert checked[0] > 100 and a.status.phase == "navigating"
     assert a._gsf is not None and a._gsf.is_active
     assert _counters(a) == _counters(b)
+
+
+# ----------------------------------------------------------------- the daemon's choice
+def test_daemon_falls_back_and_says_so_once(monkeypatch, caplog):
+    """Where the compiled core could not be built, ``fusion.core = "auto"`` runs the
+    reference and the log says so once (a warning); ``"compiled"`` refuses to start with
+    a ConfigError naming the key."""
+    import logging
+
+    from companion.config import Config, ConfigError, FusionConfig, check_navigation_core
+    from companion.daemon import make_navigator
+
+    monkeypatch.setattr(navcore, "_compiled", None)
+    monkeypatch.setattr(navcore, "UNAVAILABLE_REASON", "fusion._navcore could not be imported (test)")
+    with caplog.at_level(logging.INFO, logger="companion"):
+        nav = make_navigator(Config())
+    assert nav.core == "reference"
+    lines = [r for r in caplog.records if "navigation core" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].levelno == logging.WARNING
+    assert "Python reference" in lines[0].getMessage() and "(test)" in lines[0].getMessage()
+    with pytest.raises(ConfigError) as exc:
+        check_navigation_core(Config(fusion=FusionConfig(core="compiled")))
+    assert exc.value.key == "fusion.core"
+    with pytest.raises(ConfigError):
+        make_navigator(Config(fusion=FusionConfig(core="compiled")))
+
+
+@needs_core
+def test_daemon_uses_the_configured_core(caplog):
+    import logging
+
+    from companion.config import Config, FusionConfig
+    from companion.daemon import make_navigator
+
+    with caplog.at_level(logging.INFO, logger="companion"):
+        assert make_navigator(Config()).core == "compiled"
+        assert make_navigator(Config(fusion=FusionConfig(core="reference"))).core == "reference"
+    msgs = [r.getMessage() for r in caplog.records if "navigation core" in r.getMessage()]
+    assert msgs == ["navigation core: compiled (fusion._navcore)",
+                    'navigation core: Python reference (fusion.core = "reference")']
+
+
+def test_bad_core_in_config_is_a_config_error():
+    from companion.config import CONFIG_VERSION, ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict({"version": CONFIG_VERSION, "fusion": {"core": "fast"}})
+    assert exc.value.key == "fusion.core"
+    cfg = config_from_dict({"version": CONFIG_VERSION, "fusion": {"core": "reference"}})
+    assert cfg.fusion.core == "reference"
