@@ -38,6 +38,31 @@ static int get_f64(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, c
     return 0;
 }
 
+/* n floats from a list or tuple of numbers, or from a contiguous float64 buffer */
+static int get_vec(PyObject *obj, double *out, Py_ssize_t n, const char *what)
+{
+    if (PyList_Check(obj) || PyTuple_Check(obj)) {
+        if (PySequence_Fast_GET_SIZE(obj) != n) {
+            PyErr_Format(PyExc_ValueError, "%s: expected %zd values", what, n);
+            return -1;
+        }
+        PyObject **items = PySequence_Fast_ITEMS(obj);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double x = PyFloat_AsDouble(items[i]);
+            if (x == -1.0 && PyErr_Occurred())
+                return -1;
+            out[i] = x;
+        }
+        return 0;
+    }
+    Py_buffer v;
+    if (get_f64(obj, &v, n, 0, what) < 0)
+        return -1;
+    memcpy(out, v.buf, (size_t)n * sizeof(double));
+    PyBuffer_Release(&v);
+    return 0;
+}
+
 /* Python's max(a, b) / min(a, b) for floats: the first argument unless the second is
  * strictly greater / smaller (so NaN propagates exactly as in the reference). */
 static inline double py_max(double a, double b) { return (b > a) ? b : a; }
@@ -233,6 +258,7 @@ static PyObject *cov_propagate(PyObject *self, PyObject *const *args, Py_ssize_t
  * joseph_update(P_in, P_out, n, H, R, y, m, gate, force, keep) -> (code, nis, dx)
  * code -1: S singular (LinAlgError in the reference), 0: gated (or NIS not finite),
  * 1: accepted, P_out = sym((I-KH) P (I-KH)' + K R K') and dx = K y (a list).
+ * H (m x n, row-major), R (m x m), y (m): lists/tuples of floats or float64 buffers.
  * keep: None, or a bytes of n flags (0: that state's gain row is zeroed). */
 static int invert(double *S, double *Si, int m)
 {
@@ -302,26 +328,18 @@ static PyObject *joseph_update(PyObject *self, PyObject *const *args, Py_ssize_t
         }
         keep = PyBytes_AS_STRING(args[9]);
     }
-    Py_buffer bP, bO, bH, bR, by;
+    Py_buffer bP, bO;
+    double H[MMAX * NMAX], R[MMAX * MMAX], y[MMAX];
+    if (get_vec(args[3], H, m * n, "H") < 0 || get_vec(args[4], R, m * m, "R") < 0 ||
+        get_vec(args[5], y, m, "y") < 0)
+        return NULL;
     if (get_f64(args[0], &bP, n * n, 0, "P_in") < 0)
         return NULL;
     if (get_f64(args[1], &bO, n * n, 1, "P_out") < 0) {
         PyBuffer_Release(&bP);
         return NULL;
     }
-    if (get_f64(args[3], &bH, m * n, 0, "H") < 0) {
-        PyBuffer_Release(&bP); PyBuffer_Release(&bO);
-        return NULL;
-    }
-    if (get_f64(args[4], &bR, m * m, 0, "R") < 0) {
-        PyBuffer_Release(&bP); PyBuffer_Release(&bO); PyBuffer_Release(&bH);
-        return NULL;
-    }
-    if (get_f64(args[5], &by, m, 0, "y") < 0) {
-        PyBuffer_Release(&bP); PyBuffer_Release(&bO); PyBuffer_Release(&bH); PyBuffer_Release(&bR);
-        return NULL;
-    }
-    const double *P = bP.buf, *H = bH.buf, *R = bR.buf, *y = by.buf;
+    const double *P = bP.buf;
     double *out = bO.buf;
     PyObject *result = NULL;
     /* PHt (n x m), S = H PHt + R (m x m) */
@@ -423,10 +441,83 @@ static PyObject *joseph_update(PyObject *self, PyObject *const *args, Py_ssize_t
 done:
     PyBuffer_Release(&bP);
     PyBuffer_Release(&bO);
-    PyBuffer_Release(&bH);
-    PyBuffer_Release(&bR);
-    PyBuffer_Release(&by);
     return result;
+}
+
+/* ------------------------------------------------------------------ error injection
+ * fusion.ekf.ErrorStateEkf._inject: inject(p, v, bg, ba, q, mount, dx, max_bg, max_ba,
+ * max_mount) -> (q_new, mount_new or None). p, v, bg, ba updated in place (as the
+ * reference does); the attitude and the mount come back as new lists (the reference
+ * replaces them); q_new is q itself when the angle is zero. */
+static PyObject *inject(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "inject takes 10 arguments");
+        return NULL;
+    }
+    PyObject *dxl = args[6];
+    if (!PyList_Check(dxl)) {
+        PyErr_SetString(PyExc_TypeError, "dx: a list");
+        return NULL;
+    }
+    Py_ssize_t n = PyList_GET_SIZE(dxl);
+    if (n < 15 || n > NMAX) {
+        PyErr_SetString(PyExc_ValueError, "dx: 15..24 values");
+        return NULL;
+    }
+    double d[NMAX], p[3], v[3], bg[3], ba[3], q[4];
+    if (list_get3(dxl, d, n) < 0 || list_get3(args[0], p, 3) < 0 || list_get3(args[1], v, 3) < 0 ||
+        list_get3(args[2], bg, 3) < 0 || list_get3(args[3], ba, 3) < 0 || list_get3(args[4], q, 4) < 0)
+        return NULL;
+    double mbg = PyFloat_AsDouble(args[7]), mba = PyFloat_AsDouble(args[8]);
+    double mm = PyFloat_AsDouble(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    for (int i = 0; i < 3; i++) {
+        p[i] += d[i];
+        v[i] += d[3 + i];
+        bg[i] = py_max(-mbg, py_min(mbg, bg[i] + d[9 + i]));
+        ba[i] = py_max(-mba, py_min(mba, ba[i] + d[12 + i]));
+    }
+    if (list_set(args[0], p, 3) < 0 || list_set(args[1], v, 3) < 0 || list_set(args[2], bg, 3) < 0 ||
+        list_set(args[3], ba, 3) < 0)
+        return NULL;
+    PyObject *mount_new = Py_None;
+    Py_INCREF(Py_None);
+    if (n > 15) {
+        double mt[2];
+        if (list_get3(args[5], mt, 2) < 0) {
+            Py_DECREF(Py_None);
+            return NULL;
+        }
+        Py_DECREF(Py_None);
+        mount_new = Py_BuildValue("[dd]", py_max(-mm, py_min(mm, mt[0] + d[15])),
+                                  py_max(-mm, py_min(mm, mt[1] + d[16])));
+        if (mount_new == NULL)
+            return NULL;
+    }
+    double tx = d[6], ty = d[7], tz = d[8];
+    double ang = sqrt(tx * tx + ty * ty + tz * tz);
+    PyObject *q_new;
+    if (ang > 1e-15) {
+        double sh = sin(0.5 * ang) / ang;
+        double dw = cos(0.5 * ang), dxq = tx * sh, dyq = ty * sh, dzq = tz * sh;
+        double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
+        double nw = dw * qw - dxq * qx - dyq * qy - dzq * qz;
+        double nx = dw * qx + dxq * qw + dyq * qz - dzq * qy;
+        double ny = dw * qy - dxq * qz + dyq * qw + dzq * qx;
+        double nz = dw * qz + dxq * qy - dyq * qx + dzq * qw;
+        double nn = 1.0 / sqrt(nw * nw + nx * nx + ny * ny + nz * nz);
+        q_new = Py_BuildValue("[dddd]", nw * nn, nx * nn, ny * nn, nz * nn);
+    } else {
+        q_new = args[4];
+        Py_INCREF(q_new);
+    }
+    if (q_new == NULL) {
+        Py_DECREF(mount_new);
+        return NULL;
+    }
+    return Py_BuildValue("(NN)", q_new, mount_new);
 }
 
 /* ------------------------------------------------------------------ GPS yaw estimator
@@ -578,6 +669,8 @@ static PyMethodDef methods[] = {
      "ErrorStateEkf.flush_covariance's F P F' + Qd, compiled"},
     {"joseph_update", (PyCFunction)(void (*)(void))joseph_update, METH_FASTCALL,
      "ErrorStateEkf.update's gated Joseph-form update, compiled"},
+    {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
+     "ErrorStateEkf._inject, compiled"},
     {"gsf_predict_models", (PyCFunction)(void (*)(void))gsf_predict_models, METH_FASTCALL,
      "YawGsf._predict_models's loop over the bank, compiled"},
     {NULL, NULL, 0, NULL},

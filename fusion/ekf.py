@@ -178,6 +178,25 @@ class UpdateResult:
     gate: float
 
 
+def _diag(values, m: int) -> list:
+    """The m x m diagonal matrix of ``values[:m]`` as a row-major list of floats."""
+    out = [0.0] * (m * m)
+    for i in range(m):
+        out[i * m + i] = float(values[i])
+    return out
+
+
+def _m3m(a: tuple, b: tuple) -> tuple:
+    """3x3 product of row-major 9-tuples."""
+    return tuple(a[3 * i] * b[j] + a[3 * i + 1] * b[3 + j] + a[3 * i + 2] * b[6 + j]
+                 for i in range(3) for j in range(3))
+
+
+def _m3v(a: tuple, x) -> tuple:
+    """3x3 (row-major 9-tuple) times a 3-vector."""
+    return tuple(a[3 * i] * x[0] + a[3 * i + 1] * x[1] + a[3 * i + 2] * x[2] for i in range(3))
+
+
 def _skew(x: float, y: float, z: float) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
@@ -278,6 +297,7 @@ class ErrorStateEkf:
         self._k_integrate = None if mod is None else mod.integrate_nominal
         self._k_cov = None if mod is None else mod.cov_propagate
         self._k_update = None if mod is None else mod.joseph_update
+        self._k_inject = None if mod is None else mod.inject
         self._keep_cache: dict = {}
         self._sg2 = s.gyro_noise_rad_s_rthz**2
         self._sa2 = s.accel_noise_m_s2_rthz**2
@@ -323,7 +343,15 @@ class ErrorStateEkf:
         self._acc_dt = 0.0
         self._acc_f = [0.0, 0.0, 0.0]
         self.last: dict[str, UpdateResult] = {}
-        self.H_last: np.ndarray | None = None
+        self._H_last: tuple[int, object] | None = None  # (rows, H) of the last update
+
+    @property
+    def H_last(self) -> np.ndarray | None:
+        """The last update's Jacobian (m x n), for tests and diagnostics."""
+        if self._H_last is None:
+            return None
+        m, H = self._H_last
+        return np.asarray(H, dtype=float).reshape(m, self.n)
 
     @property
     def yaw_rad(self) -> float:
@@ -362,7 +390,7 @@ class ErrorStateEkf:
         if (max(abs(p[0]), abs(p[1]), abs(p[2])) > s.max_pos_m
                 or max(abs(v[0]), abs(v[1]), abs(v[2])) > s.max_vel_m_s):
             return False
-        tr = float(np.trace(self.P))
+        tr = float(self.P.trace())
         if not math.isfinite(tr) or tr > s.max_variance:
             return False
         return True
@@ -467,11 +495,13 @@ class ErrorStateEkf:
         """Gated Kalman update with innovation ``y = z - h(x)``. ``correct_rows`` limits the
         correction to those error states (the gain of the others is zeroed: a consistent,
         sub-optimal update thanks to the Joseph form). ``force`` skips the gate."""
-        self.flush_covariance()
-        self.H_last = H
-        P = self.P
         if self._k_update is not None:
-            return self._update_compiled(kind, y, H, R, gate, correct_rows, force)
+            return self._update_compiled(kind, len(y), np.ascontiguousarray(y, dtype=float),
+                                         np.ascontiguousarray(H, dtype=float),
+                                         np.ascontiguousarray(R, dtype=float), gate, correct_rows, force)
+        self.flush_covariance()
+        self._H_last = (len(H), H)
+        P = self.P
         PHt = P @ H.T
         S = H @ PHt + R
         try:
@@ -510,23 +540,27 @@ class ErrorStateEkf:
             flags = self._keep_cache[key] = keep.tobytes()
         return flags
 
-    def _update_compiled(self, kind: str, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float,
+    def _update_compiled(self, kind: str, m: int, y, H, R, gate: float,
                          correct_rows: slice | np.ndarray | None, force: bool) -> UpdateResult:
         """``update`` through ``fusion._navcore.joseph_update`` (the same gate, the same
-        Joseph form and symmetrisation; the reference is the code of ``update``)."""
-        y = np.ascontiguousarray(y, dtype=float)
+        Joseph form and symmetrisation; the reference is the code of ``update``). ``y``,
+        ``H`` (m x n), ``R`` (m x m): flat float lists or contiguous float64 arrays."""
+        self.flush_covariance()
+        self._H_last = (m, H)
         keep = None if correct_rows is None else self._keep_flags(correct_rows)
         P_new = np.empty_like(self.P)
-        code, nis, dx = self._k_update(
-            self.P, P_new, self.n, np.ascontiguousarray(H, dtype=float),
-            np.ascontiguousarray(R, dtype=float), y, len(y), float(gate), force, keep)
-        innovation = tuple(y.tolist())
+        code, nis, dx = self._k_update(self.P, P_new, self.n, H, R, y, m, float(gate), force, keep)
+        innovation = tuple(y) if isinstance(y, list) else tuple(y.tolist())
         if code <= 0:
             res = UpdateResult(False, nis if math.isfinite(nis) else math.inf, innovation, gate)
             self.last[kind] = res
             return res
         self.P = P_new
-        self._inject(dx)
+        s = self.settings
+        self.q, mount = self._k_inject(self.p, self.v, self.bg, self.ba, self.q, self.mount, dx,
+                                       s.max_gyro_bias_rad_s, s.max_accel_bias_m_s2, s.max_mount_rad)
+        if mount is not None:
+            self.mount = mount
         res = UpdateResult(True, nis, innovation, gate)
         self.last[kind] = res
         return res
@@ -557,6 +591,17 @@ class ErrorStateEkf:
             self.q = [nw * n, nx * n, ny * n, nz * n]
 
     # ------------------------------------------------------------ observation models
+    # Each model builds its Jacobian H (m x n, row-major), innovation y and noise R as
+    # flat lists of Python floats (a few us; numpy's small-array calls cost tens of us
+    # per update) and hands them to ``_fuse``: the compiled update takes them as they are,
+    # the reference makes numpy arrays of them for ``update``.
+    def _fuse(self, kind: str, m: int, H: list, y: list, R: list, gate: float, *,
+              correct_rows: slice | np.ndarray | None = None, force: bool = False) -> UpdateResult:
+        if self._k_update is not None:
+            return self._update_compiled(kind, m, y, H, R, gate, correct_rows, force)
+        return self.update(kind, np.array(y), np.array(H).reshape(m, self.n), np.array(R).reshape(m, m),
+                           gate, correct_rows=correct_rows, force=force)
+
     def fuse_position(
         self,
         z_ned_m: tuple[float, float, float],
@@ -569,17 +614,22 @@ class ErrorStateEkf:
         correct_rows: slice | None = None,
     ) -> UpdateResult:
         """GPS antenna position: ``h = p + R l`` (``H_p = I``, ``H_theta = -[R l]x``)."""
-        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
-        rl = r @ np.asarray(lever_body_m, float)
-        h = np.array(self.p) + rl
-        H = np.zeros((3, self.n))
-        H[:, 0:3] = np.eye(3)
-        H[:, 6:9] = -_skew(*rl)
-        y = np.asarray(z_ned_m, float) - h
-        R = np.diag(var_ned_m2)
-        if not use_down:
-            H, y, R = H[:2], y[:2], R[:2, :2]
-        return self.update("gps_pos", y, H, R, gate, force=force, correct_rows=correct_rows)
+        r = rotmat_from_quat(*self.q)
+        l0, l1, l2 = (float(x) for x in lever_body_m)
+        a0 = r[0] * l0 + r[1] * l1 + r[2] * l2
+        a1 = r[3] * l0 + r[4] * l1 + r[5] * l2
+        a2 = r[6] * l0 + r[7] * l1 + r[8] * l2
+        p, n = self.p, self.n
+        m = 3 if use_down else 2
+        H = [0.0] * (m * n)
+        #   H_theta = -[R l]x, rows of  [[0, a2, -a1], [-a2, 0, a0], [a1, -a0, 0]]
+        H[0], H[6], H[7], H[8] = 1.0, 0.0, a2, -a1
+        H[n + 1], H[n + 6], H[n + 7], H[n + 8] = 1.0, -a2, 0.0, a0
+        y = [float(z_ned_m[0]) - (p[0] + a0), float(z_ned_m[1]) - (p[1] + a1)]
+        if use_down:
+            H[2 * n + 2], H[2 * n + 6], H[2 * n + 7], H[2 * n + 8] = 1.0, a1, -a0, 0.0
+            y.append(float(z_ned_m[2]) - (p[2] + a2))
+        return self._fuse("gps_pos", m, H, y, _diag(var_ned_m2, m), gate, force=force, correct_rows=correct_rows)
 
     def fuse_velocity(
         self,
@@ -594,74 +644,101 @@ class ErrorStateEkf:
     ) -> UpdateResult:
         """GPS antenna velocity: ``h = v + R (w x l)``; ``H_v = I``,
         ``H_theta = -[R (w x l)]x``, ``H_bg = R [l]x`` (w = w_m - bg). ``vd`` None: 2-D."""
-        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
-        lev = np.asarray(lever_body_m, float)
-        wl = np.cross(np.asarray(rate_body_rad_s, float), lev)
-        rwl = r @ wl
-        H = np.zeros((3, self.n))
-        H[:, 3:6] = np.eye(3)
-        H[:, 6:9] = -_skew(*rwl)
-        H[:, 9:12] = r @ _skew(*lev)
-        h = np.array(self.v) + rwl
-        zz = [z_ned_m_s[0], z_ned_m_s[1], 0.0 if z_ned_m_s[2] is None else z_ned_m_s[2]]
-        y = np.array(zz, float) - h
-        R = np.diag(var_ned_m2_s2)
-        if z_ned_m_s[2] is None:
-            H, y, R = H[:2], y[:2], R[:2, :2]
-        return self.update("gps_vel", y, H, R, gate, force=force, correct_rows=correct_rows)
+        r = rotmat_from_quat(*self.q)
+        w0, w1, w2 = (float(x) for x in rate_body_rad_s)
+        l0, l1, l2 = (float(x) for x in lever_body_m)
+        c0, c1, c2 = w1 * l2 - w2 * l1, w2 * l0 - w0 * l2, w0 * l1 - w1 * l0  # w x l
+        a0 = r[0] * c0 + r[1] * c1 + r[2] * c2  # R (w x l)
+        a1 = r[3] * c0 + r[4] * c1 + r[5] * c2
+        a2 = r[6] * c0 + r[7] * c1 + r[8] * c2
+        v, n = self.v, self.n
+        m = 2 if z_ned_m_s[2] is None else 3
+        H = [0.0] * (m * n)
+        neg_skew = ((0.0, a2, -a1), (-a2, 0.0, a0), (a1, -a0, 0.0))
+        for i in range(m):
+            o = i * n
+            ri0, ri1, ri2 = r[3 * i], r[3 * i + 1], r[3 * i + 2]
+            H[o + 3 + i] = 1.0
+            H[o + 6], H[o + 7], H[o + 8] = neg_skew[i]
+            # R [l]x, [l]x = [[0, -l2, l1], [l2, 0, -l0], [-l1, l0, 0]]
+            H[o + 9] = ri1 * l2 - ri2 * l1
+            H[o + 10] = ri2 * l0 - ri0 * l2
+            H[o + 11] = ri0 * l1 - ri1 * l0
+        y = [float(z_ned_m_s[0]) - (v[0] + a0), float(z_ned_m_s[1]) - (v[1] + a1)]
+        if m == 3:
+            y.append(float(z_ned_m_s[2]) - (v[2] + a2))
+        return self._fuse("gps_vel", m, H, y, _diag(var_ned_m2_s2, m), gate, force=force,
+                          correct_rows=correct_rows)
 
     def fuse_nonholonomic(self, var_m2_s2: float, gate: float) -> UpdateResult:
         """Ground vehicle constraint: zero lateral and vertical *vehicle* velocity,
         ``v_veh = C v_b``, ``v_b = R^T v``, rows y, z; ``H_v = C R^T``,
         ``H_theta = C R^T [v]x``. Without mount states ``C = I`` (vehicle = body);
         with them ``C = Rz(yaw_m)^T Ry(pitch_m)^T`` and ``H_mount = dC/dm v_b``."""
-        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
-        v = np.array(self.v)
-        H = np.zeros((2, self.n))
-        rt = r.T
-        if self.n > N_STATES:
+        r = rotmat_from_quat(*self.q)
+        rt = (r[0], r[3], r[6], r[1], r[4], r[7], r[2], r[5], r[8])
+        v = self.v
+        n = self.n
+        H = [0.0] * (2 * n)
+        if n > N_STATES:
             cp, sp = math.cos(self.mount[0]), math.sin(self.mount[0])
             cy, sy = math.cos(self.mount[1]), math.sin(self.mount[1])
-            ryt = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
-            rzt = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])
-            dryt = np.array([[-sp, 0.0, -cp], [0.0, 0.0, 0.0], [cp, 0.0, -sp]])
-            drzt = np.array([[-sy, cy, 0.0], [-cy, -sy, 0.0], [0.0, 0.0, 0.0]])
-            vb = rt @ v
-            H[:, N_STATES] = (rzt @ dryt @ vb)[1:3]
-            H[:, N_STATES + 1] = (drzt @ ryt @ vb)[1:3]
-            rt = rzt @ ryt @ rt
-        H[:, 3:6] = rt[1:3]
-        H[:, 6:9] = (rt @ _skew(*v))[1:3]
-        y = -(rt @ v)[1:3]
-        var = var_m2_s2 + float(v @ v) * self.nhc_angle_var
-        return self.update("nhc", y, H, np.eye(2) * var, gate)
+            ryt = (cp, 0.0, -sp, 0.0, 1.0, 0.0, sp, 0.0, cp)
+            rzt = (cy, sy, 0.0, -sy, cy, 0.0, 0.0, 0.0, 1.0)
+            dryt = (-sp, 0.0, -cp, 0.0, 0.0, 0.0, cp, 0.0, -sp)
+            drzt = (-sy, cy, 0.0, -cy, -sy, 0.0, 0.0, 0.0, 0.0)
+            vb = _m3v(rt, v)
+            hp = _m3v(_m3m(rzt, dryt), vb)
+            hy = _m3v(_m3m(drzt, ryt), vb)
+            H[N_STATES], H[n + N_STATES] = hp[1], hp[2]
+            H[N_STATES + 1], H[n + N_STATES + 1] = hy[1], hy[2]
+            rt = _m3m(_m3m(rzt, ryt), rt)
+        v0, v1, v2 = v
+        y = []
+        for k, i in enumerate((1, 2)):
+            o = k * n
+            b0, b1, b2 = rt[3 * i], rt[3 * i + 1], rt[3 * i + 2]
+            H[o + 3], H[o + 4], H[o + 5] = b0, b1, b2
+            # row i of C R^T [v]x, [v]x = [[0, -v2, v1], [v2, 0, -v0], [-v1, v0, 0]]
+            H[o + 6] = b1 * v2 - b2 * v1
+            H[o + 7] = b2 * v0 - b0 * v2
+            H[o + 8] = b0 * v1 - b1 * v0
+            y.append(-(b0 * v0 + b1 * v1 + b2 * v2))
+        var = var_m2_s2 + (v0 * v0 + v1 * v1 + v2 * v2) * self.nhc_angle_var
+        return self._fuse("nhc", 2, H, y, [var, 0.0, 0.0, var], gate)
+
+    def _block_identity(self, i0: int) -> list:
+        """H of a direct measurement of the three states from ``i0``."""
+        n = self.n
+        H = [0.0] * (3 * n)
+        H[i0] = H[n + i0 + 1] = H[2 * n + i0 + 2] = 1.0
+        return H
 
     def fuse_zero_velocity(self, var_m2_s2: float, gate: float) -> UpdateResult:
         """ZUPT: ``v = 0``."""
-        H = np.zeros((3, self.n))
-        H[:, 3:6] = np.eye(3)
-        return self.update("zupt", -np.array(self.v), H, np.eye(3) * var_m2_s2, gate)
+        v = self.v
+        return self._fuse("zupt", 3, self._block_identity(IV), [-v[0], -v[1], -v[2]],
+                          _diag((var_m2_s2,) * 3, 3), gate)
 
     def fuse_zero_rate(
         self, gyro_body_rad_s: tuple[float, float, float], var_rad2_s2: float, gate: float
     ) -> UpdateResult:
         """Zero angular rate at rest (ZARU): the raw gyro measures the bias, ``h = bg``."""
-        H = np.zeros((3, self.n))
-        H[:, 9:12] = np.eye(3)
-        y = np.asarray(gyro_body_rad_s, float) - np.array(self.bg)
-        return self.update("zaru", y, H, np.eye(3) * var_rad2_s2, gate)
+        bg = self.bg
+        y = [float(gyro_body_rad_s[i]) - bg[i] for i in range(3)]
+        return self._fuse("zaru", 3, self._block_identity(IBG), y, _diag((var_rad2_s2,) * 3, 3), gate)
 
     def fuse_pseudo_velocity(self, var_m2_s2: float, all_states: bool = False) -> UpdateResult:
         """Unaided (no GPS yet): ``v = 0`` with a large variance. By default it corrects
         only p and v (keeps the unobservable velocity bounded without touching attitude or
         biases); ``all_states`` lets it observe the tilt as well (a body that stays in
         place: handheld, or a vehicle waiting for GPS)."""
-        H = np.zeros((3, self.n))
-        H[:, 3:6] = np.eye(3)
         # all_states: everything but the yaw error (NED z), which linear accelerations
         # would otherwise "observe" through a zero velocity that is not true
         rows = _NOT_YAW if all_states else slice(0, 6)
-        return self.update("pseudo_vel", -np.array(self.v), H, np.eye(3) * var_m2_s2, math.inf, correct_rows=rows)
+        v = self.v
+        return self._fuse("pseudo_vel", 3, self._block_identity(IV), [-v[0], -v[1], -v[2]],
+                          _diag((var_m2_s2,) * 3, 3), math.inf, correct_rows=rows)
 
     def fuse_gravity(
         self,
@@ -676,22 +753,26 @@ class ErrorStateEkf:
         ``H_ba = I``. ``correct_accel_bias`` False: the update corrects everything but
         ``ba`` (without velocity aiding a tilt error and a horizontal accelerometer bias
         are indistinguishable; the accelerometer must not "explain" a tilt as a bias)."""
-        r = np.array(rotmat_from_quat(*self.q)).reshape(3, 3)
-        u = np.array([0.0, 0.0, -self.g])
-        h = r.T @ u + np.array(self.ba)
-        H = np.zeros((3, self.n))
-        H[:, 6:9] = r.T @ _skew(*u)
-        H[:, 12:15] = np.eye(3)
-        y = np.asarray(accel_body_m_s2, float) - h
+        r = rotmat_from_quat(*self.q)
+        g, ba, n = self.g, self.ba, self.n
+        H = [0.0] * (3 * n)
+        y = []
+        for i in range(3):
+            o = i * n
+            # row i of R^T: (r[i], r[3 + i], r[6 + i]); [u]x = [[0, g, 0], [-g, 0, 0], [0, 0, 0]]
+            H[o + 6] = -(r[3 + i] * g)
+            H[o + 7] = r[i] * g
+            H[o + 12 + i] = 1.0
+            y.append(float(accel_body_m_s2[i]) - (r[6 + i] * -g + ba[i]))
         rows = None if correct_accel_bias else slice(0, IBA)
-        return self.update("gravity", y, H, np.eye(3) * var_m2_s4, gate, correct_rows=rows)
+        return self._fuse("gravity", 3, H, y, _diag((var_m2_s4,) * 3, 3), gate, correct_rows=rows)
 
     def fuse_yaw(self, yaw_meas_rad: float, var_rad2: float, gate: float, kind: str = "mag_yaw") -> UpdateResult:
         """Scalar heading (ZYX yaw) measurement; innovation wrapped to (-pi, pi]."""
-        H = np.zeros((1, self.n))
-        H[0, 6:9] = quat_yaw_sensitivity(self.q)
-        y = np.array([_wrap_pi(yaw_meas_rad - self.yaw_rad)])
-        return self.update(kind, y, H, np.array([[var_rad2]]), gate)
+        H = [0.0] * self.n
+        H[6], H[7], H[8] = quat_yaw_sensitivity(self.q)
+        y = [_wrap_pi(yaw_meas_rad - self.yaw_rad)]
+        return self._fuse(kind, 1, H, y, [float(var_rad2)], gate)
 
     # ------------------------------------------------------------ resets (state + covariance)
     def reset_yaw(self, yaw_rad: float, var_rad2: float) -> None:

@@ -374,18 +374,20 @@ class _RestDetector:
 
     def add(self, t_ns: int, gx: float, gy: float, gz: float, an: float, a: tuple) -> None:
         x = (gx, gy, gz, an, a[0], a[1], a[2])
-        self._buf.append((t_ns, x))
-        s, s2 = self._s, self._s2
-        for i in range(7):
-            s[i] += x[i]
-            s2[i] += x[i] * x[i]
-        lim = t_ns - self._win_ns
         buf = self._buf
-        while buf and buf[0][0] < lim:
-            _, y = buf.popleft()
-            for i in range(7):
-                s[i] -= y[i]
-                s2[i] -= y[i] * y[i]
+        buf.append((t_ns, x))
+        s, s2 = self._s, self._s2
+        # the 7 running sums written out (a loop over range(7) cost twice as much per sample)
+        ax, ay, az = x[4], x[5], x[6]
+        s[0] += gx; s[1] += gy; s[2] += gz; s[3] += an; s[4] += ax; s[5] += ay; s[6] += az  # noqa: E702
+        s2[0] += gx * gx; s2[1] += gy * gy; s2[2] += gz * gz; s2[3] += an * an  # noqa: E702
+        s2[4] += ax * ax; s2[5] += ay * ay; s2[6] += az * az  # noqa: E702
+        lim = t_ns - self._win_ns
+        while buf[0][0] < lim:
+            y0, y1, y2, y3, y4, y5, y6 = buf.popleft()[1]
+            s[0] -= y0; s[1] -= y1; s[2] -= y2; s[3] -= y3; s[4] -= y4; s[5] -= y5; s[6] -= y6  # noqa: E702
+            s2[0] -= y0 * y0; s2[1] -= y1 * y1; s2[2] -= y2 * y2; s2[3] -= y3 * y3  # noqa: E702
+            s2[4] -= y4 * y4; s2[5] -= y5 * y5; s2[6] -= y6 * y6  # noqa: E702
 
     def stats(self) -> tuple[float, float, float, tuple[float, float, float], float, float] | None:
         """(max gyro axis std, |a| std, max accel axis std, mean gyro, mean |a|, span s) or
@@ -1391,11 +1393,12 @@ class RobustNavigator(NavigatorCounters):
         p, v, q = list(ekf.p), list(ekf.v), list(ekf.q)
         bg, ba = ekf.bg, ekf.ba
         t = self._t_filt_ns
+        step = ekf._k_integrate or integrate_nominal  # the compiled kernel where built
         for t_k, a, w in self._buf:
             if t is not None and t_k > t:
                 dt = (t_k - t) * _NS
                 if dt <= self.settings.max_imu_gap_s:
-                    integrate_nominal(
+                    step(
                         p, v, q, w[0] - bg[0], w[1] - bg[1], w[2] - bg[2],
                         a[0] - ba[0], a[1] - ba[1], a[2] - ba[2], ekf.g, dt,
                     )  # fmt: skip
