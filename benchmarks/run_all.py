@@ -68,8 +68,10 @@ def speed_rows(reps: int) -> tuple[list[dict], dict]:
     cmd = f"{PY} -m benchmarks.speed --reps {reps}"
     rows = []
     for name, unit_note in (("mahony_update", ""), ("paper_on_imu", ""), ("robust_on_imu", ""),
+                            ("robust_on_imu_reference", ""),
                             ("imufusion", "reference (C)"), ("ahrs_madgwick", "reference (numpy)"),
-                            ("ekf_predict", ""), ("ekf_predict_cov10", ""), ("ekf_gps_update", "per fix"),
+                            ("ekf_predict", ""), ("ekf_predict_reference", ""), ("ekf_predict_cov10", ""),
+                            ("ekf_gps_update", "per fix"), ("ekf_gps_update_reference", "per fix"),
                             ("paper_kf_predict", ""), ("paper_kf_update", "per fix"),
                             ("daemon_mount_matmul", ""), ("recorder_write_imu", "")):
         if name in r:
@@ -82,6 +84,25 @@ def speed_rows(reps: int) -> tuple[list[dict], dict]:
     if "ahrs_vs_mahony" in q:
         v = q["ahrs_vs_mahony"]
         rows.append(_row("ahrs Madgwick cost / attitude update", round(v, 2), "x", ">= 5", v >= 5.0, cmd))
+    # issue 16: the compiled core's targets, each beside the reference in the same run
+    if "robust_on_imu" in r:
+        v = r["robust_on_imu"]["us_per_sample"]
+        rows.append(_row("robust step, compiled core", round(v, 2), "us/sample",
+                         f"<= {speed.TARGET_ROBUST_STEP_US:g}", v <= speed.TARGET_ROBUST_STEP_US,
+                         cmd + " --case robust_on_imu"))
+    if "ekf_gps_update" in r:
+        v = r["ekf_gps_update"]["us_per_sample"]
+        rows.append(_row("GPS fix update, compiled core", round(v, 2), "us/fix",
+                         f"<= {speed.TARGET_GPS_FIX_US:g}", v <= speed.TARGET_GPS_FIX_US,
+                         cmd + " --case ekf_gps_update"))
+    for name, what in (("robust_on_imu", "robust step"), ("ekf_gps_update", "GPS fix update"),
+                       ("ekf_predict", "EKF predict")):
+        k = name + "_reference_vs_compiled"
+        if k in q:
+            v = q[k]
+            rows.append(_row(f"{what}: reference / compiled", round(v, 2), "x",
+                             f">= {speed.TARGET_COMPILED_SPEEDUP:g}", v >= speed.TARGET_COMPILED_SPEEDUP,
+                             cmd + f" --case {name} --case {name}_reference"))
     if "paper_on_imu_vs_imufusion" in q:
         rows.append(_row("paper on_imu (whole) / imufusion", round(q["paper_on_imu_vs_imufusion"], 2), "x",
                          cmd=cmd, note="whole navigator step, not only attitude: informational"))
@@ -114,7 +135,11 @@ def load_rows(duration: float) -> tuple[list[dict], dict]:
                          r["dropped"] == 0, cmd))
         rows.append(_row(f"daemon IMU received/expected @{hz} Hz", _r(r["imu_ratio"], 4), "ratio", "-", None, cmd,
                          f"{r['imu_received']}/{r['imu_expected']}"))
-        rows.append(_row(f"daemon peak RSS @{hz} Hz", _r(r["peak_rss_mib"], 1), "MiB", cmd=cmd))
+        rss = r["peak_rss_mib"]
+        rows.append(_row(f"daemon peak RSS @{hz} Hz (whole process, incl. sim)", _r(rss, 1), "MiB",
+                         f"<= {daemon_load.TARGET_PEAK_RSS_MIB:g}",
+                         rss is not None and rss <= daemon_load.TARGET_PEAK_RSS_MIB, cmd,
+                         "VmHWM of the child (its ru_maxrss includes this process's peak)"))
     return rows, res
 
 

@@ -26,7 +26,9 @@ Cases:
   magnetic-yaw pull, gravity removal, velocity, eq 22 KF predict) while navigating:
   a warm-up (rest calibration, first fix; untimed) then blocks of 10 samples timed,
   between blocks (untimed) 5 magnetometer samples and one static GPS fix (10 Hz GPS).
-* ``robust_on_imu``: the same for ``RobustNavigator.on_imu``. Its EKF runs behind a
+* ``robust_on_imu``: the same for ``RobustNavigator.on_imu`` with the compiled core
+  (``fusion.navcore``; ``robust_on_imu_reference``: the Python reference, in the same run,
+  on the same samples; likewise ``ekf_predict`` and ``ekf_gps_update``). Its EKF runs behind a
   delayed horizon, so the magnetometer and GPS *updates* execute inside ``on_imu`` and
   are included, amortised over the samples.
 * ``imufusion``, ``ahrs_madgwick``: the reference libraries (attitude only, no mag).
@@ -70,6 +72,10 @@ DEG = math.pi / 180.0
 ORIGIN = (37.5665, 126.9780, 30.0)
 TARGET_VS_IMUFUSION = 5.0  # our attitude update costs at most 5x imufusion's
 TARGET_VS_AHRS = 5.0  # and is at least 5x faster than ahrs' Madgwick
+# issue 16: the compiled robust step and GPS fix, and their speed-up over the reference
+TARGET_ROBUST_STEP_US = 20.0
+TARGET_GPS_FIX_US = 30.0
+TARGET_COMPILED_SPEEDUP = 8.0
 
 
 # ----------------------------------------------------------------------------- data
@@ -212,20 +218,24 @@ def case_paper_on_imu(d: Samples) -> tuple[float, int]:
     return _navigator_case(PaperNavigator(), d)
 
 
-def case_robust_on_imu(d: Samples) -> tuple[float, int]:
+def case_robust_on_imu(d: Samples, core: str = "compiled") -> tuple[float, int]:
     from fusion.robust import RobustNavigator
 
-    return _navigator_case(RobustNavigator(), d)
+    return _navigator_case(RobustNavigator(core=core), d)
 
 
-def _ekf(every_n: int = 1):
+def case_robust_on_imu_reference(d: Samples) -> tuple[float, int]:
+    return case_robust_on_imu(d, "reference")
+
+
+def _ekf(every_n: int = 1, core: str = "compiled"):
     from fusion.ekf import EkfSettings, ErrorStateEkf
 
-    return ErrorStateEkf(EkfSettings(cov_predict_every_n=every_n))
+    return ErrorStateEkf(EkfSettings(cov_predict_every_n=every_n), core=core)
 
 
-def _ekf_predict(d: Samples, every_n: int) -> tuple[float, int]:
-    e = _ekf(every_n)
+def _ekf_predict(d: Samples, every_n: int, core: str = "compiled") -> tuple[float, int]:
+    e = _ekf(every_n, core)
     pred = e.predict
     g, a, dt = d.gyr_b_t, d.acc_b_t, d.dt_list
     t0 = time.perf_counter()
@@ -242,10 +252,14 @@ def case_ekf_predict_cov10(d: Samples) -> tuple[float, int]:
     return _ekf_predict(d, 10)
 
 
-def case_ekf_gps_update(d: Samples) -> tuple[float, int]:
+def case_ekf_predict_reference(d: Samples) -> tuple[float, int]:
+    return _ekf_predict(d, 1, "reference")
+
+
+def case_ekf_gps_update(d: Samples, core: str = "compiled") -> tuple[float, int]:
     """One GPS fix = fuse_position + fuse_velocity (force: no gating), after a predict
     step so the pending covariance flush is not part of the measured update."""
-    e = _ekf(1)
+    e = _ekf(1, core)
     n = max(50, d.n // 10)
     pc = time.perf_counter
     spent = 0.0
@@ -258,6 +272,10 @@ def case_ekf_gps_update(d: Samples) -> tuple[float, int]:
         e.fuse_velocity((0.01, 0.0, 0.0), (0.04, 0.04, 0.04), 1e9, force=True)
         spent += pc() - t0
     return spent, n
+
+
+def case_ekf_gps_update_reference(d: Samples) -> tuple[float, int]:
+    return case_ekf_gps_update(d, "reference")
 
 
 def _paper_kf():
@@ -335,10 +353,13 @@ CASES: dict[str, tuple[Callable[[Samples], tuple[float, int]], str]] = {
     "imufusion": (case_imufusion, "imufusion.Ahrs.update_no_magnetometer (C)"),
     "ahrs_madgwick": (case_ahrs, "ahrs.filters.Madgwick.updateIMU (numpy)"),
     "paper_on_imu": (case_paper_on_imu, "PaperNavigator.on_imu, navigating"),
-    "robust_on_imu": (case_robust_on_imu, "RobustNavigator.on_imu, navigating (incl. delayed mag/GPS updates)"),
-    "ekf_predict": (case_ekf_predict, "ErrorStateEkf.predict, P every sample"),
+    "robust_on_imu": (case_robust_on_imu, "RobustNavigator.on_imu, navigating (incl. delayed mag/GPS updates), compiled core"),
+    "robust_on_imu_reference": (case_robust_on_imu_reference, "the same, Python reference core"),
+    "ekf_predict": (case_ekf_predict, "ErrorStateEkf.predict, P every sample, compiled core"),
+    "ekf_predict_reference": (case_ekf_predict_reference, "the same, Python reference core"),
     "ekf_predict_cov10": (case_ekf_predict_cov10, "ErrorStateEkf.predict, P every 10 samples"),
-    "ekf_gps_update": (case_ekf_gps_update, "ErrorStateEkf fuse_position + fuse_velocity (per fix)"),
+    "ekf_gps_update": (case_ekf_gps_update, "ErrorStateEkf fuse_position + fuse_velocity (per fix), compiled core"),
+    "ekf_gps_update_reference": (case_ekf_gps_update_reference, "the same, Python reference core"),
     "paper_kf_predict": (case_paper_kf_predict, "PaperKalman.predict (filterpy, eq 22)"),
     "paper_kf_update": (case_paper_kf_update, "PaperKalman.update (filterpy, per fix)"),
     "daemon_mount_matmul": (case_mount_matmul, "daemon loop: 2x mount @ np.asarray(v) per IMU sample"),
@@ -392,6 +413,9 @@ def run(csv: str = DEFAULT_CSV, samples: int | None = None, reps: int = 5,
         ratios["ahrs_vs_paper_on_imu"] = us("ahrs_madgwick") / us("paper_on_imu")
     if us("robust_on_imu") and us("imufusion"):
         ratios["robust_on_imu_vs_imufusion"] = us("robust_on_imu") / us("imufusion")
+    for name in ("robust_on_imu", "ekf_predict", "ekf_gps_update"):  # issue 16: >= 8x
+        if us(name) and us(name + "_reference"):
+            ratios[name + "_reference_vs_compiled"] = us(name + "_reference") / us(name)
     return {
         "benchmark": "speed",
         "data": os.path.abspath(csv),
