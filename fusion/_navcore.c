@@ -2,7 +2,8 @@
  * fusion.yaw_gsf.YawGsf, written against the plain CPython C API (no numpy headers, no
  * binding library: the buffer protocol reads numpy arrays, so the extension builds with
  * nothing but a C compiler and Python.h). See fusion/navcore.py for the selection and
- * docs/benchmarks.md "Compiled core" for why this tool was chosen.
+ * docs/compiled-core-choice.md for why this tool was chosen (measured against numba, Cython,
+ * SymForce) and docs/benchmarks.md "Compiled core" for what it costs and saves.
  *
  * Every function here is the transcription of one Python reference function (named in its
  * comment); the Python one stays the reference and tests/test_navcore.py checks the two
