@@ -31,9 +31,16 @@ port that this process drains. Measured:
   ``steady_daemon_only_cpu_pct``: steady total minus ``sim-gps`` minus each thread's
   share times the fraction of its whole-run CPU spent in simulator code (``sim_i2c_s``,
   ``sim_truth_s``, per thread);
-* ``peak_rss_mib``: ``ru_maxrss`` of the child.
+* ``peak_rss_mib``: the child's own peak resident set, ``VmHWM`` of /proc/self/status
+  read by the wrapper at the end (the whole process: the daemon *and* the simulated
+  vehicle, its modules, the register model and the receiver thread, and the wrapper's
+  hooks). Not ``ru_maxrss``: Linux carries the parent's peak RSS over ``exec`` into the
+  child's ``ru_maxrss`` (``wait4`` and ``RUSAGE_SELF`` alike), so a child started by a
+  large parent (``benchmarks.run_all`` after the other benchmarks) reported the parent's
+  peak, 126.8 MiB at both rates; ``ru_maxrss_mib`` is kept beside it for comparison.
 
-Targets (issue 7): at 1 kHz IMU + 10 Hz GPS, daemon <= 10 % of one core, zero drops.
+Targets (issue 7): at 1 kHz IMU + 10 Hz GPS, daemon <= 10 % of one core, zero drops;
+(issue 16) peak RSS <= 50 MiB.
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ from pathlib import Path
 CHILD_TAG = "BENCH_CHILD "
 THREAD_TAG = "BENCH_THREAD "
 TARGET_CPU_PCT_1KHZ = 10.0
+TARGET_PEAK_RSS_MIB = 50.0  # issue 16 item 6
 _STATUS_RE = re.compile(r"^t=\s*([0-9.]+)s ")
 _SAMPLES_RE = re.compile(r"^samples: imu (\d+)")  # the rest of the line by field (format may grow)
 _FIELD_RE = {k: re.compile(rf"\b{k} (\d+)") for k in ("mag", "gps fixes", "dropped")}
@@ -134,8 +142,21 @@ def _child(argv: list[str]) -> int:
     print(CHILD_TAG + json.dumps({
         "rc": rc, "threads": thread_cpu, **acc, "sim_by_thread": by_thread,
         "ru_utime_s": ru.ru_utime, "ru_stime_s": ru.ru_stime, "ru_maxrss_kib": ru.ru_maxrss,
+        "vm_hwm_kib": _vm_hwm_kib(),
     }), flush=True)
     return rc
+
+
+def _vm_hwm_kib() -> int | None:
+    """This process's peak resident set since its ``exec`` (``VmHWM``), KiB."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 # ----------------------------------------------------------------------------- parent side
@@ -303,7 +324,9 @@ def run_one(duration_s: float = 30.0, imu_rate_hz: float = 1000.0, gps_rate_hz: 
         "gps_fixes": summary.get("gps"),
         "sent_hz": summary.get("sent_hz", {}),
         "udp_packets_received": sink.packets,
-        "peak_rss_mib": ru.ru_maxrss / 1024.0,
+        "peak_rss_mib": (child["vm_hwm_kib"] / 1024.0 if child.get("vm_hwm_kib") is not None
+                         else None),
+        "ru_maxrss_mib": ru.ru_maxrss / 1024.0,  # includes the parent's peak (module doc)
         "command": " ".join(["companion", *argv]),
     }
     if proc.returncode != 0 or not child:
@@ -335,7 +358,8 @@ def run(duration_s: float = 30.0, rates: tuple[float, ...] = (100.0, 1000.0), gp
         profile: str = "robust", settle_s: float = 5.0) -> dict:
     runs = [run_one(duration_s, r, gps_rate_hz, profile, settle_s) for r in rates]
     return {"benchmark": "daemon_load", "runs": runs,
-            "targets": {"cpu_pct_1khz_max": TARGET_CPU_PCT_1KHZ, "dropped": 0}}
+            "targets": {"cpu_pct_1khz_max": TARGET_CPU_PCT_1KHZ, "dropped": 0,
+                        "peak_rss_mib_max": TARGET_PEAK_RSS_MIB}}
 
 
 def print_table(res: dict, out=sys.stdout) -> None:
@@ -345,7 +369,7 @@ def print_table(res: dict, out=sys.stdout) -> None:
         th = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["steady_threads_cpu_pct"].items()))
         print(f"{r['profile']:<7} {r['imu_rate_hz']:>7g} {_f(r['cpu_pct_total'])} {_f(r['cpu_pct_steady'])} "
               f"{_f(r['steady_daemon_only_cpu_pct'])} {r['dropped']!s:>5} "
-              f"{str(r['imu_received']) + '/' + str(r['imu_expected']):>13} {r['peak_rss_mib']:>8.1f}  "
+              f"{str(r['imu_received']) + '/' + str(r['imu_expected']):>13} {_f(r['peak_rss_mib'])}  "
               f"{th}; sim_i2c {r['sim_i2c_s'] or 0:.2f}, sim_truth {r['sim_truth_s'] or 0:.2f}", file=out)
 
 

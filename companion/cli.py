@@ -94,13 +94,53 @@ _VALUE_OPTIONS = ("--origin", "--duration", "--imu-rate", "--gps-rate", "--gps-b
                   "--latitude", "--altitude", "--pose-seconds", "--sim-shake")
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    from drivers.sim.faults import DEFAULT_FAULT_DURATION_S, FAULT_KINDS
+# the self-contained commands: name -> the module whose ``add_parser`` registers it. Only
+# the invoked one is imported (``_build_parser``): ``companion run`` loads nothing that only
+# review, calibration, replay or the log tools use (issue 16, tests/test_imports_lean.py).
+_TOOL_COMMANDS = {
+    "calibrate": "companion.calibrate",
+    "gps-decode": "companion.gps_decode",
+    "log": "companion.logtools",
+    "review": "companion.review",
+    "replay": "companion.replay",
+}
+_ALL_COMMANDS = ("demo", "run", *_TOOL_COMMANDS)
+
+
+def _command_word(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` invokes, or None when every subcommand's parser is needed:
+    no command, top-level help or version before it, or an unknown one (whose error lists
+    the choices). The top-level options take no value: the first other word is the command."""
+    for tok in argv:
+        if tok in ("-h", "--help", "--version"):
+            return None
+        if not tok.startswith("-"):
+            return tok if tok in _ALL_COMMANDS else None
+    return None
+
+
+def _build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``companion`` parser; with ``command`` (``_command_word``), only that
+    subcommand's parser is built (and its module imported), which parses that command's
+    arguments exactly as the whole parser does."""
+    import importlib
 
     p = argtypes.OneLineParser(prog="companion", description="GPS/INS companion navigation daemon")
     p.add_argument("--version", action="version", version=f"companion {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
+    if command in (None, "demo"):
+        _add_demo_parser(sub)
+    if command in (None, "run"):
+        _add_run_parser(sub)
+    for name, module in _TOOL_COMMANDS.items():
+        if command in (None, name):
+            importlib.import_module(module).add_parser(sub)
+    return p
+
+
+def _add_demo_parser(sub) -> None:
+    from drivers.sim.faults import DEFAULT_FAULT_DURATION_S, FAULT_KINDS
 
     d = sub.add_parser("demo", help="run the daemon on the simulated vehicle")
     d.add_argument("--duration", type=argtypes.seconds, default=60.0, metavar="S",
@@ -141,6 +181,8 @@ def _build_parser() -> argparse.ArgumentParser:
                         f"from START s for DUR s (default {DEFAULT_FAULT_DURATION_S:g} s; bursts and "
                         f"test hooks are one-off) (kinds: {', '.join(FAULT_KINDS)})")
 
+
+def _add_run_parser(sub) -> None:
     r = sub.add_parser("run", help="run the daemon on the devices named in a TOML config")
     r.add_argument("--config", default=str(DEFAULT_CONFIG_PATH), help=f"config file (default {DEFAULT_CONFIG_PATH})")
     r.add_argument("--duration", type=argtypes.seconds, default=None, metavar="S",
@@ -149,15 +191,6 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="open and probe everything the run would use (I2C bus and MPU-9150, GPS port "
                         "and its data, MAVLink endpoints, log directory, calibration file, signing "
                         "key), print a checklist, exit 2 on a failure")
-
-    from companion import calibrate, gps_decode, logtools, replay, review
-
-    calibrate.add_parser(sub)
-    gps_decode.add_parser(sub)
-    logtools.add_parser(sub)
-    review.add_parser(sub)
-    replay.add_parser(sub)
-    return p
 
 
 def _demo_config(args) -> Config:
@@ -310,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     argv = argtypes.join_negative_values(sys.argv[1:] if argv is None else argv, _VALUE_OPTIONS)
-    args = _build_parser().parse_args(argv)
+    args = _build_parser(_command_word(argv)).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     if hasattr(args, "func"):  # log salvage, review: self-contained commands

@@ -20,11 +20,12 @@ raised as they come.
 from __future__ import annotations
 
 import time
-from typing import Callable, Iterable
+from typing import TYPE_CHECKING, Callable, Iterable
 
 import serial
 
-from drivers.gps_stream import GnssStreamParser
+if TYPE_CHECKING:
+    from drivers.gps_stream import GnssStreamParser
 
 DEFAULT_CANDIDATES = (9600, 38400, 115200, 4800, 57600, 230400)
 MIN_NMEA = 2
@@ -78,6 +79,8 @@ def _probe(ser: serial.Serial, per_baud_s: float, clock: Callable[[], float],
         ser.reset_input_buffer()  # bytes received at the previous rate are not evidence
     except (serial.SerialException, OSError, AttributeError):
         pass
+    from drivers.gps_stream import GnssStreamParser  # pyubx2: loaded when a rate is detected
+
     parser = GnssStreamParser()
     deadline = clock() + per_baud_s
     while clock() < deadline and not (should_stop is not None and should_stop()):

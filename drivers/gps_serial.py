@@ -32,7 +32,6 @@ from drivers.baud import DEFAULT_CANDIDATES, detect_baud
 from drivers.errors import DeviceNotFound
 from drivers.framing import LineFramer
 from drivers.gps_nmea import NmeaFixAssembler, parse_nmea_line
-from drivers.gps_stream import GnssFixAssembler
 from drivers.plausible import FixGate
 from drivers.samples import GpsFix
 from drivers.source import run_source
@@ -100,7 +99,11 @@ class GpsSerialSource:
             self._ubx_config = cfg_rate_m8(ubx_rate_hz) + cfg_valset_rate(ubx_rate_hz)
         else:
             self._ubx_config = b""
-        self.gnss = GnssFixAssembler() if protocol == "auto" else None
+        self.gnss = None
+        if protocol == "auto":  # pyubx2 (and pyrtcm) loaded only for a mixed stream
+            from drivers.gps_stream import GnssFixAssembler
+
+            self.gnss = GnssFixAssembler()
         self.port = port
         self.baudrate = baudrate
         self.clock_ns = clock_ns

@@ -37,7 +37,6 @@ import math
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 
-import pymap3d
 from pyubx2 import SET, UBXMessage
 
 from drivers.gps_time import GPS_UTC_LEAP_S, gps_week_ms_to_utc
@@ -275,7 +274,11 @@ class UbxFixAssembler:
         elif sol is not None:
             xyz = [_g(sol, k) for k in ("ecefX", "ecefY", "ecefZ")]
             if all(v is not None for v in xyz) and any(xyz):
-                # WGS-84 by pymap3d (drivers import nothing from fusion)
+                # WGS-84 by pymap3d (drivers import nothing from fusion); imported here,
+                # for the rare receiver without NAV-POSLLH: pymap3d's import brings dateutil
+                # and its time zones, which the daemon otherwise never loads
+                import pymap3d
+
                 lat, lon, _h = (float(v) for v in pymap3d.ecef2geodetic(*(v / 100.0 for v in xyz)))
         if gps_fix == 0 or lat is None or lon is None or (lat == 0 and lon == 0):
             lat = lon = alt = sep = None  # no fix: the receiver outputs zeros
