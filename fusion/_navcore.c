@@ -445,6 +445,58 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------------ health
+ * fusion.ekf.ErrorStateEkf.is_healthy: healthy(p, v, q, bg, ba, P, n, max_pos, max_vel,
+ * max_variance) -> bool. The same sums in the same order; the trace as a plain sum (numpy
+ * sums in eight lanes: the two differ in the last bits, which only a trace within an ulp
+ * of max_variance could tell apart). */
+static PyObject *healthy(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "healthy takes 10 arguments");
+        return NULL;
+    }
+    double p[3], v[3], q[4], bg[3], ba[3];
+    if (list_get3(args[0], p, 3) < 0 || list_get3(args[1], v, 3) < 0 || list_get3(args[2], q, 4) < 0 ||
+        list_get3(args[3], bg, 3) < 0 || list_get3(args[4], ba, 3) < 0)
+        return NULL;
+    Py_ssize_t n = PyLong_AsSsize_t(args[6]);
+    double max_pos = PyFloat_AsDouble(args[7]), max_vel = PyFloat_AsDouble(args[8]);
+    double max_var = PyFloat_AsDouble(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (n < 1 || n > NMAX) {
+        PyErr_SetString(PyExc_ValueError, "n out of range");
+        return NULL;
+    }
+    double sp = 0.0, sv = 0.0, sq = 0.0, sg = 0.0, sa = 0.0;
+    for (int i = 0; i < 3; i++) {
+        sp += p[i];
+        sv += v[i];
+        sg += bg[i];
+        sa += ba[i];
+    }
+    for (int i = 0; i < 4; i++)
+        sq += q[i];
+    double tot = sp + sv + sq + sg + sa;
+    if (tot - tot != 0.0)
+        Py_RETURN_FALSE;
+    if (py_max(py_max(fabs(p[0]), fabs(p[1])), fabs(p[2])) > max_pos ||
+        py_max(py_max(fabs(v[0]), fabs(v[1])), fabs(v[2])) > max_vel)
+        Py_RETURN_FALSE;
+    Py_buffer bP;
+    if (get_f64(args[5], &bP, n * n, 0, "P") < 0)
+        return NULL;
+    const double *P = bP.buf;
+    double tr = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++)
+        tr += P[i * n + i];
+    PyBuffer_Release(&bP);
+    if (!isfinite(tr) || tr > max_var)
+        Py_RETURN_FALSE;
+    Py_RETURN_TRUE;
+}
+
 /* ------------------------------------------------------------------ error injection
  * fusion.ekf.ErrorStateEkf._inject: inject(p, v, bg, ba, q, mount, dx, max_bg, max_ba,
  * max_mount) -> (q_new, mount_new or None). p, v, bg, ba updated in place (as the
@@ -670,6 +722,8 @@ static PyMethodDef methods[] = {
      "ErrorStateEkf.flush_covariance's F P F' + Qd, compiled"},
     {"joseph_update", (PyCFunction)(void (*)(void))joseph_update, METH_FASTCALL,
      "ErrorStateEkf.update's gated Joseph-form update, compiled"},
+    {"healthy", (PyCFunction)(void (*)(void))healthy, METH_FASTCALL,
+     "ErrorStateEkf.is_healthy, compiled"},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "ErrorStateEkf._inject, compiled"},
     {"gsf_predict_models", (PyCFunction)(void (*)(void))gsf_predict_models, METH_FASTCALL,

@@ -298,6 +298,7 @@ class ErrorStateEkf:
         self._k_cov = None if mod is None else mod.cov_propagate
         self._k_update = None if mod is None else mod.joseph_update
         self._k_inject = None if mod is None else mod.inject
+        self._k_healthy = None if mod is None else mod.healthy
         self._keep_cache: dict = {}
         self._sg2 = s.gyro_noise_rad_s_rthz**2
         self._sa2 = s.accel_noise_m_s2_rthz**2
@@ -384,6 +385,9 @@ class ErrorStateEkf:
         """False when the state is non-finite or exploded (the caller resets)."""
         s = self.settings
         p, v = self.p, self.v
+        if self._k_healthy is not None:
+            return self._k_healthy(p, v, self.q, self.bg, self.ba, self.P, self.n,
+                                   s.max_pos_m, s.max_vel_m_s, s.max_variance)
         tot = sum(p) + sum(v) + sum(self.q) + sum(self.bg) + sum(self.ba)
         if tot - tot != 0.0:  # a NaN or an infinity anywhere makes the sum non-finite
             return False

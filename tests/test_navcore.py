@@ -143,6 +143,48 @@ def test_update_matches_gate_keep_and_singular():
 
 
 @needs_core
+def test_inject_bit_identical_with_mount_and_clamps():
+    """``_inject``: every block, the bias and mount clamps, the zero-angle branch."""
+    rng = np.random.default_rng(5)
+    for k in range(500):
+        ref = ErrorStateEkf(EkfSettings(mount_states=True), core="reference")
+        cmp_ = ErrorStateEkf(EkfSettings(mount_states=True), core="compiled")
+        q = rng.normal(size=4)
+        state = dict(p=rng.normal(size=3) * 10, v=rng.normal(size=3), q=q / np.linalg.norm(q),
+                     bg=rng.normal(size=3) * 0.2, ba=rng.normal(size=3) * 1.5)
+        mount = rng.normal(size=2) * 0.3
+        dx = rng.normal(size=17) * rng.choice([1e-3, 0.1, 1.0])
+        if k % 10 == 0:
+            dx[6:9] = 0.0
+        for e in (ref, cmp_):
+            for name, val in state.items():
+                setattr(e, name, [float(x) for x in val])
+            e.mount = [float(x) for x in mount]
+        ref._inject(dx.tolist())
+        cmp_q, cmp_mount = cmp_._k_inject(cmp_.p, cmp_.v, cmp_.bg, cmp_.ba, cmp_.q, cmp_.mount, dx.tolist(),
+                                          0.3, 2.0, 0.35)
+        assert (ref.p, ref.v, ref.bg, ref.ba) == (cmp_.p, cmp_.v, cmp_.bg, cmp_.ba)
+        assert ref.q == cmp_q and ref.mount == cmp_mount
+
+
+@needs_core
+def test_health_check_matches():
+    rng = np.random.default_rng(6)
+    for k in range(300):
+        ref, cmp_ = ErrorStateEkf(core="reference"), ErrorStateEkf(core="compiled")
+        P = _random_cov(rng, ref.n) * rng.choice([1.0, 1e11, 1e13])
+        p = (rng.normal(size=3) * rng.choice([1.0, 2e7])).tolist()
+        v = (rng.normal(size=3) * rng.choice([1.0, 1e3])).tolist()
+        if k % 7 == 0:
+            p[k % 3] = float(rng.choice([math.nan, math.inf, -math.inf]))
+        if k % 11 == 0:
+            P[2, 2] = math.nan
+        for e in (ref, cmp_):
+            e.p, e.v, e.P = list(p), list(v), P.copy()
+        assert ref.is_healthy() == cmp_.is_healthy()
+
+
+@needs_core
 def test_gsf_bank_prediction_bit_identical():
     """Every branch of ``_predict_models``: before/after fusion start, GPS-acceleration
     compensation (deviation 8), the airspeed centripetal term, bias learning on/off."""
