@@ -715,6 +715,131 @@ static PyObject *gsf_predict_models(PyObject *self, PyObject *const *args, Py_ss
     Py_RETURN_NONE;
 }
 
+/* fusion.yaw_gsf.YawGsf._update_ekf's per-model algebra (PX4 updateEKF /
+ * YawEstComputeMeasurementUpdate), on the reference's float lists:
+ * gsf_update(R_list, X_list, P_list, vn, ve, obs_var, outlier_ratio, clip_ratio)
+ *   -> (-1, None, None, None): a det(S) <= 1e-12 or not finite, nothing changed;
+ *      ( 0, None, None, None): every model's test ratio beyond outlier_ratio, nothing changed;
+ *      ( 1, test_ratio, det, innov): every model updated in place (X, P; the yaw change
+ *        turned into its AHRS R), the per-model test ratios, det(S) and innovations
+ *        (state - measurement) for the Gaussian-sum weights, which stay in Python. */
+static double np_remainder(double a, double b)
+{
+    /* numpy.remainder for floats (npy_divmod): the result takes the divisor's sign */
+    double mod = fmod(a, b);
+    if (mod != 0.0) {
+        if ((b < 0) != (mod < 0))
+            mod += b;
+    } else {
+        mod = copysign(0.0, b);
+    }
+    return mod;
+}
+
+#define GSF_MAX_MODELS 16
+static PyObject *gsf_update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "gsf_update takes 8 arguments");
+        return NULL;
+    }
+    PyObject *Rl = args[0], *Xl = args[1], *Pl = args[2];
+    if (!PyList_Check(Rl) || !PyList_Check(Xl) || !PyList_Check(Pl)) {
+        PyErr_SetString(PyExc_TypeError, "R, X, P: lists");
+        return NULL;
+    }
+    Py_ssize_t nm = PyList_GET_SIZE(Rl);
+    if (nm < 1 || nm > GSF_MAX_MODELS || PyList_GET_SIZE(Xl) != nm || PyList_GET_SIZE(Pl) != nm) {
+        PyErr_SetString(PyExc_ValueError, "R, X, P: one entry per model (1..16)");
+        return NULL;
+    }
+    double c[5];
+    for (int i = 0; i < 5; i++) {
+        c[i] = PyFloat_AsDouble(args[3 + i]);
+        if (c[i] == -1.0 && PyErr_Occurred())
+            return NULL;
+    }
+    double vn = c[0], ve = c[1], obs_var = c[2], outlier = c[3], clip = c[4];
+    double X[GSF_MAX_MODELS][3], P[GSF_MAX_MODELS][6], det[GSF_MAX_MODELS];
+    double in0[GSF_MAX_MODELS], in1[GSF_MAX_MODELS], tr[GSF_MAX_MODELS];
+    double si00[GSF_MAX_MODELS], si01[GSF_MAX_MODELS], si11[GSF_MAX_MODELS];
+    int bad = 0, all_out = 1;
+    for (Py_ssize_t i = 0; i < nm; i++) {
+        if (list_get3(PyList_GET_ITEM(Xl, i), X[i], 3) < 0 || list_get3(PyList_GET_ITEM(Pl, i), P[i], 6) < 0)
+            return NULL;
+        double s00 = P[i][0] + obs_var, s11 = P[i][3] + obs_var, s01 = P[i][1];
+        det[i] = s00 * s11 - s01 * s01;
+        if (!(det[i] > 1e-12) || !isfinite(det[i]))
+            bad = 1;
+        si00[i] = s11 / det[i];
+        si11[i] = s00 / det[i];
+        si01[i] = -s01 / det[i];
+        in0[i] = X[i][0] - vn;
+        in1[i] = X[i][1] - ve;
+        /* innov' S^-1 innov */
+        tr[i] = in0[i] * (si00[i] * in0[i] + si01[i] * in1[i]) + in1[i] * (si01[i] * in0[i] + si11[i] * in1[i]);
+        if (!(tr[i] > outlier))
+            all_out = 0;
+    }
+    if (bad)
+        return Py_BuildValue("(iOOO)", -1, Py_None, Py_None, Py_None);
+    if (all_out)
+        return Py_BuildValue("(iOOO)", 0, Py_None, Py_None, Py_None);
+    PyObject *trl = PyList_New(nm), *detl = PyList_New(nm), *innl = PyList_New(nm);
+    if (trl == NULL || detl == NULL || innl == NULL)
+        goto fail;
+    for (Py_ssize_t i = 0; i < nm; i++) {
+        double *p = P[i];
+        /* the full symmetric 3x3 from the upper triangle p00 p01 p02 p11 p12 p22 */
+        double M[3][3] = {{p[0], p[1], p[2]}, {p[1], p[3], p[4]}, {p[2], p[4], p[5]}};
+        double K[3][2];
+        for (int r = 0; r < 3; r++) {
+            K[r][0] = M[r][0] * si00[i] + M[r][1] * si01[i];
+            K[r][1] = M[r][0] * si01[i] + M[r][1] * si11[i];
+        }
+        double N[3][3];
+        for (int r = 0; r < 3; r++)
+            for (int q = 0; q < 3; q++)
+                N[r][q] = M[r][q] - (K[r][0] * M[0][q] + K[r][1] * M[1][q]);
+        /* _sym_floor: symmetrise, variances >= 1e-6 */
+        double np6[6];
+        np6[0] = py_max(N[0][0], 1e-6);
+        np6[1] = 0.5 * (N[0][1] + N[1][0]);
+        np6[2] = 0.5 * (N[0][2] + N[2][0]);
+        np6[3] = py_max(N[1][1], 1e-6);
+        np6[4] = 0.5 * (N[1][2] + N[2][1]);
+        np6[5] = py_max(N[2][2], 1e-6);
+        double scale = (tr[i] > clip) ? sqrt(clip / py_max(tr[i], 1e-300)) : 1.0;
+        double old_yaw = X[i][2], nx[3];
+        for (int r = 0; r < 3; r++)
+            nx[r] = X[i][r] - (K[r][0] * in0[i] + K[r][1] * in1[i]) * scale;
+        double dyaw = nx[2] - old_yaw;
+        nx[2] = np_remainder(nx[2] + M_PI, 2.0 * M_PI) - M_PI;
+        /* the yaw change into the AHRS: R <- Rz(dyaw) R */
+        double r[9];
+        if (list_get3(PyList_GET_ITEM(Rl, i), r, 9) < 0)
+            goto fail;
+        double cz = cos(dyaw), sz = sin(dyaw), nr[9];
+        for (int q = 0; q < 3; q++) {
+            nr[q] = cz * r[q] - sz * r[3 + q];
+            nr[3 + q] = sz * r[q] + cz * r[3 + q];
+            nr[6 + q] = r[6 + q];
+        }
+        if (list_set(PyList_GET_ITEM(Rl, i), nr, 9) < 0 || list_set(PyList_GET_ITEM(Xl, i), nx, 3) < 0 ||
+            list_set(PyList_GET_ITEM(Pl, i), np6, 6) < 0)
+            goto fail;
+        PyList_SET_ITEM(trl, i, PyFloat_FromDouble(tr[i]));
+        PyList_SET_ITEM(detl, i, PyFloat_FromDouble(det[i]));
+        PyList_SET_ITEM(innl, i, Py_BuildValue("(dd)", in0[i], in1[i]));
+    }
+    return Py_BuildValue("(iNNN)", 1, trl, detl, innl);
+fail:
+    Py_XDECREF(trl);
+    Py_XDECREF(detl);
+    Py_XDECREF(innl);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"integrate_nominal", (PyCFunction)(void (*)(void))integrate_nominal, METH_FASTCALL,
      "fusion.ekf.integrate_nominal, compiled"},
@@ -726,6 +851,8 @@ static PyMethodDef methods[] = {
      "ErrorStateEkf.is_healthy, compiled"},
     {"inject", (PyCFunction)(void (*)(void))inject, METH_FASTCALL,
      "ErrorStateEkf._inject, compiled"},
+    {"gsf_update", (PyCFunction)(void (*)(void))gsf_update, METH_FASTCALL,
+     "YawGsf._update_ekf's per-model update, compiled"},
     {"gsf_predict_models", (PyCFunction)(void (*)(void))gsf_predict_models, METH_FASTCALL,
      "YawGsf._predict_models's loop over the bank, compiled"},
     {NULL, NULL, 0, NULL},

@@ -181,6 +181,7 @@ class YawGsf:
         # module's Python loop, the reference
         mod = navcore.resolve(core)
         self._k_predict = None if mod is None else mod.gsf_predict_models
+        self._k_update = None if mod is None else mod.gsf_update
         self._init_bias = np.zeros(3)
         self.n_rejected = 0  # non-finite / implausible inputs ignored (kept across reset)
         self.reset()
@@ -504,6 +505,9 @@ class YawGsf:
         GSF weighting of ``EKFGSF_yaw::update`` / ``fuseVelocity``."""
         s = self.settings
         obs_var = std * std
+        if self._k_update is not None:
+            self._update_ekf_compiled(v, std, speed, obs_var)
+            return
         R, X, P = self._np_state()
         innov = X[:, :2] - v  # (n, 2), PX4 sign: state - measurement
         S00 = P[:, 0, 0] + obs_var
@@ -539,6 +543,36 @@ class YawGsf:
         X[:, 2] = np.remainder(X[:, 2] + math.pi, _TWO_PI) - math.pi
         self._set_np_state(_rot_z(yaw_delta) @ R, X, P)  # the yaw change goes to the AHRS
         self._innov = innov
+        self._weigh(test_ratio, det, v, std)
+
+    def _update_ekf_compiled(self, v: np.ndarray, std: float, speed: float, obs_var: float) -> None:
+        """``_update_ekf`` with the per-model algebra in ``fusion._navcore.gsf_update`` (the
+        reference is the numpy code of ``_update_ekf``); the same branches, the same
+        Gaussian-sum weighting (``_weigh``)."""
+        s = self.settings
+        code, test_ratio, det, innov = self._k_update(
+            self._R, self._X, self._P, float(v[0]), float(v[1]), obs_var,
+            s.outlier_test_ratio, s.innov_clip_test_ratio)
+        if code < 0:
+            self._track_gps_speed(speed)
+            return  # PX4 "bad_update": no state or weight change
+        if code == 0:  # deviation 4
+            self.n_outliers += 1
+            self._outlier_run += 1
+            if self._outlier_run >= s.max_consecutive_outliers:
+                self.n_resets += 1
+                self._track_gps_speed(speed)
+                self._initialise(v, std)
+            return
+        self._outlier_run = 0
+        self._cache = None
+        self._track_gps_speed(speed)
+        self._innov = np.array(innov)
+        self._weigh(np.array(test_ratio), np.array(det), v, std)
+
+    def _weigh(self, test_ratio: np.ndarray, det: np.ndarray, v: np.ndarray, std: float) -> None:
+        """The Gaussian-sum weights after a velocity fusion (``EKFGSF_yaw::update``)."""
+        s = self.settings
         # gaussianDensity (with the pre-update innovation and S) x previous weight.
         dens = (1.0 / _TWO_PI) * np.sqrt(1.0 / det) * np.exp(-0.5 * test_ratio)
         w = dens * self._w

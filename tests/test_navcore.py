@@ -184,12 +184,32 @@ def test_health_check_matches():
         assert ref.is_healthy() == cmp_.is_healthy()
 
 
+def _gsf_state(g) -> dict:
+    return {"R": g._R, "bias": g._gyro_bias, "X": g._X, "P": g._P, "w": g._w.tolist(),
+            "innov": g._innov.tolist(), "n_fused": g.n_fused, "n_outliers": g.n_outliers,
+            "n_resets": g.n_resets, "started": g.is_active}
+
+
+def _gsf_copy(dst, src) -> None:
+    import copy
+
+    for name in ("_R", "_gyro_bias", "_X", "_P", "_w", "_innov", "_n_fused", "_outlier_run",
+                 "n_outliers", "n_resets", "_fuse_started", "_cache", "_ahrs_accel",
+                 "_gps_speed", "_gps_speed_dot", "_gps_dt", "_gps_v_ne", "_gps_dt_v", "_acc_ne"):
+        setattr(dst, name, copy.deepcopy(getattr(src, name)))
+
+
 @needs_core
-def test_gsf_bank_prediction_bit_identical():
-    """Every branch of ``_predict_models``: before/after fusion start, GPS-acceleration
-    compensation (deviation 8), the airspeed centripetal term, bias learning on/off."""
+def test_gsf_bank_prediction_and_fusion_match():
+    """Every branch of ``_predict_models`` (bit-identical): before/after fusion start,
+    GPS-acceleration compensation (deviation 8), the airspeed centripetal term, bias
+    learning on/off. The velocity fusion (``_update_ekf``: a numpy reference, summation
+    order differs) within 1e-12, with the same branches taken (outliers, resets); after
+    each fusion the compiled bank is given the reference's state, so that every
+    prediction is compared from the same inputs."""
     rng = np.random.default_rng(4)
-    for variant in range(6):
+    fused = outliers = 0
+    for variant in range(7):
         settings = YawGsfSettings(ground_vehicle_accel_compensation=variant in (2, 3))
         a, b = YawGsf(settings, core="reference"), YawGsf(settings, core="compiled")
         tas = 15.0 if variant == 4 else None
@@ -199,13 +219,23 @@ def test_gsf_bank_prediction_bit_identical():
             f = np.array([0.0, 0.0, -9.80665]) + rng.normal(scale=2.0, size=3)
             for g in (a, b):
                 g.predict(dt, tuple(w * dt), tuple(f * dt), tas)
-            if k % 10 == 9:
-                v = (5.0 + 0.01 * k, 1.0 + 0.3 * math.sin(k / 50))
-                for g in (a, b):
-                    g.fuse_velocity(v, 0.3)
             assert a._R == b._R and a._gyro_bias == b._gyro_bias
             assert a._X == b._X and a._P == b._P
-        assert a.is_active and a.yaw_rad == b.yaw_rad and a.yaw_var_rad2 == b.yaw_var_rad2
+            if k % 10 == 9:
+                v = (5.0 + 0.01 * k, 1.0 + 0.3 * math.sin(k / 50))
+                if variant == 6 and k % 30 == 29:
+                    v = (60.0, -40.0)  # an outlier for every model
+                for g in (a, b):
+                    g.fuse_velocity(v, 0.3)
+                sa, sb = _gsf_state(a), _gsf_state(b)
+                for key in sa:
+                    assert np.allclose(sa[key], sb[key], rtol=1e-12, atol=1e-12), (variant, k, key)
+                fused += a.is_active
+                outliers = max(outliers, a.n_outliers)
+                _gsf_copy(b, a)
+        assert a.is_active
+        assert a.yaw_rad == pytest.approx(b.yaw_rad, abs=1e-12)
+    assert fused > 100 and outliers > 0
 
 
 # ----------------------------------------------------------------- whole runs
