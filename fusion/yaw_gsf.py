@@ -523,12 +523,7 @@ class YawGsf:
         S_inv[:, 0, 1] = S_inv[:, 1, 0] = -S01 / det
         test_ratio = np.einsum("ni,nij,nj->n", innov, S_inv, innov)
         if bool(np.all(test_ratio > s.outlier_test_ratio)):  # deviation 4
-            self.n_outliers += 1
-            self._outlier_run += 1
-            if self._outlier_run >= s.max_consecutive_outliers:
-                self.n_resets += 1
-                self._track_gps_speed(speed)
-                self._initialise(v, std)
+            self._outlier(v, std, speed)
             return
         self._outlier_run = 0
         self._cache = None
@@ -557,18 +552,23 @@ class YawGsf:
             self._track_gps_speed(speed)
             return  # PX4 "bad_update": no state or weight change
         if code == 0:  # deviation 4
-            self.n_outliers += 1
-            self._outlier_run += 1
-            if self._outlier_run >= s.max_consecutive_outliers:
-                self.n_resets += 1
-                self._track_gps_speed(speed)
-                self._initialise(v, std)
+            self._outlier(v, std, speed)
             return
         self._outlier_run = 0
         self._cache = None
         self._track_gps_speed(speed)
         self._innov = np.array(innov)
         self._weigh(np.array(test_ratio), np.array(det), v, std)
+
+    def _outlier(self, v: np.ndarray, std: float, speed: float) -> None:
+        """A velocity every model rejects (deviation 4): counted; ``max_consecutive_outliers``
+        in a row re-initialise the bank from this sample (PX4's collapse reset)."""
+        self.n_outliers += 1
+        self._outlier_run += 1
+        if self._outlier_run >= self.settings.max_consecutive_outliers:
+            self.n_resets += 1
+            self._track_gps_speed(speed)
+            self._initialise(v, std)
 
     def _weigh(self, test_ratio: np.ndarray, det: np.ndarray, v: np.ndarray, std: float) -> None:
         """The Gaussian-sum weights after a velocity fusion (``EKFGSF_yaw::update``)."""
