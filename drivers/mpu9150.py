@@ -280,6 +280,7 @@ class Mpu9150Driver:
         self._seq = -1
         self._last_t_ns: int | None = None
         self._reset_timing()
+        self._msgs: dict[tuple[int, int, int], tuple] = {}  # _rdwr_once's reused messages
         self._stuck_words: list[int | None] = [None] * 6
         self._stuck_counts = [0] * 6
         self._mag_trigger_ns: int | None = None
@@ -323,8 +324,14 @@ class Mpu9150Driver:
         self._xfer(self.bus.write_byte_data, addr, reg, value)
 
     def _rdwr_once(self, addr: int, reg: int, length: int) -> bytes:
-        wr = i2c_msg.write(addr, [reg])
-        rd = i2c_msg.read(addr, length)
+        # The (register write, read) message pair of each burst is built once and reused:
+        # smbus2 builds a ctypes buffer per i2c_msg (~7 us a pair, 3-4 bursts per read); the
+        # read's bytes are copied out before the pair is used again (one thread polls).
+        key = (addr, reg, length)
+        pair = self._msgs.get(key)
+        if pair is None:
+            pair = self._msgs[key] = (i2c_msg.write(addr, [reg]), i2c_msg.read(addr, length))
+        wr, rd = pair
         self.bus.i2c_rdwr(wr, rd)
         return bytes(rd)
 
