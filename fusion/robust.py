@@ -392,19 +392,28 @@ class _RestDetector:
     def stats(self) -> tuple[float, float, float, tuple[float, float, float], float, float] | None:
         """(max gyro axis std, |a| std, max accel axis std, mean gyro, mean |a|, span s) or
         None if too short."""
-        n = len(self._buf)
+        buf = self._buf
+        n = len(buf)
         if n < 5:
             return None
         s, s2 = self._s, self._s2
-        var = [max(0.0, s2[i] / n - (s[i] / n) ** 2) for i in range(7)]
-        span = (self._buf[-1][0] - self._buf[0][0]) * _NS
+        # the seven variances written out (a list comprehension and max over slices cost
+        # twice as much per sample); the same operations in the same order
+        m0, m1, m2, m3, m4, m5, m6 = s[0] / n, s[1] / n, s[2] / n, s[3] / n, s[4] / n, s[5] / n, s[6] / n
+        v0 = max(0.0, s2[0] / n - m0 ** 2)
+        v1 = max(0.0, s2[1] / n - m1 ** 2)
+        v2 = max(0.0, s2[2] / n - m2 ** 2)
+        v3 = max(0.0, s2[3] / n - m3 ** 2)
+        v4 = max(0.0, s2[4] / n - m4 ** 2)
+        v5 = max(0.0, s2[5] / n - m5 ** 2)
+        v6 = max(0.0, s2[6] / n - m6 ** 2)
         return (
-            math.sqrt(max(var[:3])),
-            math.sqrt(var[3]),
-            math.sqrt(max(var[4:])),
-            (s[0] / n, s[1] / n, s[2] / n),
-            s[3] / n,
-            span,
+            math.sqrt(max(v0, v1, v2)),
+            math.sqrt(v3),
+            math.sqrt(max(v4, v5, v6)),
+            (m0, m1, m2),
+            m3,
+            (buf[-1][0] - buf[0][0]) * _NS,
         )
 
 
@@ -735,7 +744,7 @@ class RobustNavigator(NavigatorCounters):
                 # without GPS the filter's speed is unobservable: the accelerometer axes
                 # stand in for the speed test (a translation at constant attitude)
                 astd = max(astd, astd_axes)
-            wm = math.sqrt(sum((gmean[i] - bg[i]) ** 2 for i in range(3)))
+            wm = math.sqrt((gmean[0] - bg[0]) ** 2 + (gmean[1] - bg[1]) ** 2 + (gmean[2] - bg[2]) ** 2)
             speed = math.sqrt(ekf.v[0] ** 2 + ekf.v[1] ** 2 + ekf.v[2] ** 2)
             at_rest = (
                 gstd < s.rest_gyro_std_rad_s
