@@ -9,7 +9,8 @@ ticks the bridge, then records everything (in the order fed,
 so replay makes the same calls): recording only queues each record for the log's writer
 thread and the live view's (``companion.sink``), so the loop never waits for the disk or
 a viewer. The IMU driver
-reads its FIFO just after each group's last sample, so the estimate sent is at most about
+reads its FIFO just after an integration group's last sample, whole groups about every
+``FIFO_READ_PERIOD_S`` (20 ms: ``fifo_read_batch``), so the estimate sent is at most about
 a read's margin older than the newest sample; a message carrying the estimate that falls
 due between reads waits for the next one (``HOLD_FOR_IMU_MAX_NS``) rather than going out
 with an older estimate. The simulated vehicle, when used, is
@@ -64,6 +65,13 @@ LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge
 # thread, which set the p99 of GPS_INPUT at 1 kHz (benchmarks.latency: 5.3-7.1 ms at 5 ms,
 # 3.2-4.4 ms at 1 ms, the same CPU within noise). Set for the daemon's run, then restored.
 GIL_SWITCH_INTERVAL_S = 0.001
+# The IMU thread reads the FIFO about this often (whole integration groups per read): each
+# read is a wake-up of the IMU thread and of the fusion loop (60-110 us of CPU each on a VM,
+# benchmarks.wakeup_cost) and three I2C transfers. Bounded by HOLD_FOR_IMU_MAX_NS (an
+# estimate message due between reads waits for the next one, so what goes out stays as
+# fresh as the newest sample) and by the magnetometer's period (it rides the reads: one
+# single measurement triggered at a read is read at the next).
+FIFO_READ_PERIOD_S = 0.02
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
 
 
@@ -94,6 +102,22 @@ def make_navigator(cfg: Config):
     return PaperNavigator(
         PaperSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg)
     )
+
+
+def fifo_read_batch(imu_rate_hz: float, update_rate_hz: float, mag_rate_hz: float = 0.0) -> int:
+    """Samples per aligned FIFO read (``Mpu9150Config.read_batch_samples``): whole groups of
+    ``group_size(imu_rate_hz, update_rate_hz)``, as many as fit ``FIFO_READ_PERIOD_S``, the
+    magnetometer's period and half the FIFO (``drivers.mpu9150.MAX_READ_BATCH_SAMPLES``);
+    at least one group. 100 Hz: 2 samples (a read every 20 ms); 1 kHz with 100 Hz steps: 20."""
+    from drivers.mpu9150 import MAX_READ_BATCH_SAMPLES
+
+    group = group_size(imu_rate_hz, update_rate_hz)
+    period_s = min(FIFO_READ_PERIOD_S, HOLD_FOR_IMU_MAX_NS * 1e-9)
+    if mag_rate_hz > 0:
+        period_s = min(period_s, 1.0 / mag_rate_hz)
+    groups = max(1, int(period_s * imu_rate_hz / group + 1e-9))
+    groups = min(groups, max(1, MAX_READ_BATCH_SAMPLES // group))
+    return group * groups
 
 
 def untrusted(sample: ImuSample) -> bool:
@@ -283,8 +307,9 @@ class Daemon:
             dlpf_cfg=icfg.dlpf_cfg,
             sample_rate_hz=icfg.sample_rate_hz,
             mag_rate_hz=icfg.mag_rate_hz,
-            # read the FIFO just after each integration group's last sample
-            read_batch_samples=group_size(icfg.sample_rate_hz, self.cfg.fusion.update_rate_hz),
+            # read the FIFO just after an integration group's last sample, whole groups per read
+            read_batch_samples=fifo_read_batch(icfg.sample_rate_hz, self.cfg.fusion.update_rate_hz,
+                                               icfg.mag_rate_hz),
         )
         return Mpu9150Driver(bus, dcfg, clock_ns=self.clock_ns)
 

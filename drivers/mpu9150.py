@@ -29,7 +29,9 @@ first read had, and keeps it there as the chip clock drifts. An ordinary read th
 group's last sample not yet latched (``stats.early_reads``) doubles the margin (up to its
 cap) and reads again soon after; without N the FIFO is polled every
 max(4 periods, 2 ms), capped at 20 ms. ``run(..., batch=True)`` hands each read's samples
-over as one list.
+over as one list. With N > 1 a read that comes short of its group's last sample (a probe,
+or an early read) hands nothing over: its samples go with the read that completes the
+group, so the newest sample a consumer sees is always one read just after it latched.
 
 Magnetometer: one single measurement at a time (CNTL = 0x01), checked >= 9 ms later
 (ST1.DRDY), read as HXL..ST2 in one transfer, and the next one triggered in the same poll
@@ -281,6 +283,7 @@ class Mpu9150Driver:
         self._last_t_ns: int | None = None
         self._reset_timing()
         self._msgs: dict[tuple[int, int, int], tuple] = {}  # _rdwr_once's reused messages
+        self._carry: list = []  # samples of a read short of its group's last (poll)
         self._stuck_words: list[int | None] = [None] * 6
         self._stuck_counts = [0] * 6
         self._mag_trigger_ns: int | None = None
@@ -529,6 +532,18 @@ class Mpu9150Driver:
             if self.config.use_fifo:
                 if not self._batch_n or now >= self._fifo_due_ns:
                     self._poll_fifo(out)
+                    if self._carry:  # the previous read's partial group comes first
+                        out[:0] = self._carry
+                        self._carry = []
+                    if (self._batch_n > 1 and self._expect_seq is not None
+                            and self._seq < self._expect_seq and out):
+                        # A read before its group's last sample latched (a probe, or an
+                        # early read): its samples wait for the read that completes the
+                        # group, so the newest sample a consumer sees is always a group's
+                        # last, read just after it latched (a message sent on it would
+                        # otherwise go out a sample period old).
+                        self._carry = out[:]
+                        out.clear()
                     if self._batch_n:
                         self._schedule_fifo_read(self.clock_ns())
             else:

@@ -601,6 +601,32 @@ def test_simulation_is_reproducible_with_a_seed():
     assert run(4) != run(5)
 
 
+@pytest.mark.parametrize("rate_hz,n,dlpf", [(100.0, 2, 3), (1000.0, 20, 1), (200.0, 4, 3)])
+def test_a_read_short_of_its_group_hands_nothing_over_until_the_group_is_whole(rate_hz, n, dlpf):
+    """Reads of several samples (the daemon's ``fifo_read_batch``): a probe (or early) read
+    that comes before the group's last sample latched hands its samples over with the next
+    read, so every hand-over ends on a read's last sample (seq % N == N - 1), fresh (at
+    most a quarter period + the jitter old), with no sample lost or repeated."""
+    clock, bus, drv = make("static", sample_rate_hz=rate_hz, dlpf_cfg=dlpf, mag_rate_hz=50.0,
+                           read_batch_samples=n)
+    drv.open()
+    clock.advance(0.0037)
+    jitter_s = 0.0002
+    reads = _run_aligned(clock, drv, 8.0, jitter_s)
+    latched = list(bus.mpu.latch_times_ns)
+    settled = [r for r in reads if r[0] > reads[0][0] + 5e9]
+    assert settled and drv.stats.early_reads <= 0.02 * len(reads)
+    assert all(got[-1].seq % n == n - 1 for _, got in settled)
+    seqs = [x.seq for _, got in reads for x in got]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost, nothing twice
+    stamps = [x for _, got in reads for x in got]
+    true_of = {x.seq: t for x, t in zip(stamps[-len(latched):], latched[-len(stamps):])}
+    period_ns = 1e9 / rate_hz
+    bound_ms = (max(0.25 * period_ns, POLL_MIN_WAIT_S * 1e9) + jitter_s * 1e9 + 0.3e6) / 1e6
+    ages_ms = [(t_read - true_of[got[-1].seq]) / 1e6 for t_read, got in settled]
+    assert max(ages_ms) < 1.2 * bound_ms
+
+
 def _run_aligned(clock, drv, seconds, jitter_max_s, seed=7):
     """The driver's own schedule (``next_wait_s``) on the fake clock, each wake-up late by
     a random 0..jitter_max_s (a scheduler); returns (read time, IMU samples) per read."""
@@ -659,7 +685,7 @@ def test_aligned_reads_take_whole_groups_fresh_and_keep_true_timestamps(rate_hz,
     assert drv.stats.early_reads <= 0.02 * len(reads)
 
 
-@pytest.mark.parametrize("rate_hz,n,dlpf", [(1000.0, 10, 1), (100.0, 1, 3)])
+@pytest.mark.parametrize("rate_hz,n,dlpf", [(1000.0, 10, 1), (100.0, 1, 3), (100.0, 2, 3), (1000.0, 20, 1)])
 def test_aligned_reads_carry_the_magnetometer_at_its_rate(rate_hz, n, dlpf):
     """Reads 10 ms apart (>= the AK8975's 9 ms conversion): the magnetometer is triggered
     at one FIFO read and read at the next, 50 Hz as configured, and the driver wakes for
@@ -674,7 +700,9 @@ def test_aligned_reads_carry_the_magnetometer_at_its_rate(rate_hz, n, dlpf):
         polls += 1
         mags += mag_only(drv.poll())
     assert len(mags) == pytest.approx(5 * 50, abs=3)
-    assert polls <= 5 * 100 * (1 + 1 / 8) + 10  # one wake-up per group, plus the probes
+    reads_per_s = rate_hz / n
+    assert polls <= 5 * reads_per_s * (1 + 1 / 8) + 10  # one wake-up per group, plus the probes
     dt = np.diff([m.t_mono_ns for m in mags]) / 1e6
-    # a trigger may come up to half a read (5 ms) early; the rate is kept
-    assert np.all(dt >= 15.0) and np.mean(dt) == pytest.approx(20.0, abs=0.2)
+    # a trigger may come up to half a read (5 ms for 10 ms reads) early; the rate is kept
+    read_ms = 1000.0 * n / rate_hz
+    assert np.all(dt >= 20.0 - 0.5 * read_ms - 0.01) and np.mean(dt) == pytest.approx(20.0, abs=0.2)
