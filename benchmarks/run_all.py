@@ -364,6 +364,22 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def startup_rows(reps: int) -> tuple[list[dict], dict]:
+    """Start to first HEARTBEAT / first 3D GPS_INPUT (``benchmarks.startup``): the first
+    start with an empty bytecode cache, then the median of the later ones (issue 16)."""
+    from benchmarks import startup
+
+    res = startup.run(reps=reps)
+    cmd = f"{PY} -m benchmarks.startup --reps {reps}"
+    f = res["first_start"]
+    return [
+        _row("start-up, first start (empty bytecode cache): first 3D GPS_INPUT", f["first_fix_s"], "s",
+             cmd=cmd, note=f"first HEARTBEAT {f['heartbeat_s']} s; the 3 s rest calibration included"),
+        _row("start-up, later starts: first 3D GPS_INPUT", res["later_first_fix_s"], "s", cmd=cmd,
+             note=f"median of {len(res['later_starts'])}; first HEARTBEAT {res['later_heartbeat_s']} s"),
+    ], res
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter runs (~2 min)")
@@ -377,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
     for key, fn in (("speed", lambda: speed_rows(reps)), ("daemon_load", lambda: load_rows(load_s)),
                     ("latency", lambda: latency_rows(lat_s)),
                     ("disk stall", lambda: disk_stall_rows(lat_s)), ("replay", lambda: replay_rows(args.quick)),
+                    ("startup", lambda: startup_rows(2 if args.quick else 4)),
                     ("accuracy", lambda: accuracy_rows(args.quick)),
                     ("consistency", lambda: consistency_rows(args.quick))):
         print(f"[run_all] {key} ...", file=sys.stderr, flush=True)
