@@ -41,10 +41,23 @@ P_REL_TOL = 1e-12  # one kernel call, relative to max |P|
 
 
 
+def _c_compiler() -> str | None:
+    """The C compiler setuptools would use (sysconfig's CC), if it is on this machine."""
+    import shlex
+    import shutil
+    import sysconfig
+
+    cc = (sysconfig.get_config_var("CC") or "cc").strip()
+    return shutil.which(shlex.split(cc)[0] if cc else "cc")
+
+
 def test_compiled_core_is_built():
     """The install builds fusion._navcore where a C compiler is present (as here and in
     CI); a silent fallback would make every other test here compare the reference with
-    itself."""
+    itself. On a machine without a compiler the install goes on without it, by design
+    (setup.py's optional extension): then this says so and skips."""
+    if not navcore.available() and _c_compiler() is None:
+        pytest.skip(f"no C compiler on this machine: the Python reference runs ({navcore.UNAVAILABLE_REASON})")
     assert navcore.available(), navcore.UNAVAILABLE_REASON
     assert "compiled" in navcore.describe("auto")
     assert ErrorStateEkf(core="compiled").core == "compiled"
