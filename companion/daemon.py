@@ -88,9 +88,11 @@ def make_navigator(cfg: Config):
         from fusion.robust import RobustNavigator, RobustSettings
 
         from companion.config import check_navigation_core
+        from fusion import navcore
 
         line = check_navigation_core(cfg)  # ConfigError: "compiled" where it was not built
-        (log.info if "compiled" in line or f.core == "reference" else log.warning)(line)
+        fallback = f.core == "auto" and not navcore.available()
+        (log.warning if fallback else log.info)(line)
         return RobustNavigator(
             RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
                            gps_latency_s=f.gps_latency_s,
