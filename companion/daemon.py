@@ -91,8 +91,7 @@ def make_navigator(cfg: Config):
         from fusion import navcore
 
         line = check_navigation_core(cfg)  # ConfigError: "compiled" where it was not built
-        fallback = f.core == "auto" and not navcore.available()
-        (log.warning if fallback else log.info)(line)
+        (log.warning if navcore.falls_back(f.core) else log.info)(line)
         return RobustNavigator(
             RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
                            gps_latency_s=f.gps_latency_s,

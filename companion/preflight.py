@@ -390,8 +390,7 @@ class Preflight:
             self._add(SKIP, "fusion.core", "the paper profile has no compiled core")
             return
         line = check_navigation_core(self.cfg)  # ConfigError: "compiled" where not built
-        fallback = self.cfg.fusion.core == "auto" and not navcore.available()
-        self._add(WARN if fallback else OK, "fusion.core", line)
+        self._add(WARN if navcore.falls_back(self.cfg.fusion.core) else OK, "fusion.core", line)
 
     # -- calibration ---------------------------------------------------------------------
     def check_calibration(self) -> None:

@@ -197,10 +197,6 @@ def _m3v(a: tuple, x) -> tuple:
     return tuple(a[3 * i] * x[0] + a[3 * i + 1] * x[1] + a[3 * i + 2] * x[2] for i in range(3))
 
 
-def _skew(x: float, y: float, z: float) -> np.ndarray:
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def rotmat_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, ...]:
     """Row-major R(q) (body -> NED) as 9 floats (hot path; same as frames.quat_to_rotmat)."""
     ww, xx, yy, zz = w * w, x * x, y * y, z * z
@@ -294,7 +290,9 @@ class ErrorStateEkf:
         # or None for the Python reference
         mod = navcore.resolve(core)
         self.core = "reference" if mod is None else "compiled"
-        self._k_integrate = None if mod is None else mod.integrate_nominal
+        # the nominal step of this core (``integrate_nominal``'s signature; the output
+        # predictor of ``fusion.robust`` uses it too)
+        self.integrate_nominal = integrate_nominal if mod is None else mod.integrate_nominal
         self._k_cov = None if mod is None else mod.cov_propagate
         self._k_update = None if mod is None else mod.joseph_update
         self._k_inject = None if mod is None else mod.inject
@@ -415,11 +413,7 @@ class ErrorStateEkf:
         fx = accel_body_m_s2[0] - ba[0]
         fy = accel_body_m_s2[1] - ba[1]
         fz = accel_body_m_s2[2] - ba[2]
-        k_integrate = self._k_integrate
-        if k_integrate is not None:
-            fn, fe, fd = k_integrate(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
-        else:
-            fn, fe, fd = integrate_nominal(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
+        fn, fe, fd = self.integrate_nominal(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
         acc = self._acc_f
         acc[0] += fn * dt_s
         acc[1] += fe * dt_s
@@ -440,7 +434,7 @@ class ErrorStateEkf:
         if self._k_cov is not None:
             P = np.empty_like(self.P)
             self._k_cov(self.P, P, self.n, self.q, fn, fe, fd, dt,
-                                     self._sa2, self._sg2, self._swg2, self._swa2, self._swm2)
+                        self._sa2, self._sg2, self._swg2, self._swa2, self._swm2)
             self.P = P
             self._acc_n = 0
             self._acc_dt = 0.0

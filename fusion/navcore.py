@@ -53,10 +53,15 @@ def resolve(core: str) -> ModuleType | None:
     return _compiled
 
 
+def falls_back(core: str) -> bool:
+    """``core`` asks for the compiled core where it can be had (``"auto"``) and it was not
+    built: the reference stands in (the daemon warns, ``run --check`` says WARN)."""
+    return core == "auto" and _compiled is None
+
+
 def describe(core: str) -> str:
     """One line saying which core ``core`` selects and, for a fallback, why."""
-    mod = resolve(core) if core != "compiled" or available() else None
-    if mod is not None:
+    if core != "reference" and _compiled is not None:
         return "navigation core: compiled (fusion._navcore)"
     if core == "reference":
         return "navigation core: Python reference (fusion.core = \"reference\")"

@@ -1402,7 +1402,7 @@ class RobustNavigator(NavigatorCounters):
         p, v, q = list(ekf.p), list(ekf.v), list(ekf.q)
         bg, ba = ekf.bg, ekf.ba
         t = self._t_filt_ns
-        step = ekf._k_integrate or integrate_nominal  # the compiled kernel where built
+        step = ekf.integrate_nominal  # the filter's core: compiled where built
         for t_k, a, w in self._buf:
             if t is not None and t_k > t:
                 dt = (t_k - t) * _NS
