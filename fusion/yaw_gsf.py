@@ -29,7 +29,9 @@ matrix ``R`` (PX4 ``_ahrs_ekf_gsf[i].R``).
 The code is pure: no clock, no I/O, no globals; the caller gives the IMU increments and
 their dt. Floats are float64 (PX4: float32). The 100 Hz path (``predict``) loops over the
 models in plain Python floats (about 20 us a step for 5 models); the 5..10 Hz velocity
-fusion uses numpy over the bank. The covariance prediction is the closed form of
+fusion uses numpy over the bank. Both are the reference of the compiled core
+(``core``, ``fusion.navcore``: ``gsf_predict_models``, ``gsf_update``), which runs them
+on the same per-model float lists. The covariance prediction is the closed form of
 ``F P F' + Q`` for PX4's model (what ``YawEstPredictCovariance`` generates), not a copy
 of the generated code.
 
@@ -177,8 +179,8 @@ class YawGsf:
 
     def __init__(self, settings: YawGsfSettings | None = None, *, core: str = "auto") -> None:
         self.settings = settings if settings is not None else YawGsfSettings()
-        # the bank's prediction in fusion._navcore where built (fusion.navcore); None: this
-        # module's Python loop, the reference
+        # the bank's prediction and velocity fusion in fusion._navcore where built
+        # (fusion.navcore); None: this module's Python and numpy code, the reference
         mod = navcore.resolve(core)
         self._k_predict = None if mod is None else mod.gsf_predict_models
         self._k_update = None if mod is None else mod.gsf_update
