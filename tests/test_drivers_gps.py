@@ -446,6 +446,40 @@ def test_serial_source_survives_unplug_and_replug_through_the_stable_link(tmp_pa
     assert not link.exists()
 
 
+def test_an_unplugged_receiver_s_pty_number_taken_by_another_device_is_never_read(tmp_path):
+    """The unplug removes the stable link, as udev does. The kernel hands the freed
+    ``/dev/pts/N`` to the next pty opened (here another receiver, elsewhere a parallel
+    test's), and a link left behind made the reader take that device's stream for the
+    unplugged one: the cause of the short unplugs and late "GPS regained" (issue 18)."""
+    link = tmp_path / "gps-by-id"
+    sim = _sim(rate_hz=10.0, seed=4, link_path=link)
+    sim.start()
+    other = None
+    try:
+        with _running_source(str(link)) as (src, fixes):
+            assert _wait(lambda: len(fixes) >= 3), src.stats
+            old_pts = sim.port_path
+            sim.close_port()
+            assert not os.path.lexists(link)  # unplugged: the by-id name is gone
+            assert _wait(lambda: src.stats.disconnects >= 1)
+            time.sleep(0.3)  # the reader has closed the old pty: its number is free
+            n_before = len(fixes)
+            other = SimGpsReceiver(make_trajectory("static"), -33.8688, 151.2093, 30.0,
+                                   rate_hz=10.0, seed=9)
+            other.start()
+            reused = other.port_path == old_pts
+            time.sleep(1.5)
+            assert len(fixes) == n_before, ("read another device through the unplugged link",
+                                            reused, fixes[n_before:][:2])
+            sim.reopen_port()
+            assert _wait(lambda: len(fixes) >= n_before + 5), src.stats
+            assert all(abs(f.lat_deg - 37.5665) < 0.01 for f in fixes[n_before:])
+    finally:
+        sim.stop()
+        if other is not None:
+            other.stop()
+
+
 def test_writer_never_blocks_when_nobody_reads():
     sim = _sim(rate_hz=10.0)
     sim.start()

@@ -257,12 +257,7 @@ class SimGpsReceiver:
         with self._lock:
             self._thread = None
             self._close_pty()
-            if self.link_path is not None:
-                try:
-                    if os.path.islink(self.link_path):
-                        os.unlink(self.link_path)
-                except OSError:
-                    pass
+            self._unlink()
 
     def __enter__(self) -> "SimGpsReceiver":
         self.start()
@@ -273,10 +268,26 @@ class SimGpsReceiver:
 
     # -- fault hooks --------------------------------------------------------------------
     def close_port(self) -> None:
-        """Close both pty fds: the reader sees the device vanish (like a USB unplug)."""
+        """Close both pty fds: the reader sees the device vanish (like a USB unplug), and
+        remove ``link_path``, as udev removes a ``/dev/serial/by-id`` link on unplug.
+
+        The link must go: the kernel frees the pty's number once the reader has closed
+        it, and the next pty opened on the machine (another process's, e.g. a parallel
+        test's simulated receiver) gets the same ``/dev/pts/N``. A link left naming it
+        would hand the reader that other device's stream for as long as it lasts, which
+        made an unplug look shorter than scheduled, or a replug later (issue 18)."""
         with self._lock:
             self._close_pty()
             self._port_path = None
+            self._unlink()
+
+    def _unlink(self) -> None:
+        if self.link_path is not None:
+            try:
+                if os.path.islink(self.link_path):
+                    os.unlink(self.link_path)
+            except OSError:
+                pass
 
     def reopen_port(self) -> str:
         """A new pty (replug); ``port_path`` and ``link_path`` name it. Returns the path."""
