@@ -111,12 +111,13 @@ class SimRun:
 
 
 def run_sim(nav, duration_s: float = 40.0, seed: int = 3, on_estimate: Callable | None = None,
-            hook: Callable | None = None, **vehicle_kwargs) -> SimRun:
+            hook: Callable | None = None, gps: bool = True, **vehicle_kwargs) -> SimRun:
     """Drive ``nav`` (any navigator with the PaperNavigator API) with the simulated vehicle
     for ``duration_s`` of simulated time (from the vehicle's time origin).
     ``on_estimate(est, truth)`` (optional) sees every scored estimate with its
     ``SimVehicle.truth_at`` sample (``benchmarks.consistency``). ``hook(vehicle, t_s)``, if
     given, runs every tick before the sensors are read (faults, probes).
+    ``gps=False``: no fix reaches ``nav`` (attitude only, e.g. the magnet sweep).
     ``vehicle_kwargs`` go to ``SimVehicle`` (e.g. ``gps_errors=False``, ``scenario``)."""
     clk = [T_START_NS]
 
@@ -151,7 +152,7 @@ def run_sim(nav, duration_s: float = 40.0, seed: int = 3, on_estimate: Callable 
                 nav.on_imu(smp.t_mono_ns, mount @ np.asarray(smp.accel_m_s2), mount @ np.asarray(smp.gyro_rad_s))
             elif isinstance(smp, MagSample):
                 nav.on_mag(smp.t_mono_ns, mount @ np.asarray(smp.mag_ut))
-        while g.epoch_time_ns(k)[0] <= clk[0]:
+        while gps and g.epoch_time_ns(k)[0] <= clk[0]:
             t, u = g.epoch_time_ns(k)
             data = g.epoch_bytes(t, u)
             gm = np.array(getattr(g, "_gm", np.zeros(3)), float)  # correlated error part

@@ -91,6 +91,7 @@ from .gps_input import FixMeta, dead_reckoning_fix_type, gps_velocity_ned, posit
 from .frames import euler_to_quat, quat_to_euler, rotate_yaw, wrap_pi
 from .geodesy import geodetic_to_ned, ned_to_geodetic, normal_gravity_m_s2
 from .heading import QuadrantCorrection, true_heading_rad
+from .mag_control import MagDisturbance, MagDisturbanceSettings, MagFusion
 from .navigator import NavigatorCounters
 from .yaw_gsf import YawGsf, YawGsfSettings
 
@@ -146,6 +147,14 @@ class RobustSettings:
     mag_update_interval_s: float = 0.1
     mag_field_tolerance: float = 0.2  # relative |m| deviation from the learned strength
     mag_dip_tolerance_deg: float = 10.0
+    # disturbance detection (fusion.mag_control, docs/robust.md "Magnetic disturbances")
+    mag_heading_tolerance_deg: float = 10.0  # heading innovation step: disturbed
+    mag_current_tau_s: float = 0.05  # low-pass of norm, dip and innovation (VQF magCurrentTau)
+    mag_min_undisturbed_s: float = 0.5  # undisturbed this long: trusted again (VQF)
+    mag_ref_tau_s: float = 20.0  # the reference follows an undisturbed field (VQF magRefTau)
+    mag_new_time_s: float = 20.0  # a new field, consistent while rotating this long: accepted
+    mag_new_min_gyro_dps: float = 20.0  # ... rotating at least this fast (VQF magNewMinGyr)
+    mag_drift_sigma: float = 3.0  # heading tolerance + this x yaw std gained while disturbed
     mag_learn_samples: int = 10  # samples averaged for the reference field (if none at rest)
     course_init_min_speed_m_s: float = 2.0
     course_init_yaw_std_rad: float = math.radians(10.0)
@@ -207,6 +216,20 @@ class RobustSettings:
     tilt_recovery_rad: float = math.radians(10.0)
     tilt_reset_std_rad: float = 0.1  # tilt std after such a re-level
 
+    def mag_disturbance(self) -> MagDisturbanceSettings:
+        """The magnetometer disturbance detector's settings (``fusion.mag_control``)."""
+        return MagDisturbanceSettings(
+            field_tolerance=self.mag_field_tolerance,
+            dip_tolerance_rad=math.radians(self.mag_dip_tolerance_deg),
+            heading_tolerance_rad=math.radians(self.mag_heading_tolerance_deg),
+            current_tau_s=self.mag_current_tau_s,
+            ref_tau_s=self.mag_ref_tau_s,
+            min_undisturbed_s=self.mag_min_undisturbed_s,
+            new_time_s=self.mag_new_time_s,
+            new_min_gyro_rad_s=math.radians(self.mag_new_min_gyro_dps),
+            drift_sigma=self.mag_drift_sigma,
+        )
+
     def __post_init__(self) -> None:
         for name in (
             "calibration_s",
@@ -226,6 +249,13 @@ class RobustSettings:
             "mag_yaw_std_rad",
             "mag_field_tolerance",
             "mag_dip_tolerance_deg",
+            "mag_heading_tolerance_deg",
+            "mag_current_tau_s",
+            "mag_min_undisturbed_s",
+            "mag_ref_tau_s",
+            "mag_new_time_s",
+            "mag_new_min_gyro_dps",
+            "mag_drift_sigma",
             "course_init_min_speed_m_s",
             "course_init_yaw_std_rad",
             "heading_valid_max_std_rad",
@@ -322,6 +352,9 @@ class RobustHealth:
     yaw_recovering: bool  # the yaw is not trusted until a heading source sets it
     mag_inconsistent: bool  # the magnetometer's heading disagrees with the GPS yaw estimate
     mag_inconsistent_count: int
+    mag_disturbance: str  # fusion.mag_control: "" | "norm" | "dip" | "heading" (first test failed)
+    mag_heading_step_deg: float  # the heading innovation minus its learned value
+    mag_new_fields: int  # new reference fields accepted after rotating with them
     gps_yaw_valid: bool  # the GPS-velocity yaw estimator (EKF-GSF) has converged
     gps_yaw_rad: float  # its estimate (nan while not valid)
     gps_vel_resets: int  # velocity reset to a persistently gated GPS velocity
@@ -417,7 +450,7 @@ class _RestDetector:
         )
 
 
-class RobustNavigator(NavigatorCounters):
+class RobustNavigator(MagFusion, NavigatorCounters):
     """GPS/INS error-state EKF navigator (profile "robust"); API of ``PaperNavigator``."""
 
     def __init__(self, settings: RobustSettings | None = None, *, core: str = "auto") -> None:
@@ -468,7 +501,9 @@ class RobustNavigator(NavigatorCounters):
         self._mag_cal_sum = np.zeros(3)
         self._mag_cal_n = 0
         self._mag_ref_acc: list = []
-        self._mag_ref: tuple[float, float] | None = None  # (|m| uT, dip rad)
+        self._mag_ref: tuple[float, float] | None = None  # (|m| uT, dip rad) learned at start
+        self.mag = MagDisturbance(s.mag_disturbance())  # reference field, disturbance state
+        self._t_mag_judged_ns: int | None = None
         self._t_mag_in_ns: int | None = None
         # GPS
         self._t_pos_in_ns: int | None = None  # last accepted (ordered) fix arrival
@@ -557,6 +592,9 @@ class RobustNavigator(NavigatorCounters):
             yaw_recovering=bool(self._yaw_reset_reason),
             mag_inconsistent=self._mag_inconsistent,
             mag_inconsistent_count=self._n_mag_inconsistent,
+            mag_disturbance=self.mag.status.reason if self.mag.status.disturbed else "",
+            mag_heading_step_deg=self.mag.status.heading_step_deg,
+            mag_new_fields=self.mag.status.new_fields,
             gps_yaw_valid=self._gsf_heading() is not None,
             gps_yaw_rad=self._gsf.yaw_rad if self._gsf_heading() is not None else math.nan,
             gps_vel_resets=self._n_vel_resets,
@@ -942,7 +980,7 @@ class RobustNavigator(NavigatorCounters):
             h = true_heading_rad(m, roll, pitch, s.declination_deg, s.quadrant)
             if math.isfinite(h):
                 yaw = h
-                self.ekf.reset_yaw(yaw, s.mag_yaw_std_rad**2)
+                self._reset_yaw(yaw, s.mag_yaw_std_rad**2)
                 self._heading_source = "mag"
         if moving:
             self._rest.clear()
@@ -1026,81 +1064,6 @@ class RobustNavigator(NavigatorCounters):
             self._yaw_reset_reason = ""
 
     # ------------------------------------------------------------ magnetometer
-    def _learn_mag_ref(self, samples: list) -> None:
-        r = self.ekf
-        rot = rotmat_from_quat(*r.q)
-        down_body = (rot[6], rot[7], rot[8])  # third row of R = NED down in body
-        norms, dips = [], []
-        for m in samples:
-            n = float(np.linalg.norm(m))
-            if n <= 0:
-                continue
-            norms.append(n)
-            dips.append(math.asin(max(-1.0, min(1.0, float(np.dot(m, down_body)) / n))))
-        if norms:
-            self._mag_ref = (float(np.mean(norms)), float(np.mean(dips)))
-
-    def _fuse_mag(self, t_ns: int, m: np.ndarray) -> None:
-        s = self.settings
-        if self._cal is None:
-            self._mag_cal_sum += m
-            self._mag_cal_n += 1
-            return
-        if self._att_needs_init:
-            return
-        ekf = self.ekf
-        if self._mag_ref is None:
-            self._mag_ref_acc.append(m)
-            if len(self._mag_ref_acc) >= s.mag_learn_samples:
-                self._learn_mag_ref(self._mag_ref_acc)
-                self._mag_ref_acc = []
-            return
-        rot = rotmat_from_quat(*ekf.q)
-        n = float(np.linalg.norm(m))
-        if n <= 0:
-            return
-        dip = math.asin(max(-1.0, min(1.0, (m[0] * rot[6] + m[1] * rot[7] + m[2] * rot[8]) / n)))
-        n0, dip0 = self._mag_ref
-        disturbed = abs(n - n0) > s.mag_field_tolerance * n0 or abs(dip - dip0) > math.radians(
-            s.mag_dip_tolerance_deg
-        )
-        self._mag_disturbed = disturbed
-        if disturbed:
-            self._n_mag_dist += 1
-            return
-        if (t_ns - self._t_last_mag_upd) * _NS < s.mag_update_interval_s:
-            return
-        self._t_last_mag_upd = t_ns
-        roll, pitch, _ = quat_to_euler(np.array(ekf.q))
-        h = true_heading_rad(m, roll, pitch, s.declination_deg, s.quadrant)
-        if not math.isfinite(h):
-            return
-        self._check_mag_against_gsf(t_ns, h)
-        if self._mag_inconsistent or self._t_mag_disagree_ns is not None:
-            # disagrees with the GPS yaw estimator: not fused until it agrees again (nor
-            # while the disagreement is young: a new iron offset would pull the yaw away
-            # from the GPS estimate for the mag_inconsistent_after_s it takes to flag it)
-            return
-        if self._heading_source == "none":
-            ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
-            self._heading_set("mag")
-            return
-        r = ekf.fuse_yaw(h, s.mag_yaw_std_rad**2, self._gate_mag)
-        if r.accepted:
-            self._mag_rejected.clear()
-            if self._heading_source != "mag":
-                self._heading_source = "mag"
-            return
-        self._n_mag_gated += 1
-        if self._mag_rejected.lasted(t_ns, s.mag_reject_reset_s):
-            # An undisturbed magnetometer (field norm and dip as learned) that the state's
-            # yaw contradicts for this long, with no GPS yaw estimate against it: the state
-            # is wrong, not the magnetometer (a magnetometer the GPS yaw estimator contradicts
-            # is flagged above instead).
-            self._heading_lost(f"magnetometer rejected for {s.mag_reject_reset_s:g} s")
-            ekf.reset_yaw(h, s.mag_yaw_std_rad**2)
-            self._heading_set("mag")
-
     def _gsf_heading(self) -> tuple[float, float] | None:
         """(yaw, variance) of the GPS-velocity yaw estimator when it has converged."""
         g = self._gsf
@@ -1115,39 +1078,6 @@ class RobustNavigator(NavigatorCounters):
         d = abs(wrap_pi(yaw_rad - other[0]))
         return d > max(s.yaw_disagree_min_rad, s.yaw_disagree_sigma * math.sqrt(other[1] + extra_var))
 
-    def _check_mag_against_gsf(self, t_ns: int, h_mag: float) -> None:
-        """Flag the magnetometer when its heading disagrees with the GPS yaw estimator for
-        ``mag_inconsistent_after_s`` (a hard-iron offset no calibration removed, a field
-        that has the learned norm and dip but points elsewhere); clear the flag after it
-        agrees for ``mag_consistent_after_s``. When it is flagged while the state's yaw
-        follows it, the yaw is reset to the GPS estimate (``yaw reset from GPS``)."""
-        s = self.settings
-        gsf = self._gsf_heading()
-        if gsf is None:
-            self._t_mag_disagree_ns = self._t_mag_agree_ns = None
-            return
-        d = abs(wrap_pi(h_mag - gsf[0]))
-        if d > max(s.mag_gsf_max_diff_rad, s.yaw_disagree_sigma * math.sqrt(gsf[1])):
-            self._t_mag_agree_ns = None
-            if self._t_mag_disagree_ns is None:
-                self._t_mag_disagree_ns = t_ns
-            if not self._mag_inconsistent and (t_ns - self._t_mag_disagree_ns) * _NS >= s.mag_inconsistent_after_s:
-                self._mag_inconsistent = True
-                self._n_mag_inconsistent += 1
-                self._mag_rejected.clear()
-                yaw_var = self.ekf.yaw_std_rad() ** 2
-                if self._heading_source == "none" or self._yaw_disagrees(self.ekf.yaw_rad, gsf, yaw_var):
-                    self._yaw_from_gsf("magnetometer disagrees with GPS")
-                else:  # the yaw is right (GPS velocity kept it): held by GPS from now on
-                    self._heading_source = "gps_yaw"
-        else:
-            self._t_mag_disagree_ns = None
-            self._t_mag_verified_ns = t_ns
-            if self._t_mag_agree_ns is None:
-                self._t_mag_agree_ns = t_ns
-            if self._mag_inconsistent and (t_ns - self._t_mag_agree_ns) * _NS >= s.mag_consistent_after_s:
-                self._mag_inconsistent = False
-
     def _yaw_from_gsf(self, reason: str) -> bool:
         """Reset the yaw to the GPS yaw estimator (PX4 EKF2's ``resetYawToEKFGSF``): the
         state's yaw error restarts with the estimator's variance."""
@@ -1156,7 +1086,7 @@ class RobustNavigator(NavigatorCounters):
             return False
         if self._heading_source != "none":
             self._heading_lost(reason)  # (a first alignment, from "none", is no reset)
-        self.ekf.reset_yaw(gsf[0], max(gsf[1], self.settings.gsf_yaw_min_var_rad2))
+        self._reset_yaw(gsf[0], max(gsf[1], self.settings.gsf_yaw_min_var_rad2))
         self._yaw_disagrees_gsf.clear()
         self._heading_set("gps_yaw")
         return True
@@ -1233,7 +1163,7 @@ class RobustNavigator(NavigatorCounters):
         # GPS course heading initialisation (no usable magnetometer heading).
         if self._heading_source == "none":
             if vel is not None and math.hypot(vel[0], vel[1]) >= s.course_init_min_speed_m_s:
-                ekf.reset_yaw(math.atan2(vel[1], vel[0]), s.course_init_yaw_std_rad**2)
+                self._reset_yaw(math.atan2(vel[1], vel[0]), s.course_init_yaw_std_rad**2)
                 reset_to_fix()
                 self._heading_set("gps_course")
                 self._accept_fix(fix)
@@ -1342,7 +1272,18 @@ class RobustNavigator(NavigatorCounters):
         gsf = self._gsf_heading()
         if gsf is not None:
             std = max(std, abs(wrap_pi(yaw_rad - gsf[0])) / s.yaw_gsf_cover_sigma)
+        elif s.use_mag:
+            # the magnetometer's heading stepped away while its norm and dip stayed as
+            # learned: a magnet, or this yaw is wrong; nothing tells which (fusion.mag_control)
+            std = max(std, self.mag.ambiguous_rad() / s.yaw_gsf_cover_sigma)
         return std
+
+    def reported_yaw_std_rad(self) -> float:
+        """The yaw 1-sigma as reported (``NavEstimate.yaw_std_rad``), in any phase after
+        calibration (attitude-only use, tests); inf before."""
+        if self._cal is None or self._t_filt_ns is None:
+            return math.inf
+        return self._reported_yaw_std(self.ekf.yaw_std_rad(), self._t_filt_ns, self.ekf.yaw_rad)
 
     def _honest_std(self, v: list, q: list, P: np.ndarray) -> tuple[tuple, tuple]:
         """Reported position and velocity 1-sigma (NED): the filter's sqrt(diag P), but

@@ -27,6 +27,19 @@ block for DUR seconds in its writer thread, as a slow SD card's do (``companion.
 the daemon sets ``FaultScript.disk_stall``). Navigation and MAVLink must not notice; the
 log drops what its queue cannot hold and says so.
 
+``mag_magnet@START+DUR:UT``: a magnet of UT microtesla fixed to the body (a phone, a
+tool, a motor's field) appears at START and goes after DUR: an extra field along
+``MAG_MAGNET_DIR_AK`` in the AK8975's axes, which turns with the body. Default
+strength ``MAG_MAGNET_DEFAULT_UT``. At the static scenario's heading (north, level) the
+direction is horizontal and perpendicular to the field's horizontal part: the heading
+turns by ``atan(UT / 22 uT)`` (12.8 deg for 5 uT) while the norm and dip change least
+(0.5 % and 0.6 deg for 5 uT), the hardest case for a norm and dip test.
+
+``mag_structure@START+DUR:UT``: an earth-fixed disturbance the vehicle passes (a steel
+structure, a parked car): an extra field of peak UT microtesla, fixed in NED along
+``MAG_STRUCTURE_DIR_NED`` (east: perpendicular to magnetic north), rising and falling as
+``sin^2(pi (t - START) / DUR)`` over the pass. It does not turn with the body.
+
 ``gps_baud@START+DUR``: the receiver's UART is reconfigured from its rate to another
 (``GPS_BAUD_FAULT_TO``: 9600 -> 38400; a receiver already at 38400 goes to 9600) and back
 at the end. A reader at a fixed rate sees framing garbage meanwhile; one in auto-baud mode
@@ -54,6 +67,10 @@ GPS_BAUD_FAULT_ALT = 9600  # ... when the receiver already runs at GPS_BAUD_FAUL
 # 18 uT along the AK8975 x axis (40 % of the simulated 47 uT field, 80 % of its 22 uT
 # horizontal part): heading errors up to ~55 deg, |m| within +-40 %
 MAG_FAULT_HARD_IRON_UT = (18.0, 0.0, 0.0)
+MAG_MAGNET_DIR_AK = (1.0, 0.0, 0.0)  # AK8975 x = the sensor y = the body's left at chip_up_x_forward
+MAG_MAGNET_DEFAULT_UT = 20.0
+MAG_STRUCTURE_DIR_NED = (0.0, 1.0, 0.0)  # east
+MAG_STRUCTURE_DEFAULT_UT = 20.0
 # navigator faults (a test hook, applied by the daemon): kind -> yaw rotation, degrees
 NAV_FAULTS = {"yaw_error_90": 90.0, "yaw_error_180": 180.0}
 
@@ -63,6 +80,7 @@ class Fault:
     kind: str
     start_s: float
     duration_s: float = 0.0
+    value: float | None = None  # KIND@START+DUR:VALUE (the kinds that take one: VALUED_FAULTS)
 
 
 def _baud_switch(gps) -> tuple[Callable[[], None], Callable[[], None]]:
@@ -80,10 +98,39 @@ def _baud_switch(gps) -> tuple[Callable[[], None], Callable[[], None]]:
     return apply, undo
 
 
-def _faults(vehicle) -> dict[str, tuple[Callable[[], None], Callable[[], None] | None]]:
-    """kind -> (apply, undo). ``undo`` runs after DURATION (None: a one-off)."""
+def _magnet(bus, strength_ut: float) -> tuple[Callable[[], None], Callable[[], None]]:
+    d = np.asarray(MAG_MAGNET_DIR_AK, float)
+    d = d / np.linalg.norm(d) * strength_ut
+    return (lambda: _set_mag_offset(bus, d)), (lambda: _set_mag_offset(bus, (0.0, 0.0, 0.0)))
+
+
+def _structure(bus, f: "Fault") -> tuple[Callable[[], None], Callable[[], None]]:
+    peak = f.value if f.value is not None else MAG_STRUCTURE_DEFAULT_UT
+    d = np.asarray(MAG_STRUCTURE_DIR_NED, float)
+    d = d / np.linalg.norm(d) * peak
+
+    def field(t_s: float) -> np.ndarray:
+        x = (t_s - f.start_s) / f.duration_s
+        return d * (np.sin(np.pi * x) ** 2 if 0.0 <= x <= 1.0 else 0.0)
+
+    def set_(fn) -> None:
+        if bus.mag is not None:
+            bus.mag.fault_earth_field_ned_ut = fn
+
+    return (lambda: set_(field)), (lambda: set_(None))
+
+
+def _faults(vehicle, f: "Fault | None" = None) -> dict[str, tuple[Callable[[], None], Callable[[], None] | None]]:
+    """kind -> (apply, undo). ``undo`` runs after DURATION (None: a one-off). ``f``: the
+    fault being built (its ``value`` for the kinds that take one)."""
     gps, bus = vehicle.gps, vehicle.i2c_bus
-    return {
+    value = None if f is None else f.value
+    valued = {}
+    if f is not None and f.kind == "mag_magnet":
+        valued["mag_magnet"] = _magnet(bus, value if value is not None else MAG_MAGNET_DEFAULT_UT)
+    if f is not None and f.kind == "mag_structure":
+        valued["mag_structure"] = _structure(bus, f)
+    return {**valued,
         "gps_unplug": (gps.close_port, gps.reopen_port),
         "gps_garbage": (lambda: gps.inject_bytes(os.urandom(GPS_GARBAGE_BYTES)), None),
         "gps_freeze": (lambda: gps.set_frozen(True), lambda: gps.set_frozen(False)),
@@ -104,25 +151,31 @@ def _set_mag_offset(bus, offset_ut) -> None:
 
 
 DAEMON_FAULTS = ("disk_stall",)  # hooks on the daemon itself, given the duration
+VALUED_FAULTS = ("mag_magnet", "mag_structure")  # take KIND@START+DUR:VALUE (uT)
 FAULT_KINDS = ("gps_unplug", "gps_garbage", "gps_freeze", "gps_jump", "gps_baud", "i2c_eio",
-               "imu_unresponsive", "imu_saturate", "mag_hard_iron", "imu_crash", *NAV_FAULTS,
-               *DAEMON_FAULTS)
-_SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)@(?P<start>\d+(\.\d+)?)(\+(?P<dur>\d+(\.\d+)?))?$")
+               "imu_unresponsive", "imu_saturate", "mag_hard_iron", *VALUED_FAULTS, "imu_crash",
+               *NAV_FAULTS, *DAEMON_FAULTS)
+_SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)@(?P<start>\d+(\.\d+)?)(\+(?P<dur>\d+(\.\d+)?))?"
+                   r"(:(?P<value>\d+(\.\d+)?))?$")
 
 
 def parse_fault(spec: str) -> Fault:
     """``KIND@START[+DURATION]`` -> Fault; ValueError naming the problem."""
     m = _SPEC.match(spec.strip())
     if m is None:
-        raise ValueError(f"fault {spec!r}: expected KIND@START[+DURATION] (seconds)")
+        raise ValueError(f"fault {spec!r}: expected KIND@START[+DURATION][:VALUE] (seconds, uT)")
     kind = m.group("kind")
     if kind not in FAULT_KINDS:
         raise ValueError(f"fault {spec!r}: unknown kind {kind!r} (known: {', '.join(FAULT_KINDS)})")
     dur = m.group("dur")
     if dur is not None and float(dur) <= 0.0:
         raise ValueError(f"fault {spec!r}: the duration must be > 0 s")
+    value = m.group("value")
+    if value is not None and kind not in VALUED_FAULTS:
+        raise ValueError(f"fault {spec!r}: {kind} takes no :VALUE (only {', '.join(VALUED_FAULTS)})")
     return Fault(kind, float(m.group("start")),
-                 DEFAULT_FAULT_DURATION_S if dur is None else float(dur))
+                 DEFAULT_FAULT_DURATION_S if dur is None else float(dur),
+                 None if value is None else float(value))
 
 
 class FaultScript:
@@ -138,9 +191,9 @@ class FaultScript:
         self.nav_fault = nav_fault
         self.disk_stall = disk_stall
         self.applied: list[tuple[str, str]] = []  # (kind, "apply"|"undo") in order
-        actions = _faults(vehicle)
         steps = []
         for f in faults:
+            actions = _faults(vehicle, f)
             if f.kind in NAV_FAULTS:
                 steps.append((f.start_s, f.kind, "apply", lambda k=f.kind: self._nav(k)))
                 continue

@@ -534,6 +534,9 @@ class Ak8975Model:
         # the mag_hard_iron fault: an offset the installation calibration does not know of
         # (a steel bracket fitted after calibrating), AK8975 axes
         self.fault_hard_iron_ut = np.zeros(3)
+        # the mag_structure fault: an earth-fixed disturbance the vehicle passes (steel),
+        # a function of the time since the start (s) -> extra field, NED uT (None: none)
+        self.fault_earth_field_ned_ut = None
         self.conversion_ns = round(conversion_s * NS_PER_S)
         self.saturate = False
         self.measurements = 0
@@ -550,8 +553,12 @@ class Ak8975Model:
 
     def field_sensor_ut(self, t_ns: int) -> np.ndarray:
         """True field in accel/gyro sensor axes at ``t_ns`` (no errors)."""
-        st = self.trajectory.state((t_ns - self.t0_ns) / NS_PER_S)
-        m_body = quat_rotate(st.quat_wxyz, self.field_ned_ut, inverse=True)
+        t_s = (t_ns - self.t0_ns) / NS_PER_S
+        st = self.trajectory.state(t_s)
+        field = self.field_ned_ut
+        if self.fault_earth_field_ned_ut is not None:
+            field = field + np.asarray(self.fault_earth_field_ned_ut(t_s), dtype=float)
+        m_body = quat_rotate(st.quat_wxyz, field, inverse=True)
         return self._body_to_sensor @ m_body
 
     def advance(self, now_ns: int) -> None:

@@ -1,0 +1,406 @@
+"""The magnetometer as one aiding source: its reference field, disturbance detection,
+heading updates and the resets it may cause (issue 17; PX4 EKF2 keeps one file per aiding
+source, ``mag_control.cpp``, ``gps_control.cpp``, ...; this is ours for the magnetometer).
+
+Two parts:
+
+* ``MagDisturbance``: pure judgment of one field sample against a learned reference,
+  after VQF's magnetic disturbance rejection (Laidig & Seel 2023, "VQF: Highly accurate
+  IMU orientation estimation with bias estimation and magnetic disturbance rejection",
+  Information Fusion 91, sec. 3.4; the parameter names in brackets are VQF's), with one
+  addition, the heading test. No I/O, no clock: the time step comes with the sample.
+* ``MagFusion``: the navigator's magnetometer methods (a mixin of ``RobustNavigator``,
+  the way EKF2's ``Ekf`` class is split over files): reference learning, the yaw update,
+  the GPS yaw estimator's arbitration, and the reset rule.
+
+The disturbance model (docs/robust.md "Magnetic disturbances"). A disturbance adds a field
+``d`` to the earth's ``B`` (47 uT in the simulator, 22 uT of it horizontal). What the
+magnetometer can see of ``d``:
+
+* **norm**: ``|B + d| - |B|``, up to ``|d|`` when ``d`` is along ``B``, almost nothing
+  (``|d|^2 / 2|B|``) when it is perpendicular;
+* **dip**: the angle of ``B + d`` to the horizontal;
+* **heading**: a horizontal ``d`` perpendicular to magnetic north turns the tilt-
+  compensated heading by ``atan(|d| / |B_h|)`` while changing the norm by 0.5 % and the
+  dip by 0.6 deg for a 5 uT magnet: 12.8 deg of heading that no norm or dip test sees.
+  The heading test catches it: the magnetometer's heading minus the state's yaw (the
+  heading innovation) is compared with its own slowly learned value. An earth-fixed
+  field keeps that difference while the body turns (the gyro turns the state's yaw by
+  what the field turns in the body frame); a new field, or a body-fixed magnet, steps it.
+
+A field is *disturbed* at once when the (low-passed, ``magCurrentTau``) norm, dip or
+heading innovation leaves its tolerance, and undisturbed again only after all three have
+stayed inside for ``mag_min_undisturbed_s`` (``magMinUndisturbedTime``): a magnet that
+swings the field through 20-64 uT has samples that pass, but never for that long. While
+disturbed, the reference is frozen, the heading runs on the gyro alone (its variance
+grows with the filter's gyro noise and bias uncertainty), and no rule may reset the yaw
+to the magnetometer. The heading tolerance grows by ``mag_drift_sigma`` times the yaw
+standard deviation gained since the disturbance began, so that a yaw that drifted on the
+gyro meets the returning field inside it.
+
+A *new* field (the sensor was moved next to steel for good) is accepted only after it has
+stayed consistent, norm, dip and heading innovation, for ``mag_new_time_s``
+(``magNewTime``) of rotation faster than ``mag_new_min_gyro_rad_s`` (``magNewMinGyr``): an
+earth-fixed field keeps all three while the sensor turns; a magnet fixed to the body does
+not (``B + R^T d`` changes with the attitude ``R``), so it never passes.
+
+Ambiguity, handled honestly: a heading innovation that steps while the norm and dip stay
+as learned is either a field change (a magnet) or a wrong yaw state (a corrupted
+estimate). Nothing at rest tells them apart, so the reported yaw 1-sigma is at least the
+step over ``yaw_gsf_cover_sigma`` meanwhile (``MagDisturbance.ambiguous_rad``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ekf import rotmat_from_quat
+from .frames import quat_to_euler, wrap_pi
+from .heading import true_heading_rad
+
+_NS = 1e-9
+
+
+@dataclass(frozen=True)
+class MagDisturbanceSettings:
+    """Thresholds of ``MagDisturbance`` (docs/robust.md "Magnetic disturbances" says where
+    each value comes from)."""
+
+    field_tolerance: float = 0.2  # relative |m| deviation from the reference (VQF magNormTh 0.1)
+    dip_tolerance_rad: float = math.radians(10.0)  # VQF magDipTh
+    heading_tolerance_rad: float = math.radians(10.0)  # heading innovation step (no VQF analogue)
+    current_tau_s: float = 0.05  # low-pass of the current norm, dip, innovation (magCurrentTau)
+    ref_tau_s: float = 20.0  # the reference follows an undisturbed field this slowly (magRefTau)
+    # the heading innovation's reference follows faster: a magnetometer's own heading error
+    # changes with the orientation (up to 17 deg on BROAD's undisturbed slow rotations);
+    # only a step faster than this is a new field
+    heading_ref_tau_s: float = 20.0
+    heading_ref_angle_rad: float = math.radians(45.0)  # ... and by this much rotation
+    heading_learn_s: float = 1.0  # a new innovation reference follows the current one this long
+    min_undisturbed_s: float = 0.5  # undisturbed this long before trusted again (magMinUndisturbedTime)
+    new_time_s: float = 20.0  # a new consistent field, rotating, accepted after (magNewTime)
+    new_min_gyro_rad_s: float = math.radians(20.0)  # ... rotating at least this fast (magNewMinGyr)
+    drift_sigma: float = 3.0  # heading tolerance + this x the yaw std gained while disturbed
+
+
+@dataclass
+class MagStatus:
+    """The magnetometer's status record (PX4 EKF2's per-aid-source ``estimator_aid_source``)."""
+
+    disturbed: bool = False
+    reason: str = ""  # "norm" | "dip" | "heading" | "" (the first test that failed)
+    ref_norm_ut: float = math.nan
+    ref_dip_deg: float = math.nan
+    heading_step_deg: float = 0.0  # the heading innovation minus its learned value
+    undisturbed_s: float = 0.0
+    candidate_s: float = 0.0  # rotation time a new field has stayed consistent
+    disturbed_samples: int = 0
+    new_fields: int = 0  # new reference fields accepted (magNewTime)
+
+
+def _lp(x: float, y: float, k: float) -> float:
+    return x + k * (y - x)
+
+
+class MagDisturbance:
+    """Reference field and disturbance state (module doc). Pure: feed ``judge`` the
+    sample's norm, dip and heading innovation with its time step."""
+
+    def __init__(self, settings: MagDisturbanceSettings | None = None) -> None:
+        self.settings = settings or MagDisturbanceSettings()
+        self.status = MagStatus()
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget the reference (a new start)."""
+        self.ref: list[float] | None = None  # [norm uT, dip rad, innovation rad]
+        self._cur: list[float] | None = None
+        self._cand: list[float] | None = None
+        self._cand_s = 0.0
+        self._undisturbed_s = 0.0
+        self.disturbed = False
+        self._yaw_var_at_onset = 0.0
+        self._step = 0.0
+        self._norm_dip_ok = True
+        self._h_learn_s = math.inf
+        st = self.status
+        st.disturbed, st.reason, st.undisturbed_s, st.candidate_s = False, "", 0.0, 0.0
+
+    @property
+    def learned(self) -> bool:
+        return self.ref is not None
+
+    def learn(self, norm_ut: float, dip_rad: float) -> None:
+        """Set the reference norm and dip (the innovation's reference is learned at the
+        next sample judged with a known heading)."""
+        self.ref = [float(norm_ut), float(dip_rad), math.nan]
+        self._cur = None
+        self._cand = None
+        self._cand_s = 0.0
+        self.disturbed = False
+        self._undisturbed_s = self.settings.min_undisturbed_s
+        self.status.ref_norm_ut = float(norm_ut)
+        self.status.ref_dip_deg = math.degrees(dip_rad)
+
+    def shift_heading(self, delta_rad: float) -> None:
+        """The state's yaw was reset by ``delta_rad``: every heading innovation (state yaw
+        subtracted) moves by ``-delta_rad``, the field did not change."""
+        for v in (self.ref, self._cur, self._cand):
+            if v is not None and math.isfinite(v[2]):
+                v[2] = wrap_pi(v[2] - delta_rad)
+
+    def forget_heading(self) -> None:
+        """The state's yaw is unknown (``heading_source = "none"``): the innovation's
+        reference is learned again after the next yaw set."""
+        for v in (self.ref, self._cur, self._cand):
+            if v is not None:
+                v[2] = math.nan
+
+    def accept_heading(self) -> None:
+        """An outside heading reference (the converged GPS yaw estimator) agrees with the
+        magnetometer: its heading innovation now is the reference (the GPS yaw estimator
+        arbitrates a heading-only disturbance)."""
+        if self.ref is not None and self._cur is not None and self._norm_dip_ok:
+            self.ref[2] = self._cur[2]
+            self._step = 0.0
+
+    def ambiguous_rad(self) -> float:
+        """The heading step while norm and dip pass (0 otherwise): a magnet or a wrong yaw."""
+        return abs(self._step) if self.disturbed and self._norm_dip_ok else 0.0
+
+    def judge(self, dt_s: float, norm_ut: float, dip_rad: float, innov_rad: float,
+              yaw_var_rad2: float, gyro_norm_rad_s: float) -> bool:
+        """Judge one sample; returns ``disturbed``. ``innov_rad``: magnetometer heading minus
+        the state's yaw (NaN without a known heading: the heading test is skipped)."""
+        s = self.settings
+        st = self.status
+        ref = self.ref
+        if ref is None:
+            return False
+        cur = self._cur
+        k = min(1.0, dt_s / s.current_tau_s) if dt_s > 0.0 else 1.0
+        if cur is None or not math.isfinite(cur[2]) or not math.isfinite(innov_rad):
+            cur = self._cur = [norm_ut, dip_rad, innov_rad]
+        else:
+            cur[0] = _lp(cur[0], norm_ut, k)
+            cur[1] = _lp(cur[1], dip_rad, k)
+            cur[2] = wrap_pi(cur[2] + k * wrap_pi(innov_rad - cur[2]))
+        if math.isfinite(cur[2]) and not math.isfinite(ref[2]) and not self.disturbed:
+            ref[2] = cur[2]  # first sample with a known heading: the innovation's reference,
+            self._h_learn_s = 0.0  # which follows the low-passed innovation for a while
+        if self._h_learn_s < s.heading_learn_s and math.isfinite(cur[2]) and not self.disturbed:
+            self._h_learn_s += dt_s
+            ref[2] = cur[2]
+        norm_ok = abs(cur[0] - ref[0]) <= s.field_tolerance * ref[0]
+        dip_ok = abs(cur[1] - ref[1]) <= s.dip_tolerance_rad
+        self._norm_dip_ok = norm_ok and dip_ok
+        step = wrap_pi(cur[2] - ref[2]) if math.isfinite(cur[2]) and math.isfinite(ref[2]) else 0.0
+        self._step = step
+        tol_h = s.heading_tolerance_rad
+        if self.disturbed:
+            tol_h += s.drift_sigma * math.sqrt(max(0.0, yaw_var_rad2 - self._yaw_var_at_onset))
+        head_ok = abs(step) <= tol_h
+        if norm_ok and dip_ok and head_ok:
+            self._undisturbed_s += dt_s
+            if self._undisturbed_s >= s.min_undisturbed_s:
+                self.disturbed = False
+                kr = min(1.0, dt_s / s.ref_tau_s)
+                ref[0] = _lp(ref[0], cur[0], kr)
+                ref[1] = _lp(ref[1], cur[1], kr)
+                if math.isfinite(cur[2]):
+                    turn = gyro_norm_rad_s * dt_s
+                    kh = min(1.0, dt_s / s.heading_ref_tau_s + turn / s.heading_ref_angle_rad)
+                    ref[2] = wrap_pi(ref[2] + kh * wrap_pi(cur[2] - ref[2]))
+        else:
+            if not self.disturbed:
+                self._yaw_var_at_onset = yaw_var_rad2
+                st.reason = "norm" if not norm_ok else "dip" if not dip_ok else "heading"
+            self._undisturbed_s = 0.0
+            self.disturbed = True
+        self._candidate(dt_s, cur, gyro_norm_rad_s)
+        if self.disturbed:
+            st.disturbed_samples += 1
+        st.disturbed = self.disturbed
+        st.heading_step_deg = math.degrees(step)
+        st.undisturbed_s = self._undisturbed_s
+        st.candidate_s = self._cand_s
+        st.ref_norm_ut, st.ref_dip_deg = ref[0], math.degrees(ref[1])
+        return self.disturbed
+
+    def _candidate(self, dt_s: float, cur: list[float], gyro_norm_rad_s: float) -> None:
+        """VQF's new magnetic field acceptance (module doc)."""
+        s = self.settings
+        c = self._cand
+        consistent = (
+            c is not None
+            and abs(cur[0] - c[0]) <= s.field_tolerance * c[0]
+            and abs(cur[1] - c[1]) <= s.dip_tolerance_rad
+            and (not (math.isfinite(cur[2]) and math.isfinite(c[2]))
+                 or abs(wrap_pi(cur[2] - c[2])) <= s.heading_tolerance_rad)
+        )
+        if not consistent:
+            self._cand = list(cur)
+            self._cand_s = 0.0
+            return
+        if gyro_norm_rad_s >= s.new_min_gyro_rad_s:
+            self._cand_s += dt_s
+        kr = min(1.0, dt_s / s.ref_tau_s)
+        c[0] = _lp(c[0], cur[0], kr)
+        c[1] = _lp(c[1], cur[1], kr)
+        if math.isfinite(cur[2]):
+            kh = min(1.0, dt_s / s.heading_ref_tau_s + gyro_norm_rad_s * dt_s / s.heading_ref_angle_rad)
+            c[2] = cur[2] if not math.isfinite(c[2]) else wrap_pi(c[2] + kh * wrap_pi(cur[2] - c[2]))
+        if self.disturbed and self._cand_s >= s.new_time_s:
+            self.ref = list(c)
+            self.disturbed = False
+            self._undisturbed_s = s.min_undisturbed_s
+            self._cand_s = 0.0
+            self.status.new_fields += 1
+
+
+def field_norm_dip(m, rot) -> tuple[float, float]:
+    """(|m|, dip) of body-frame field ``m`` with the body-to-NED rotation ``rot`` (row-major
+    9-tuple): the dip is the angle below the horizontal, ``asin(m . down_body / |m|)``."""
+    n = math.sqrt(float(m[0]) ** 2 + float(m[1]) ** 2 + float(m[2]) ** 2)
+    if n <= 0.0:
+        return 0.0, 0.0
+    return n, math.asin(max(-1.0, min(1.0, (m[0] * rot[6] + m[1] * rot[7] + m[2] * rot[8]) / n)))
+
+
+class MagFusion:
+    """The ``RobustNavigator`` methods of the magnetometer (a mixin: they use the
+    navigator's EKF, GPS yaw estimator and heading bookkeeping)."""
+
+    def _learn_mag_ref(self, samples: list) -> None:
+        rot = rotmat_from_quat(*self.ekf.q)
+        norms, dips = [], []
+        for m in samples:
+            n, dip = field_norm_dip(m, rot)
+            if n > 0:
+                norms.append(n)
+                dips.append(dip)
+        if norms:
+            self._mag_ref = (float(np.mean(norms)), float(np.mean(dips)))
+            self.mag.learn(*self._mag_ref)
+
+    def _fuse_mag(self, t_ns: int, m: np.ndarray) -> None:
+        s = self.settings
+        if self._cal is None:
+            self._mag_cal_sum += m
+            self._mag_cal_n += 1
+            return
+        if self._att_needs_init:
+            return
+        ekf = self.ekf
+        if self._mag_ref is None:
+            self._mag_ref_acc.append(m)
+            if len(self._mag_ref_acc) >= s.mag_learn_samples:
+                self._learn_mag_ref(self._mag_ref_acc)
+                self._mag_ref_acc = []
+            return
+        rot = rotmat_from_quat(*ekf.q)
+        n, dip = field_norm_dip(m, rot)
+        if n <= 0:
+            return
+        roll, pitch, yaw = quat_to_euler(np.array(ekf.q))
+        h = true_heading_rad(m, roll, pitch, s.declination_deg, s.quadrant)
+        known = self._heading_source != "none" and math.isfinite(h)
+        innov = wrap_pi(h - yaw) if known else math.nan
+        dt = 0.0 if self._t_mag_judged_ns is None else max(0.0, (t_ns - self._t_mag_judged_ns) * _NS)
+        self._t_mag_judged_ns = t_ns
+        bg, w = ekf.bg, self._w_filt
+        gyro_norm = math.sqrt((w[0] - bg[0]) ** 2 + (w[1] - bg[1]) ** 2 + (w[2] - bg[2]) ** 2)
+        disturbed = self.mag.judge(dt, n, dip, innov, ekf.yaw_std_rad() ** 2, gyro_norm)
+        self._mag_disturbed = disturbed
+        if disturbed:
+            self._n_mag_dist += 1
+            self._mag_rejected.clear()  # a run of gated updates must be undisturbed throughout
+            if self.mag.ambiguous_rad() > 0.0 and math.isfinite(h) and \
+                    (t_ns - self._t_last_mag_upd) * _NS >= s.mag_update_interval_s:
+                # only the heading stepped: with GPS, the GPS yaw estimator arbitrates
+                # (a magnet, or a wrong yaw; never fused meanwhile)
+                self._t_last_mag_upd = t_ns
+                self._check_mag_against_gsf(t_ns, h)
+                gsf = self._gsf_heading()
+                if (gsf is not None and self._t_mag_disagree_ns is None
+                        and abs(wrap_pi(self.ekf.yaw_rad - gsf[0])) <= s.mag_gsf_max_diff_rad):
+                    # GPS says the magnetometer is right, and the state's yaw agrees with both
+                    self.mag.accept_heading()
+            return
+        if (t_ns - self._t_last_mag_upd) * _NS < s.mag_update_interval_s:
+            return
+        self._t_last_mag_upd = t_ns
+        if not math.isfinite(h):
+            return
+        self._check_mag_against_gsf(t_ns, h)
+        if self._mag_inconsistent or self._t_mag_disagree_ns is not None:
+            # disagrees with the GPS yaw estimator: not fused until it agrees again (nor
+            # while the disagreement is young: a new iron offset would pull the yaw away
+            # from the GPS estimate for the mag_inconsistent_after_s it takes to flag it)
+            return
+        if self._heading_source == "none":
+            self._reset_yaw(h, s.mag_yaw_std_rad**2)
+            self._heading_set("mag")
+            return
+        r = ekf.fuse_yaw(h, s.mag_yaw_std_rad**2, self._gate_mag)
+        if r.accepted:
+            self._mag_rejected.clear()
+            if self._heading_source != "mag":
+                self._heading_source = "mag"
+            return
+        self._n_mag_gated += 1
+        if self._mag_rejected.lasted(t_ns, s.mag_reject_reset_s):
+            # A field judged undisturbed (norm, dip and heading innovation as learned, for
+            # at least mag_min_undisturbed_s, or a new field accepted after rotating with
+            # it) that the state's yaw contradicts for this long, with no GPS yaw estimate
+            # against it: the state is wrong, not the magnetometer (a magnetometer the GPS
+            # yaw estimator contradicts is flagged above instead).
+            self._heading_lost(f"magnetometer rejected for {s.mag_reject_reset_s:g} s")
+            self._reset_yaw(h, s.mag_yaw_std_rad**2)
+            self._heading_set("mag")
+
+    def _check_mag_against_gsf(self, t_ns: int, h_mag: float) -> None:
+        """Flag the magnetometer when its heading disagrees with the GPS yaw estimator for
+        ``mag_inconsistent_after_s`` (a hard-iron offset no calibration removed, a field
+        that has the learned norm and dip but points elsewhere); clear the flag after it
+        agrees for ``mag_consistent_after_s``. When it is flagged while the state's yaw
+        follows it, the yaw is reset to the GPS estimate (``yaw reset from GPS``)."""
+        s = self.settings
+        gsf = self._gsf_heading()
+        if gsf is None:
+            self._t_mag_disagree_ns = self._t_mag_agree_ns = None
+            return
+        d = abs(wrap_pi(h_mag - gsf[0]))
+        if d > max(s.mag_gsf_max_diff_rad, s.yaw_disagree_sigma * math.sqrt(gsf[1])):
+            self._t_mag_agree_ns = None
+            if self._t_mag_disagree_ns is None:
+                self._t_mag_disagree_ns = t_ns
+            if not self._mag_inconsistent and (t_ns - self._t_mag_disagree_ns) * _NS >= s.mag_inconsistent_after_s:
+                self._mag_inconsistent = True
+                self._n_mag_inconsistent += 1
+                self._mag_rejected.clear()
+                yaw_var = self.ekf.yaw_std_rad() ** 2
+                if self._heading_source == "none" or self._yaw_disagrees(self.ekf.yaw_rad, gsf, yaw_var):
+                    self._yaw_from_gsf("magnetometer disagrees with GPS")
+                else:  # the yaw is right (GPS velocity kept it): held by GPS from now on
+                    self._heading_source = "gps_yaw"
+        else:
+            self._t_mag_disagree_ns = None
+            self._t_mag_verified_ns = t_ns
+            if self._t_mag_agree_ns is None:
+                self._t_mag_agree_ns = t_ns
+            if self._mag_inconsistent and (t_ns - self._t_mag_agree_ns) * _NS >= s.mag_consistent_after_s:
+                self._mag_inconsistent = False
+
+    def _reset_yaw(self, yaw_rad: float, var_rad2: float) -> None:
+        """Every yaw reset goes through here: the magnetometer's heading innovations move
+        with it (``MagDisturbance.shift_heading``)."""
+        ekf = self.ekf
+        if self._heading_source == "none":
+            self.mag.forget_heading()
+        else:
+            self.mag.shift_heading(wrap_pi(yaw_rad - ekf.yaw_rad))
+        ekf.reset_yaw(yaw_rad, var_rad2)
