@@ -187,7 +187,12 @@ def markdown_table(per_trial: list[tuple[str, dict]]) -> str:
             row += [f"{b:.2f}", "yes" if ok else "**no**"]
         lines.append("| " + " | ".join(row) + " |")
     means = {p: float(np.mean([r[p]["total_deg"] for _, r in per_trial if p in r])) for p in profs}
-    row = [f"**mean of {len(per_trial)}**"] + [f"{means[p]:.2f} (total)" for p in profs]
+
+    def _mean(p, k):
+        return float(np.mean([r[p][k] for _, r in per_trial if p in r]))
+
+    row = [f"**mean of {len(per_trial)}**"] + [
+        f"{means[p]:.2f} / {_mean(p, 'heading_deg'):.2f} / {_mean(p, 'inclination_deg'):.2f}" for p in profs]
     if check:
         row += [f"{means['vqf']:.2f}", "yes" if means["robust"] <= means["vqf"] else "**no**"]
     lines.append("| " + " | ".join(row) + " |")

@@ -176,8 +176,9 @@ def _add_demo_parser(sub) -> None:
     d.add_argument("--calibration", default=None, metavar="FILE",
                    help="installation calibration to apply (fusion.calibration_file), e.g. from "
                         "`companion calibrate imu --sim --out FILE` (same --seed: the same unit)")
-    d.add_argument("--fault", action="append", default=[], type=_fault, metavar="KIND@START[+DUR]",
-                   help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3: "
+    d.add_argument("--fault", action="append", default=[], type=_fault, metavar="KIND@START[+DUR][:UT]",
+                   help="inject a fault into the simulated vehicle, repeatable, e.g. gps_unplug@12+3 "
+                        "or mag_magnet@20+30:40 (a 40 uT magnet fixed to the body): "
                         f"from START s for DUR s (default {DEFAULT_FAULT_DURATION_S:g} s; bursts and "
                         f"test hooks are one-off) (kinds: {', '.join(FAULT_KINDS)})")
 

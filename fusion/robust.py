@@ -39,10 +39,9 @@ rejections the covariance keeps growing, so a small persistent offset is usually
 accepted by the gate itself before the reset triggers.)
 
 Heading: magnetometer (tilt-compensated, eq 6 iron correction + declination, as the paper)
-as a scalar yaw update with its own gate; a sample is rejected as "magnetically disturbed"
-when |m| deviates from the field strength learned at start by more than
-``mag_field_tolerance`` (relative), or the dip angle by more than
-``mag_dip_tolerance_deg``. Without a (usable) magnetometer the yaw is initialised from the
+as a scalar yaw update with its own gate, in ``fusion.mag_control`` (its own module: the
+reference field, disturbance detection after VQF with a heading-innovation test and
+hysteresis, updates and resets). Without a (usable) magnetometer the yaw is initialised from the
 GPS course once the ground speed exceeds ``course_init_min_speed_m_s`` (assumes forward
 motion, no side slip): yaw error state reset, velocity and position reset to the fix.
 Until the heading is aligned, GPS updates correct only position and velocity.
