@@ -80,6 +80,17 @@ class MagDisturbanceSettings:
     heading_ref_tau_s: float = 20.0
     heading_ref_angle_rad: float = math.radians(45.0)  # ... and by this much rotation
     heading_learn_s: float = 1.0  # a new innovation reference follows the current one this long
+    # Undisturbed again also needs the field vector (NED, |R m - B_ref|) back near the
+    # reference frozen at the onset: within this fraction of the largest departure seen
+    # during the disturbance (or readmit_min_ut). A magnet fixed to the body keeps its
+    # departure |d| at every attitude, though its heading effect comes and goes as the
+    # body turns (a 10 uT magnet: 24 deg across north, 0 along it): it is not let in at a
+    # heading where it happens to be small.
+    readmit_fraction: float = 0.5
+    # ... and the field vector's departure itself: disturbed beyond this fraction of |B|
+    # whatever the attitude (BROAD's undisturbed trials: up to 5.5 uT of 44, p99 2.2-4.4)
+    vector_tolerance: float = 0.14
+    readmit_min_ut: float = 1.5
     min_undisturbed_s: float = 0.5  # undisturbed this long before trusted again (magMinUndisturbedTime)
     new_time_s: float = 20.0  # a new consistent field, rotating, accepted after (magNewTime)
     new_min_gyro_rad_s: float = math.radians(20.0)  # ... rotating at least this fast (magNewMinGyr)
@@ -97,6 +108,7 @@ class MagStatus:
     heading_step_deg: float = 0.0  # the heading innovation minus its learned value
     undisturbed_s: float = 0.0
     candidate_s: float = 0.0  # rotation time a new field has stayed consistent
+    field_departure_ut: float = 0.0  # |R m - reference|, NED, low-passed
     disturbed_samples: int = 0
     new_fields: int = 0  # new reference fields accepted (magNewTime)
 
@@ -126,6 +138,9 @@ class MagDisturbance:
         self._step = 0.0
         self._norm_dip_ok = True
         self._h_learn_s = math.inf
+        self._vn: list[float] | None = None  # low-passed field, NED (R m)
+        self._vn_ref: list[float] | None = None  # ... its reference (follows while undisturbed)
+        self._excess_ut = 0.0  # largest |vn - vn_ref| during this disturbance
         st = self.status
         st.disturbed, st.reason, st.undisturbed_s, st.candidate_s = False, "", 0.0, 0.0
 
@@ -147,10 +162,15 @@ class MagDisturbance:
 
     def shift_heading(self, delta_rad: float) -> None:
         """The state's yaw was reset by ``delta_rad``: every heading innovation (state yaw
-        subtracted) moves by ``-delta_rad``, the field did not change."""
+        subtracted) moves by ``-delta_rad``, and the field seen in NED (``R m``) turns by
+        ``delta_rad`` about the vertical; the field did not change."""
         for v in (self.ref, self._cur, self._cand):
             if v is not None and math.isfinite(v[2]):
                 v[2] = wrap_pi(v[2] - delta_rad)
+        c, sn = math.cos(delta_rad), math.sin(delta_rad)
+        for v in (self._vn, self._vn_ref):
+            if v is not None:
+                v[0], v[1] = c * v[0] - sn * v[1], sn * v[0] + c * v[1]
 
     def forget_heading(self) -> None:
         """The state's yaw is unknown (``heading_source = "none"``): the innovation's
@@ -158,6 +178,7 @@ class MagDisturbance:
         for v in (self.ref, self._cur, self._cand):
             if v is not None:
                 v[2] = math.nan
+        self._vn = self._vn_ref = None
 
     def accept_heading(self) -> None:
         """An outside heading reference (the converged GPS yaw estimator) agrees with the
@@ -166,15 +187,20 @@ class MagDisturbance:
         if self.ref is not None and self._cur is not None and self._norm_dip_ok:
             self.ref[2] = self._cur[2]
             self._step = 0.0
+            if self._vn is not None:
+                self._vn_ref = list(self._vn)
 
     def ambiguous_rad(self) -> float:
         """The heading step while norm and dip pass (0 otherwise): a magnet or a wrong yaw."""
         return abs(self._step) if self.disturbed and self._norm_dip_ok else 0.0
 
     def judge(self, dt_s: float, norm_ut: float, dip_rad: float, innov_rad: float,
-              yaw_var_rad2: float, gyro_norm_rad_s: float) -> bool:
+              yaw_var_rad2: float, gyro_norm_rad_s: float,
+              field_ned_ut: tuple[float, float, float] | None = None) -> bool:
         """Judge one sample; returns ``disturbed``. ``innov_rad``: magnetometer heading minus
-        the state's yaw (NaN without a known heading: the heading test is skipped)."""
+        the state's yaw (NaN without a known heading: the heading test is skipped).
+        ``field_ned_ut``: the sample in NED (``R m``), for the re-admission test (None:
+        not applied)."""
         s = self.settings
         st = self.status
         ref = self.ref
@@ -200,24 +226,33 @@ class MagDisturbance:
         step = wrap_pi(cur[2] - ref[2]) if math.isfinite(cur[2]) and math.isfinite(ref[2]) else 0.0
         self._step = step
         tol_h = s.heading_tolerance_rad
+        drift = 0.0
         if self.disturbed:
-            tol_h += s.drift_sigma * math.sqrt(max(0.0, yaw_var_rad2 - self._yaw_var_at_onset))
+            drift = s.drift_sigma * math.sqrt(max(0.0, yaw_var_rad2 - self._yaw_var_at_onset))
+            tol_h += drift
         head_ok = abs(step) <= tol_h
-        if norm_ok and dip_ok and head_ok:
+        vec_ok = self._field_vector(k, field_ned_ut, drift)
+        if norm_ok and dip_ok and head_ok and vec_ok:
             self._undisturbed_s += dt_s
             if self._undisturbed_s >= s.min_undisturbed_s:
                 self.disturbed = False
                 kr = min(1.0, dt_s / s.ref_tau_s)
                 ref[0] = _lp(ref[0], cur[0], kr)
                 ref[1] = _lp(ref[1], cur[1], kr)
+                turn = gyro_norm_rad_s * dt_s
+                kh = min(1.0, dt_s / s.heading_ref_tau_s + turn / s.heading_ref_angle_rad)
                 if math.isfinite(cur[2]):
-                    turn = gyro_norm_rad_s * dt_s
-                    kh = min(1.0, dt_s / s.heading_ref_tau_s + turn / s.heading_ref_angle_rad)
                     ref[2] = wrap_pi(ref[2] + kh * wrap_pi(cur[2] - ref[2]))
+                vn, vr = self._vn, self._vn_ref
+                if vn is not None and vr is not None:
+                    for i in range(3):
+                        vr[i] += kh * (vn[i] - vr[i])
         else:
             if not self.disturbed:
                 self._yaw_var_at_onset = yaw_var_rad2
-                st.reason = "norm" if not norm_ok else "dip" if not dip_ok else "heading"
+                self._excess_ut = 0.0
+                st.reason = ("norm" if not norm_ok else "dip" if not dip_ok
+                             else "heading" if not head_ok else "vector")
             self._undisturbed_s = 0.0
             self.disturbed = True
         self._candidate(dt_s, cur, gyro_norm_rad_s)
@@ -229,6 +264,33 @@ class MagDisturbance:
         st.candidate_s = self._cand_s
         st.ref_norm_ut, st.ref_dip_deg = ref[0], math.degrees(ref[1])
         return self.disturbed
+
+    def _field_vector(self, k: float, f, drift_rad: float) -> bool:
+        """Low-pass the NED field; while disturbed, whether it is back near the reference
+        frozen at the onset (``readmit_fraction``; the yaw's drift turns the reference's
+        horizontal part by up to ``drift_rad``)."""
+        if f is None:
+            return True
+        vn = self._vn
+        if vn is None:
+            self._vn = [float(f[0]), float(f[1]), float(f[2])]
+            if self._vn_ref is None:
+                self._vn_ref = list(self._vn)
+            return True
+        for i in range(3):
+            vn[i] += k * (f[i] - vn[i])
+        vr = self._vn_ref
+        if vr is None:
+            self._vn_ref = list(vn)
+            return True
+        resid = math.sqrt((vn[0] - vr[0]) ** 2 + (vn[1] - vr[1]) ** 2 + (vn[2] - vr[2]) ** 2)
+        self.status.field_departure_ut = resid
+        s = self.settings
+        if not self.disturbed:
+            return resid <= s.vector_tolerance * self.ref[0]
+        self._excess_ut = max(self._excess_ut, resid)
+        allow = max(s.readmit_min_ut, s.readmit_fraction * self._excess_ut)
+        return resid <= allow + math.hypot(vr[0], vr[1]) * drift_rad
 
     def _candidate(self, dt_s: float, cur: list[float], gyro_norm_rad_s: float) -> None:
         """VQF's new magnetic field acceptance (module doc)."""
@@ -255,6 +317,7 @@ class MagDisturbance:
             c[2] = cur[2] if not math.isfinite(c[2]) else wrap_pi(c[2] + kh * wrap_pi(cur[2] - c[2]))
         if self.disturbed and self._cand_s >= s.new_time_s:
             self.ref = list(c)
+            self._vn_ref = None if self._vn is None else list(self._vn)
             self.disturbed = False
             self._undisturbed_s = s.min_undisturbed_s
             self._cand_s = 0.0
@@ -313,7 +376,10 @@ class MagFusion:
         self._t_mag_judged_ns = t_ns
         bg, w = ekf.bg, self._w_filt
         gyro_norm = math.sqrt((w[0] - bg[0]) ** 2 + (w[1] - bg[1]) ** 2 + (w[2] - bg[2]) ** 2)
-        disturbed = self.mag.judge(dt, n, dip, innov, ekf.yaw_std_rad() ** 2, gyro_norm)
+        f_ned = (rot[0] * m[0] + rot[1] * m[1] + rot[2] * m[2],
+                 rot[3] * m[0] + rot[4] * m[1] + rot[5] * m[2],
+                 rot[6] * m[0] + rot[7] * m[1] + rot[8] * m[2]) if known else None
+        disturbed = self.mag.judge(dt, n, dip, innov, ekf.yaw_std_rad() ** 2, gyro_norm, f_ned)
         self._mag_disturbed = disturbed
         if disturbed:
             self._n_mag_dist += 1

@@ -111,11 +111,12 @@ def _check(rows, undisturbed, gyro_alone, margin_deg):
     assert covered >= 0.95, covered
 
 
-# Known failures (issue 17 stays open): below the heading tolerance a magnet is a hard-iron
-# error the magnetometer cannot tell from its own; walking, the 5 and 10 uT magnets are let
-# in at headings where their effect is small and then followed as the body turns, and the
+# Known failures (issue 17 stays open): below the tolerances (heading 10 deg, field vector
+# 14 % of |B|, 6.2 uT) a magnet is a hard-iron error the magnetometer cannot tell from its
+# own: walking, the 5 uT magnet appears at a heading where its effect is under 10 deg and
+# is followed; a slowly rising earth-fixed field is followed before it passes them. The
 # yaw they pulled takes longer than 10 s to come back at the magnetometer's gain.
-KNOWN_FAILURES = {("tennis_court", "mag_magnet", 5), ("tennis_court", "mag_magnet", 10),
+KNOWN_FAILURES = {("tennis_court", "mag_magnet", 5),
                   ("static", "mag_structure", 5), ("tennis_court", "mag_structure", 5),
                   ("tennis_court", "mag_structure", 20)}
 
@@ -174,6 +175,29 @@ def _perpendicular_magnet(d_ut):
     """Norm, dip and heading turn of a horizontal magnet perpendicular to magnetic north."""
     h = math.hypot(B_H_UT, d_ut)
     return math.hypot(h, 42.0), math.atan2(42.0, h), math.atan2(d_ut, B_H_UT)
+
+
+def test_a_magnet_is_not_let_in_where_its_heading_effect_happens_to_be_small():
+    """A body-fixed magnet's heading effect comes and goes as the body turns (10 uT: 24 deg
+    across north, 0 along it); its departure from the reference field vector stays |d|."""
+    s = MagDisturbanceSettings()
+    det = MagDisturbance(s)
+    det.learn(B_UT, DIP)
+    ref = (B_H_UT, 0.0, 42.0)  # NED, facing north
+
+    def feed(n, innov, vec):
+        out = None
+        for _ in range(n):
+            out = det.judge(0.02, math.sqrt(sum(x * x for x in vec)), math.atan2(vec[2], math.hypot(vec[0], vec[1])),
+                            innov, 1e-4, 0.0, vec)
+        return out
+
+    assert not feed(100, 0.0, ref)
+    turn = math.atan2(10.0, B_H_UT)  # 10 uT east: 24 deg of heading
+    assert feed(10, turn, (B_H_UT, 10.0, 42.0)) and det.status.reason == "heading"
+    # the body turned: the magnet now lies along north, no heading effect, +10 uT of norm
+    assert feed(100, 0.0, (B_H_UT + 10.0, 0.0, 42.0))
+    assert not feed(100, 0.0, ref)  # the magnet gone: back
 
 
 def test_a_5_ut_magnet_across_north_is_seen_by_its_heading_not_by_norm_or_dip():
