@@ -233,3 +233,23 @@ def test_after_a_wrong_magnetometer_and_an_imu_gap_the_reported_heading_covers_i
 def test_after_a_wrong_magnetometer_and_an_imu_gap_the_heading_is_valid_again():
     _, rows = _walk_with_mag_offset_from(5.0, 45.0, t_fault_end_s=25.0, imu_gap=(18.0, 21.0))
     assert [t for t, e, sd, ok, _ in rows if ok and t >= 5.0]
+
+
+def test_at_rest_with_a_hard_iron_offset_no_yaw_is_claimed():
+    """Issue 11's note / issue 17: a vehicle at rest with an uncalibrated hard-iron offset
+    from power-on (``MAG_FAULT_HARD_IRON_UT``, up to ~55 deg of heading). Nothing at rest can
+    tell that heading from a good one: the offset is in the reference the magnetometer
+    learned, and the GPS yaw estimator needs motion. The heading stays unverified (reported
+    1-sigma >= 15 deg), never ``heading_valid``, so GPS_INPUT carries no yaw (measured:
+    error up to 38 deg, sigma 15 deg)."""
+    from mavlink_bridge.messages import CDEG_UNKNOWN, gps_input_fields
+
+    def hard_iron(v, nav):
+        v.i2c_bus.mag.fault_hard_iron_ut = np.asarray(MAG_FAULT_HARD_IRON_UT, float)
+
+    nav, probe = _run(RobustSettings(gps_latency_s=0.0), [(0.0, hard_iron)], 60.0, scenario="static")
+    assert len(probe.detail) > 400
+    assert max(e for _, e, *_ in probe.detail) > 20.0  # the offset does turn the heading
+    assert not any(ok for _, _, _, ok, _ in probe.detail)
+    assert min(sd for _, _, sd, _, _ in probe.detail) >= 15.0
+    assert gps_input_fields(nav.estimate(), 0)["yaw"] == CDEG_UNKNOWN
