@@ -195,7 +195,7 @@ RULES: list[tuple[str, str]] = [
     ("fusion.robust:RobustNavigator.on_mag", "feed"),
     ("fusion.robust:RobustNavigator.on_gps", "feed"),
     ("fusion.robust:RobustNavigator._push", "feed"),
-    ("fusion.robust:RobustNavigator._track_gps_accel", "feed"),
+    ("fusion.gps_control:GpsFusion._track_gps_accel", "feed"),
     # navigator predict
     ("fusion.robust:RobustNavigator._process_imu", "predict"),
     ("fusion.ekf:ErrorStateEkf.predict", "predict"),
@@ -204,11 +204,11 @@ RULES: list[tuple[str, str]] = [
     ("fusion.ekf:integrate_nominal", "predict"),
     # the GPS yaw estimator
     ("fusion.yaw_gsf:*", "gsf"),
-    ("fusion.robust:RobustNavigator._gsf_heading", "gsf"),
+    ("fusion.gps_control:GpsFusion._gsf_heading", "gsf"),
     ("fusion.mag_control:MagFusion._check_mag_against_gsf", "gsf"),
-    ("fusion.robust:RobustNavigator._check_yaw_against_gsf", "gsf"),
-    ("fusion.robust:RobustNavigator._yaw_from_gsf", "gsf"),
-    ("fusion.robust:RobustNavigator._gsf_restart", "gsf"),
+    ("fusion.gps_control:GpsFusion._check_yaw_against_gsf", "gsf"),
+    ("fusion.gps_control:GpsFusion._yaw_from_gsf", "gsf"),
+    ("fusion.gps_control:GpsFusion._gsf_restart", "gsf"),
     # GPS, magnetometer and gravity updates
     ("fusion.robust:RobustNavigator._aiding", "updates"),
     ("fusion.robust:RobustNavigator._lowpass_accel", "updates"),
@@ -219,7 +219,7 @@ RULES: list[tuple[str, str]] = [
     ("fusion.mag_control:MagFusion._learn_mag_ref", "updates"),
     ("fusion.mag_control:MagFusion._reset_yaw", "updates"),
     ("fusion.mag_control:MagDisturbance.*", "updates"),
-    ("fusion.robust:RobustNavigator._fuse_gps", "updates"),
+    ("fusion.gps_control:GpsFusion._fuse_gps", "updates"),
     ("fusion.ekf:ErrorStateEkf.update", "updates"),
     ("fusion.ekf:ErrorStateEkf._inject", "updates"),
     ("fusion.ekf:ErrorStateEkf.fuse_*", "updates"),

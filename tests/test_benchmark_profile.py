@@ -71,6 +71,7 @@ def test_real_functions_map_to_their_stages():
     from drivers.mpu9150 import Mpu9150Driver
     from drivers.sim.mpu9150_model import SimI2CBus
     from fusion.ekf import ErrorStateEkf
+    from fusion.gps_control import GpsFusion
     from fusion.mag_control import MagDisturbance, MagFusion
     from fusion.robust import RobustNavigator
     from fusion.yaw_gsf import YawGsf
@@ -81,7 +82,7 @@ def test_real_functions_map_to_their_stages():
         Daemon._emit: "queue",
         NavSession.on_sample: "feed", NavigatorFeed.feed: "feed", RobustNavigator.on_imu: "feed",
         RobustNavigator._process_imu: "predict", ErrorStateEkf.predict: "predict",
-        RobustNavigator._aiding: "updates", RobustNavigator._fuse_gps: "updates",
+        RobustNavigator._aiding: "updates", GpsFusion._fuse_gps: "updates",
         MagFusion._fuse_mag: "updates", MagDisturbance.judge: "updates", ErrorStateEkf.fuse_gravity: "updates",
         YawGsf.predict: "gsf", YawGsf.fuse_velocity: "gsf",
         RobustNavigator.estimate: "estimate", NavSession.estimate: "estimate",
