@@ -113,6 +113,9 @@ class MagStatus:
     new_fields: int = 0  # new reference fields accepted (magNewTime)
 
 
+MAX_SAMPLE_GAP_FRACTION = 0.2  # one sample adds at most this x min_undisturbed_s
+
+
 def _lp(x: float, y: float, k: float) -> float:
     return x + k * (y - x)
 
@@ -141,6 +144,7 @@ class MagDisturbance:
         self._vn: list[float] | None = None  # low-passed field, NED (R m)
         self._vn_ref: list[float] | None = None  # ... its reference (follows while undisturbed)
         self._excess_ut = 0.0  # largest |vn - vn_ref| during this disturbance
+        self._yaw_free = False  # the yaw is unknown: compare the vector's yaw-free parts
         st = self.status
         st.disturbed, st.reason, st.undisturbed_s, st.candidate_s = False, "", 0.0, 0.0
 
@@ -178,7 +182,11 @@ class MagDisturbance:
         for v in (self.ref, self._cur, self._cand):
             if v is not None:
                 v[2] = math.nan
-        self._vn = self._vn_ref = None
+        # the NED field's horizontal direction is relative to the yaw: until the heading is
+        # known again, the field vector is compared by its yaw-free parts (horizontal
+        # magnitude, vertical) against the reference kept; a disturbance stays one
+        self._vn = None
+        self._yaw_free = True
 
     def accept_heading(self) -> None:
         """An outside heading reference (the converged GPS yaw estimator) agrees with the
@@ -189,6 +197,13 @@ class MagDisturbance:
             self._step = 0.0
             if self._vn is not None:
                 self._vn_ref = list(self._vn)
+
+    def heading_set(self) -> None:
+        """A yaw was set while none was known (from the magnetometer, the GPS yaw estimator
+        or the course): the NED field is compared whole again against the reference kept
+        (the earth's field in NED did not change while the yaw was unknown)."""
+        self._yaw_free = False
+        self._vn = None
 
     def ambiguous_rad(self) -> float:
         """The heading step while norm and dip pass (0 otherwise): a magnet or a wrong yaw."""
@@ -232,8 +247,13 @@ class MagDisturbance:
             tol_h += drift
         head_ok = abs(step) <= tol_h
         vec_ok = self._field_vector(k, field_ned_ut, drift)
-        if norm_ok and dip_ok and head_ok and vec_ok:
-            self._undisturbed_s += dt_s
+        # a disturbance is not cleared while the yaw is unknown: the yaw-free parts of a
+        # field (horizontal magnitude, vertical) can match at some attitudes with a magnet
+        # still there, and its heading would then set the yaw
+        clearable = not (self.disturbed and self._yaw_free)
+        if norm_ok and dip_ok and head_ok and vec_ok and clearable:
+            # time with samples: a silent magnetometer (an IMU gap) is no evidence
+            self._undisturbed_s += min(dt_s, s.min_undisturbed_s * MAX_SAMPLE_GAP_FRACTION)
             if self._undisturbed_s >= s.min_undisturbed_s:
                 self.disturbed = False
                 kr = min(1.0, dt_s / s.ref_tau_s)
@@ -244,7 +264,7 @@ class MagDisturbance:
                 if math.isfinite(cur[2]):
                     ref[2] = wrap_pi(ref[2] + kh * wrap_pi(cur[2] - ref[2]))
                 vn, vr = self._vn, self._vn_ref
-                if vn is not None and vr is not None:
+                if vn is not None and vr is not None and not self._yaw_free:
                     for i in range(3):
                         vr[i] += kh * (vn[i] - vr[i])
         else:
@@ -283,7 +303,10 @@ class MagDisturbance:
         if vr is None:
             self._vn_ref = list(vn)
             return True
-        resid = math.sqrt((vn[0] - vr[0]) ** 2 + (vn[1] - vr[1]) ** 2 + (vn[2] - vr[2]) ** 2)
+        if self._yaw_free:
+            resid = math.hypot(math.hypot(vn[0], vn[1]) - math.hypot(vr[0], vr[1]), vn[2] - vr[2])
+        else:
+            resid = math.sqrt((vn[0] - vr[0]) ** 2 + (vn[1] - vr[1]) ** 2 + (vn[2] - vr[2]) ** 2)
         self.status.field_departure_ut = resid
         s = self.settings
         if not self.disturbed:
@@ -378,7 +401,7 @@ class MagFusion:
         gyro_norm = math.sqrt((w[0] - bg[0]) ** 2 + (w[1] - bg[1]) ** 2 + (w[2] - bg[2]) ** 2)
         f_ned = (rot[0] * m[0] + rot[1] * m[1] + rot[2] * m[2],
                  rot[3] * m[0] + rot[4] * m[1] + rot[5] * m[2],
-                 rot[6] * m[0] + rot[7] * m[1] + rot[8] * m[2]) if known else None
+                 rot[6] * m[0] + rot[7] * m[1] + rot[8] * m[2])
         disturbed = self.mag.judge(dt, n, dip, innov, ekf.yaw_std_rad() ** 2, gyro_norm, f_ned)
         self._mag_disturbed = disturbed
         if disturbed:
@@ -467,6 +490,7 @@ class MagFusion:
         ekf = self.ekf
         if self._heading_source == "none":
             self.mag.forget_heading()
+            self.mag.heading_set()
         else:
             self.mag.shift_heading(wrap_pi(yaw_rad - ekf.yaw_rad))
         ekf.reset_yaw(yaw_rad, var_rad2)

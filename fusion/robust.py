@@ -1018,6 +1018,7 @@ class RobustNavigator(MagFusion, GpsFusion, NavigatorCounters):
         (that reset is counted by source, ``_heading_set``)."""
         self._heading_source = "none"
         self._yaw_reset_reason = reason
+        self.mag.forget_heading()  # the field's NED direction is relative to the lost yaw
 
     def _heading_set(self, source: str) -> None:
         """A heading source set the yaw (``ekf.reset_yaw`` done by the caller). A set that

@@ -259,3 +259,50 @@ def test_a_yaw_reset_moves_the_learned_innovation():
     _feed(det, 50, B_UT, DIP, 0.0)
     det.shift_heading(math.radians(90.0))  # the state's yaw was reset by +90 deg
     assert not _feed(det, 50, B_UT, DIP, math.radians(-90.0))
+
+
+def test_a_silent_magnetometer_is_no_evidence_of_an_undisturbed_field():
+    """The first sample after an IMU gap of 3 s must not clear a disturbance by itself."""
+    det = MagDisturbance(MagDisturbanceSettings())
+    det.learn(B_UT, DIP)
+    _feed(det, 50, B_UT, DIP, 0.0)
+    assert _feed(det, 10, 0.6 * B_UT, DIP, 0.0)
+    assert det.judge(3.0, B_UT, DIP, 0.0, 1e-4, 0.0)  # one sample, 3 s later: still disturbed
+    assert not _feed(det, 50, B_UT, DIP, 0.0)
+
+
+def test_a_disturbance_is_kept_while_the_yaw_is_unknown():
+    """After an IMU gap the yaw is lost; a magnet seen before it may match the yaw-free
+    parts of the field at this attitude, and would then set a wrong yaw."""
+    s = MagDisturbanceSettings()
+    det = MagDisturbance(s)
+    det.learn(B_UT, DIP)
+    ref = (B_H_UT, 0.0, 42.0)
+    for _ in range(100):
+        det.judge(0.02, B_UT, DIP, 0.0, 1e-4, 0.0, ref)
+    magnet = (B_H_UT, 10.0, 42.0)  # 10 uT east
+    turn = math.atan2(10.0, B_H_UT)
+    n = math.sqrt(sum(x * x for x in magnet))
+    dip = math.atan2(42.0, math.hypot(magnet[0], magnet[1]))
+    for _ in range(5):
+        det.judge(0.02, n, dip, turn, 1e-4, 0.0, magnet)
+    for _ in range(20):
+        assert det.judge(0.02, n, dip, turn, 1e-4, 0.0, magnet)
+    det.forget_heading()  # the IMU gap: the yaw is unknown
+    # the body turned in the gap: the magnet (10 uT) now leaves |B_h| and the vertical as
+    # learned, only the horizontal direction differs, which no test can see without a yaw
+    m2 = (B_H_UT - 100.0 / (2 * B_H_UT), math.sqrt(100.0 - (100.0 / (2 * B_H_UT)) ** 2), 42.0)
+    assert math.hypot(m2[0], m2[1]) == pytest.approx(B_H_UT)
+    for _ in range(200):
+        assert det.judge(0.02, B_UT, DIP, math.nan, 1e-4, 0.0, m2)
+    det.heading_set()  # the GPS yaw estimator set the yaw; the magnet is gone
+    assert not _feed_vec(det, 100, ref)
+
+
+def _feed_vec(det, n, vec, innov=0.0):
+    out = None
+    norm = math.sqrt(sum(x * x for x in vec))
+    dip = math.atan2(vec[2], math.hypot(vec[0], vec[1]))
+    for _ in range(n):
+        out = det.judge(0.02, norm, dip, innov, 1e-4, 0.0, vec)
+    return out

@@ -219,20 +219,14 @@ def test_after_a_wrong_magnetometer_and_an_imu_gap_the_reported_heading_covers_i
     than 2.5 sigma or 10 deg off, and none is valid before the GPS estimate converged."""
     _, rows = _walk_with_mag_offset_from(5.0, 45.0, t_fault_end_s=25.0, imu_gap=(18.0, 21.0))
     valid = [(t, e, sd) for t, e, sd, ok, _ in rows if ok and t >= 5.0]
+    assert valid, "never valid again"
     assert all(e < 10.0 and e < 2.5 * sd for _, e, sd in valid), \
         max(valid, key=lambda r: r[1] / r[2])
     t_gsf = min(t for t, *_, g in rows if g and t >= 21.0)
-    assert not valid or min(t for t, *_ in valid) >= t_gsf
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 17, open: after the IMU gap the magnetometer's heading-innovation reference is "
-    "learned again from the still-offset field; when the offset goes, the mended field "
-    "steps away from it and stays 'disturbed' (heading), so the heading stays unverified "
-    "(honest, never valid) instead of being confirmed by the GPS yaw estimator"))
-def test_after_a_wrong_magnetometer_and_an_imu_gap_the_heading_is_valid_again():
-    _, rows = _walk_with_mag_offset_from(5.0, 45.0, t_fault_end_s=25.0, imu_gap=(18.0, 21.0))
-    assert [t for t, e, sd, ok, _ in rows if ok and t >= 5.0]
+    assert min(t for t, *_ in valid) >= t_gsf
+    # the offset was seen before the gap: its heading does not set the yaw after it
+    # (the disturbance is kept while the yaw is unknown; fusion.mag_control)
+    assert max(e for t, e, *_ in rows if 21.5 <= t < 25.0) < HEADING_OK_DEG
 
 
 def test_at_rest_with_a_hard_iron_offset_no_yaw_is_claimed():
