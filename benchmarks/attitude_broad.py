@@ -33,6 +33,7 @@ whether robust holds the acceptance bound of docs/robust.md on each trial: total
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -42,7 +43,7 @@ import time
 import numpy as np
 
 from fusion.navigator import PaperNavigator, PaperSettings
-from fusion.robust import RobustNavigator, RobustSettings
+from fusion.robust import RobustNavigator, RobustSettings, calibrated_accel_ekf
 
 S2B = np.diag([1.0, -1.0, -1.0])  # BROAD sensor (x fwd, y left, z up) -> body FRD
 _Q_ENU_NED = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])
@@ -111,12 +112,22 @@ def run_robust(t_ns: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarr
 
 def robust_settings_broad(args: argparse.Namespace) -> RobustSettings:
     """The one settings set used for every BROAD trial."""
-    return RobustSettings(
-        gps_latency_s=0.0,
+    return dataclasses.replace(
+        broad_default_settings(),
         mag_yaw_std_rad=math.radians(args.robust_mag_std_deg),
         gravity_std_m_s2=args.robust_gravity_std,
         mag_update_interval_s=args.robust_mag_interval,
     )
+
+
+def broad_default_settings() -> RobustSettings:
+    """The daemon's settings as for a calibrated installation: BROAD's accelerometers are
+    calibrated (measured: at rest, trial 14 at 166-168 s, the raw accelerometer's tilt is
+    0.2 deg from the optical truth, a horizontal bias of about 0.03 m/s^2), so the filter
+    gets the calibrated accelerometer's bias prior, as the daemon does when an installation
+    calibration with an accelerometer fit is applied (``companion.daemon.make_navigator``).
+    No GPS: no latency."""
+    return RobustSettings(gps_latency_s=0.0, ekf=calibrated_accel_ekf())
 
 
 PROFILES = ("paper", "robust", "vqf")
@@ -145,7 +156,7 @@ def evaluate_trial(path: str, profiles: tuple[str, ...] = PROFILES, robust_setti
         results["paper"]["us_per_sample"] = round((time.perf_counter() - t0) / len(t_ns) * 1e6, 1)
     if "robust" in profiles:
         t1 = time.perf_counter()
-        q_rob, nav = run_robust(t_ns, acc, gyr, mag, robust_settings or RobustSettings(gps_latency_s=0.0))
+        q_rob, nav = run_robust(t_ns, acc, gyr, mag, robust_settings or broad_default_settings())
         results["robust"] = broad_errors(frd_ned_to_sensor_enu(q_rob), q_ref, movement)
         h = nav.health
         results["robust"].update(

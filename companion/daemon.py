@@ -79,23 +79,28 @@ CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (
 CALIBRATION_METADATA = "companion.calibration"  # the installation calibration in force
 
 
-def make_navigator(cfg: Config):
+def make_navigator(cfg: Config, calibration=None):
     """The navigator of ``cfg.fusion.profile`` with the configured settings. The robust
     one says once, in the log, which navigation core runs (``fusion.core``): a warning
-    where the compiled core was not built and the Python reference stands in."""
+    where the compiled core was not built and the Python reference stands in.
+    ``calibration``: the installation calibration applied (a ``CalibrationSet``); with a
+    fitted accelerometer the filter's accelerometer-bias prior is what the fit leaves
+    (``fusion.robust.CALIBRATED_ACCEL_BIAS_STD_M_S2``) instead of the uncalibrated one."""
     f = cfg.fusion
     if f.profile == "robust":
-        from fusion.robust import RobustNavigator, RobustSettings
+        from fusion.robust import RobustNavigator, RobustSettings, calibrated_accel_ekf
 
         from companion.config import check_navigation_core
         from fusion import navcore
 
         line = check_navigation_core(cfg)  # ConfigError: "compiled" where it was not built
         (log.warning if navcore.falls_back(f.core) else log.info)(line)
+        accel_fitted = calibration is not None and getattr(calibration, "accel_rms_residual_m_s2", None) is not None
+        extra = {"ekf": calibrated_accel_ekf()} if accel_fitted else {}
         return RobustNavigator(
             RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,
                            gps_latency_s=f.gps_latency_s,
-                           heading_valid_max_std_rad=math.radians(f.heading_max_std_deg)),
+                           heading_valid_max_std_rad=math.radians(f.heading_max_std_deg), **extra),
             core=f.core,
         )
     from fusion.navigator import PaperNavigator, PaperSettings
@@ -475,7 +480,7 @@ class Daemon:
         if imu is not None:
             imu.open()
         gps = self._gps_source = self._make_gps()
-        nav = make_navigator(self.cfg)
+        nav = make_navigator(self.cfg, self.calibration)
         bridge = self._make_bridge()
         self.position_message = bridge.position_message  # the status line counts it
         rec = self._make_recorder()

@@ -337,7 +337,7 @@ def replay(
         # compared as parsed (defaults filled in): a log from before a config key existed
         # (e.g. [live]) is not "changed" because its JSON lacks the key
         report.config_changed = recorded_cfg is None or used_json != _config_json(recorded_cfg)
-        nav = make_navigator(cfg)
+        nav = make_navigator(cfg, calibration)
         feed = NavigatorFeed.for_config(
             nav, sensor_to_body_maps(mounting_matrix(cfg.imu.mounting), calibration), cfg)
         rec = McapRecorder(out_final, clock_anchor=anchor)

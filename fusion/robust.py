@@ -365,6 +365,22 @@ class RobustHealth:
     nis_zupt: float
 
 
+# The accelerometer-bias prior of a calibrated accelerometer (``companion calibrate imu``:
+# six or more poses, accepted with a bias 1-sigma <= 0.03 m/s^2): what the fit leaves is
+# mostly the temperature drift of the zero-g level, about +-35 mg for x and y over
+# -40..85 degC (PS-MPU-9150A 6.2), 0.28 mg/degC: 0.055 m/s^2 over a 20 degC swing. The
+# uncalibrated prior (EkfSettings.init_accel_bias_std_m_s2, 0.2 m/s^2) lets the tilt leak
+# into a horizontal bias that nothing without GPS observes apart from it: on BROAD
+# (calibrated IMUs) every rest moved ba_h through the ZARU/ZUPT cross-covariances (trial
+# 14: 0.15 m/s^2, 0.9 deg of tilt at rest where the raw accelerometer is 0.2 deg off).
+CALIBRATED_ACCEL_BIAS_STD_M_S2 = 0.05
+
+
+def calibrated_accel_ekf(base: EkfSettings | None = None) -> EkfSettings:
+    """``base`` (default ``EkfSettings()``) with the calibrated accelerometer's bias prior."""
+    return dataclasses.replace(base or EkfSettings(), init_accel_bias_std_m_s2=CALIBRATED_ACCEL_BIAS_STD_M_S2)
+
+
 class _Persistence:
     """How long a condition (an aiding rejected, two estimates disagreeing) has held
     without a break: each recovery trigger of the reset policy ("rejected for too long")

@@ -2,6 +2,7 @@
 sensor; it must equal applying CalibrationSet's corrections, then the mounting rotation."""
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -85,3 +86,25 @@ def test_demo_calibration_file_must_exist(tmp_path):
     r = subprocess.run(demo_cmd(tmp_path, 1) + ["--calibration", str(tmp_path / "none.json")],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--calibration" in r.stderr
+
+
+def test_a_fitted_accelerometer_gives_the_filter_the_calibrated_bias_prior():
+    """fusion.robust.CALIBRATED_ACCEL_BIAS_STD_M_S2 (docs/robust.md "Tilt"): with an
+    accelerometer fit in the applied calibration the prior is what the fit leaves (the
+    zero-g temperature drift), without one the uncalibrated prior."""
+    from companion.config import Config
+    from companion.daemon import make_navigator
+    from fusion.calibration_fit import CalibrationSet
+    from fusion.ekf import EkfSettings
+    from fusion.robust import CALIBRATED_ACCEL_BIAS_STD_M_S2
+
+    cfg = Config()
+    uncal = EkfSettings().init_accel_bias_std_m_s2
+    assert make_navigator(cfg).settings.ekf.init_accel_bias_std_m_s2 == uncal
+    gyro_only = CalibrationSet(created_utc="2026-12-20T00:00:00Z", gyro_bias_rad_s=(0.01, 0.0, 0.0))
+    assert make_navigator(cfg, gyro_only).settings.ekf.init_accel_bias_std_m_s2 == uncal
+    fitted = CalibrationSet(created_utc="2026-12-20T00:00:00Z", accel_bias_m_s2=(0.1, -0.2, 0.05),
+                            accel_rms_residual_m_s2=0.01, accel_poses=6)
+    nav = make_navigator(cfg, fitted)
+    assert nav.settings.ekf.init_accel_bias_std_m_s2 == CALIBRATED_ACCEL_BIAS_STD_M_S2 < uncal
+    assert math.sqrt(nav.covariance()[12, 12]) == pytest.approx(CALIBRATED_ACCEL_BIAS_STD_M_S2)
