@@ -28,10 +28,14 @@ magnetometer can see of ``d``:
   field keeps that difference while the body turns (the gyro turns the state's yaw by
   what the field turns in the body frame); a new field, or a body-fixed magnet, steps it.
 
-A field is *disturbed* at once when the (low-passed, ``magCurrentTau``) norm, dip or
-heading innovation leaves its tolerance, and undisturbed again only after all three have
-stayed inside for ``mag_min_undisturbed_s`` (``magMinUndisturbedTime``): a magnet that
-swings the field through 20-64 uT has samples that pass, but never for that long. While
+A field is *disturbed* at once when the (low-passed, ``magCurrentTau``) norm, dip,
+heading innovation or field vector in NED (``|R m - B_ref|``) leaves its tolerance, and
+undisturbed again only after all of them have stayed inside for ``mag_min_undisturbed_s``
+(``magMinUndisturbedTime``), with the field vector back near the reference frozen at the
+onset: a magnet that swings the field through 20-64 uT has samples that pass, but never
+for that long, and a body-fixed magnet keeps its departure at every attitude. While the
+yaw is unknown (after an IMU gap) the vector is compared by its yaw-free parts and a
+disturbance is not cleared. While
 disturbed, the reference is frozen, the heading runs on the gyro alone (its variance
 grows with the filter's gyro noise and bias uncertainty), and no rule may reset the yaw
 to the magnetometer. The heading tolerance grows by ``mag_drift_sigma`` times the yaw
@@ -74,22 +78,21 @@ class MagDisturbanceSettings:
     heading_tolerance_rad: float = math.radians(10.0)  # heading innovation step (no VQF analogue)
     current_tau_s: float = 0.05  # low-pass of the current norm, dip, innovation (magCurrentTau)
     ref_tau_s: float = 20.0  # the reference follows an undisturbed field this slowly (magRefTau)
-    # the heading innovation's reference follows faster: a magnetometer's own heading error
-    # changes with the orientation (up to 17 deg on BROAD's undisturbed slow rotations);
-    # only a step faster than this is a new field
+    # The heading innovation's and the field vector's references also forget with rotation:
+    # a magnetometer's own heading error changes with the orientation (up to 17 deg on
+    # BROAD's undisturbed slow rotations against a reference that forgets by time only).
     heading_ref_tau_s: float = 20.0
     heading_ref_angle_rad: float = math.radians(45.0)  # ... and by this much rotation
     heading_learn_s: float = 1.0  # a new innovation reference follows the current one this long
-    # Undisturbed again also needs the field vector (NED, |R m - B_ref|) back near the
-    # reference frozen at the onset: within this fraction of the largest departure seen
-    # during the disturbance (or readmit_min_ut). A magnet fixed to the body keeps its
-    # departure |d| at every attitude, though its heading effect comes and goes as the
-    # body turns (a 10 uT magnet: 24 deg across north, 0 along it): it is not let in at a
-    # heading where it happens to be small.
-    readmit_fraction: float = 0.5
-    # ... and the field vector's departure itself: disturbed beyond this fraction of |B|
-    # whatever the attitude (BROAD's undisturbed trials: up to 5.5 uT of 44, p99 2.2-4.4)
+    # The field vector (NED, |R m - B_ref|, low-passed): disturbed beyond this fraction of
+    # |B| whatever the attitude (BROAD's undisturbed trials: up to 5.5 uT of 44, p99 2.2-4.4)
     vector_tolerance: float = 0.14
+    # Undisturbed again also needs the field vector back near the reference frozen at the
+    # onset: within this fraction of the largest departure seen during the disturbance (or
+    # readmit_min_ut). A magnet fixed to the body keeps its departure |d| at every attitude,
+    # though its heading effect comes and goes as the body turns (10 uT: 24 deg across
+    # north, 0 along it): it is not let in at a heading where it happens to be small.
+    readmit_fraction: float = 0.5
     readmit_min_ut: float = 1.5
     min_undisturbed_s: float = 0.5  # undisturbed this long before trusted again (magMinUndisturbedTime)
     new_time_s: float = 20.0  # a new consistent field, rotating, accepted after (magNewTime)
@@ -102,7 +105,7 @@ class MagStatus:
     """The magnetometer's status record (PX4 EKF2's per-aid-source ``estimator_aid_source``)."""
 
     disturbed: bool = False
-    reason: str = ""  # "norm" | "dip" | "heading" | "" (the first test that failed)
+    reason: str = ""  # "norm" | "dip" | "heading" | "vector" | "" (the first test that failed)
     ref_norm_ut: float = math.nan
     ref_dip_deg: float = math.nan
     heading_step_deg: float = 0.0  # the heading innovation minus its learned value
