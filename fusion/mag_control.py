@@ -63,6 +63,13 @@ import numpy as np
 
 from .ekf import rotmat_from_quat
 from .frames import quat_to_euler, wrap_pi
+
+_TAU = 2.0 * math.pi
+
+
+def _wrap(a: float) -> float:
+    """``wrap_pi`` for the per-sample hot path (C ``remainder``: [-pi, pi])."""
+    return math.remainder(a, _TAU)
 from .heading import true_heading_rad
 
 _NS = 1e-9
@@ -213,12 +220,13 @@ class MagDisturbance:
         return abs(self._step) if self.disturbed and self._norm_dip_ok else 0.0
 
     def judge(self, dt_s: float, norm_ut: float, dip_rad: float, innov_rad: float,
-              yaw_var_rad2: float, gyro_norm_rad_s: float,
+              yaw_var_rad2, gyro_norm_rad_s: float,
               field_ned_ut: tuple[float, float, float] | None = None) -> bool:
         """Judge one sample; returns ``disturbed``. ``innov_rad``: magnetometer heading minus
         the state's yaw (NaN without a known heading: the heading test is skipped).
-        ``field_ned_ut``: the sample in NED (``R m``), for the re-admission test (None:
-        not applied)."""
+        ``yaw_var_rad2``: the state's yaw variance, or a function returning it (asked only
+        while disturbed: its cost is the covariance's). ``field_ned_ut``: the sample in NED
+        (``R m``), for the field-vector tests (None: not applied)."""
         s = self.settings
         st = self.status
         ref = self.ref
@@ -231,7 +239,7 @@ class MagDisturbance:
         else:
             cur[0] = _lp(cur[0], norm_ut, k)
             cur[1] = _lp(cur[1], dip_rad, k)
-            cur[2] = wrap_pi(cur[2] + k * wrap_pi(innov_rad - cur[2]))
+            cur[2] = _wrap(cur[2] + k * _wrap(innov_rad - cur[2]))
         if math.isfinite(cur[2]) and not math.isfinite(ref[2]) and not self.disturbed:
             ref[2] = cur[2]  # first sample with a known heading: the innovation's reference,
             self._h_learn_s = 0.0  # which follows the low-passed innovation for a while
@@ -241,11 +249,13 @@ class MagDisturbance:
         norm_ok = abs(cur[0] - ref[0]) <= s.field_tolerance * ref[0]
         dip_ok = abs(cur[1] - ref[1]) <= s.dip_tolerance_rad
         self._norm_dip_ok = norm_ok and dip_ok
-        step = wrap_pi(cur[2] - ref[2]) if math.isfinite(cur[2]) and math.isfinite(ref[2]) else 0.0
+        step = _wrap(cur[2] - ref[2]) if math.isfinite(cur[2]) and math.isfinite(ref[2]) else 0.0
         self._step = step
         tol_h = s.heading_tolerance_rad
         drift = 0.0
         if self.disturbed:
+            if callable(yaw_var_rad2):
+                yaw_var_rad2 = yaw_var_rad2()
             drift = s.drift_sigma * math.sqrt(max(0.0, yaw_var_rad2 - self._yaw_var_at_onset))
             tol_h += drift
         head_ok = abs(step) <= tol_h
@@ -265,14 +275,14 @@ class MagDisturbance:
                 turn = gyro_norm_rad_s * dt_s
                 kh = min(1.0, dt_s / s.heading_ref_tau_s + turn / s.heading_ref_angle_rad)
                 if math.isfinite(cur[2]):
-                    ref[2] = wrap_pi(ref[2] + kh * wrap_pi(cur[2] - ref[2]))
+                    ref[2] = _wrap(ref[2] + kh * _wrap(cur[2] - ref[2]))
                 vn, vr = self._vn, self._vn_ref
                 if vn is not None and vr is not None and not self._yaw_free:
                     for i in range(3):
                         vr[i] += kh * (vn[i] - vr[i])
         else:
             if not self.disturbed:
-                self._yaw_var_at_onset = yaw_var_rad2
+                self._yaw_var_at_onset = yaw_var_rad2() if callable(yaw_var_rad2) else yaw_var_rad2
                 self._excess_ut = 0.0
                 st.reason = ("norm" if not norm_ok else "dip" if not dip_ok
                              else "heading" if not head_ok else "vector")
@@ -327,7 +337,7 @@ class MagDisturbance:
             and abs(cur[0] - c[0]) <= s.field_tolerance * c[0]
             and abs(cur[1] - c[1]) <= s.dip_tolerance_rad
             and (not (math.isfinite(cur[2]) and math.isfinite(c[2]))
-                 or abs(wrap_pi(cur[2] - c[2])) <= s.heading_tolerance_rad)
+                 or abs(_wrap(cur[2] - c[2])) <= s.heading_tolerance_rad)
         )
         if not consistent:
             self._cand = list(cur)
@@ -340,7 +350,7 @@ class MagDisturbance:
         c[1] = _lp(c[1], cur[1], kr)
         if math.isfinite(cur[2]):
             kh = min(1.0, dt_s / s.heading_ref_tau_s + gyro_norm_rad_s * dt_s / s.heading_ref_angle_rad)
-            c[2] = cur[2] if not math.isfinite(c[2]) else wrap_pi(c[2] + kh * wrap_pi(cur[2] - c[2]))
+            c[2] = cur[2] if not math.isfinite(c[2]) else _wrap(c[2] + kh * _wrap(cur[2] - c[2]))
         if self.disturbed and self._cand_s >= s.new_time_s:
             self.ref = list(c)
             self._vn_ref = None if self._vn is None else list(self._vn)
@@ -353,10 +363,11 @@ class MagDisturbance:
 def field_norm_dip(m, rot) -> tuple[float, float]:
     """(|m|, dip) of body-frame field ``m`` with the body-to-NED rotation ``rot`` (row-major
     9-tuple): the dip is the angle below the horizontal, ``asin(m . down_body / |m|)``."""
-    n = math.sqrt(float(m[0]) ** 2 + float(m[1]) ** 2 + float(m[2]) ** 2)
+    m0, m1, m2 = float(m[0]), float(m[1]), float(m[2])
+    n = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
     if n <= 0.0:
         return 0.0, 0.0
-    return n, math.asin(max(-1.0, min(1.0, (m[0] * rot[6] + m[1] * rot[7] + m[2] * rot[8]) / n)))
+    return n, math.asin(max(-1.0, min(1.0, (m0 * rot[6] + m1 * rot[7] + m2 * rot[8]) / n)))
 
 
 class MagFusion:
@@ -391,21 +402,22 @@ class MagFusion:
                 self._mag_ref_acc = []
             return
         rot = rotmat_from_quat(*ekf.q)
-        n, dip = field_norm_dip(m, rot)
+        mx, my, mz = m.tolist() if isinstance(m, np.ndarray) else (float(m[0]), float(m[1]), float(m[2]))
+        n, dip = field_norm_dip((mx, my, mz), rot)
         if n <= 0:
             return
-        roll, pitch, yaw = quat_to_euler(np.array(ekf.q))
+        roll, pitch, yaw = quat_to_euler(ekf.q)
         h = true_heading_rad(m, roll, pitch, s.declination_deg, s.quadrant)
         known = self._heading_source != "none" and math.isfinite(h)
-        innov = wrap_pi(h - yaw) if known else math.nan
+        innov = _wrap(h - yaw) if known else math.nan
         dt = 0.0 if self._t_mag_judged_ns is None else max(0.0, (t_ns - self._t_mag_judged_ns) * _NS)
         self._t_mag_judged_ns = t_ns
         bg, w = ekf.bg, self._w_filt
         gyro_norm = math.sqrt((w[0] - bg[0]) ** 2 + (w[1] - bg[1]) ** 2 + (w[2] - bg[2]) ** 2)
-        f_ned = (rot[0] * m[0] + rot[1] * m[1] + rot[2] * m[2],
-                 rot[3] * m[0] + rot[4] * m[1] + rot[5] * m[2],
-                 rot[6] * m[0] + rot[7] * m[1] + rot[8] * m[2])
-        disturbed = self.mag.judge(dt, n, dip, innov, ekf.yaw_std_rad() ** 2, gyro_norm, f_ned)
+        f_ned = (rot[0] * mx + rot[1] * my + rot[2] * mz,
+                 rot[3] * mx + rot[4] * my + rot[5] * mz,
+                 rot[6] * mx + rot[7] * my + rot[8] * mz)
+        disturbed = self.mag.judge(dt, n, dip, innov, lambda: ekf.yaw_std_rad() ** 2, gyro_norm, f_ned)
         self._mag_disturbed = disturbed
         if disturbed:
             self._n_mag_dist += 1
