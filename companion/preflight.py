@@ -12,7 +12,8 @@ worth knowing), ``FAIL`` (the run would not work: exit 2) or ``--`` (not used):
   fixed rate that gives only noise, the other rates are tried to say which one works.
 - ``mavlink.endpoints[i]``: each endpoint opens as the run would open it: listening
   sockets bind, host names resolve, serial devices open (a failure is ``FAIL``); a TCP
-  server that refuses now is ``warn`` (the run retries it).
+  server that refuses now is ``warn`` (the run retries it). With the ardupilot profile an
+  open endpoint's row also says which ``GPS1_DELAY_MS`` matches it (``mavlink_bridge.lag``).
 - ``log.dir``: created if missing and writable (a file is written and removed), with its
   free space (``warn`` below ``LOG_MIN_FREE_BYTES``).
 - ``fusion.calibration_file``: loads as the daemon loads it (``""``: not used).
@@ -328,7 +329,7 @@ class Preflight:
                     does = {"udpout": "sends to", "udpin": "listening on", "tcpin": "listening on",
                             "tcp": "connected to", "serial": "open:"}[ep.kind]
                     where = ep.url if ep.kind == "serial" else ep.address
-                    self._add(OK, key, f"{ep.name}: {does} {where}")
+                    self._add(OK, key, f"{ep.name}: {does} {where}{self.autopilot_lag(ep)}")
                 elif ep.problem_kind == "connect":
                     self._add(WARN, key, f"{ep.name}: {ep.problem} (nobody listening now: the run retries)")
                 elif ep.problem is not None:
@@ -338,6 +339,17 @@ class Preflight:
         finally:
             for ep in eps:
                 ep.close()
+
+    def autopilot_lag(self, ep) -> str:
+        """The ardupilot profile: the ``GPS1_DELAY_MS`` that matches endpoint ``ep`` (a
+        ``MavlinkEndpoint``), as a clause for its row ("" for the other profiles)."""
+        from mavlink_bridge.lag import gps_delay_text
+
+        m = self.cfg.mavlink
+        if m.profile != "ardupilot":
+            return ""
+        baud = ep.baud if ep.kind == "serial" else None
+        return "; " + gps_delay_text(baud, signed=bool(m.signing_key))
 
     # -- log -----------------------------------------------------------------------------
     def check_log_dir(self) -> None:

@@ -413,6 +413,11 @@ class MavlinkEndpoint:
         """HOST:PORT or the serial device, as configured."""
         return self._address
 
+    @property
+    def baud(self) -> int | None:
+        """A serial endpoint's rate (None for network links)."""
+        return self._baud
+
     def _open_failed(self, exc: BaseException | str, kind: str | None = None) -> None:
         self.stats.open_errors += 1
         self.last_error = exc if isinstance(exc, str) else f"{type(exc).__name__}: {exc}"

@@ -82,6 +82,7 @@ def test_sim_everything_ok(tmp_path):
     assert item(r, "imu.bus") == "ok    imu.bus: simulated I2C bus: MPU-9150 WHO_AM_I 0x68 at 0x68; 100 Hz"
     assert item(r, "gps.port").startswith("ok    gps.port: simulated receiver at 9600 baud: NMEA (")
     assert item(r, "mavlink.endpoints[0]").startswith("ok    mavlink.endpoints[0]: udpout:127.0.0.1:")
+    assert "set ArduPilot's GPS1_DELAY_MS = 3 and reboot" in item(r, "mavlink.endpoints[0]")
     assert item(r, "log.dir") .startswith(f"ok    log.dir: {tmp_path / 'logs'} does not exist yet; {tmp_path} is writable")
     assert "GiB free" in item(r, "log.dir")
     assert not (tmp_path / "logs").exists()  # the check creates nothing
