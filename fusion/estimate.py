@@ -45,6 +45,15 @@ class NavEstimate:
         return float((n * n + e * e) ** 0.5)
 
     @property
+    def h_acc_axis_m(self) -> float:
+        """The larger of the north and east 1-sigma: the per-axis horizontal accuracy that
+        PX4's EKF2 takes ``eph`` to be (``pos_var = sq(max(eph, noise))`` on each axis,
+        aux_global_position.cpp; the GPS path alike). ``h_acc_m`` is the radial figure
+        (sqrt of the sum), about sqrt(2) x this for equal axes."""
+        n, e, _ = self.pos_std_ned_m
+        return float(max(n, e))
+
+    @property
     def v_acc_m(self) -> float:
         return float(self.pos_std_ned_m[2])
 

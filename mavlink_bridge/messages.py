@@ -415,7 +415,9 @@ def hil_gps_fields(est: NavEstimate, gps_id: int = 0) -> dict:
     Follows PX4 ``src/modules/mavlink/mavlink_receiver.cpp`` ``handle_message_hil_gps``:
     it reads ``eph``/``epv`` as centimetres of accuracy (``gps.eph = hil_gps.eph * 1e-2f;
     // cm -> m``), *not* as the HDOP*100 that common.xml documents, so they carry the
-    filter's 1-sigma ``h_acc``/``v_acc`` in cm (UINT16_MAX when unknown); ``vel`` cm/s ground
+    filter's 1-sigma in cm (UINT16_MAX when unknown): ``eph`` the per-axis horizontal one
+    (``NavEstimate.h_acc_axis_m``: EKF2 uses eph as the variance of each of north and
+    east), ``epv`` the vertical; ``vel`` cm/s ground
     speed, ``vn/ve/vd`` cm/s, ``cog`` cdeg 0..35999 (UINT16_MAX unknown, which PX4 maps to
     NaN), ``alt`` mm MSL, ``satellites_visible`` (PX4: ``satellites_used``). PX4 takes the
     message only from the autopilot's own system id: the endpoint's source_system must be
@@ -432,7 +434,7 @@ def hil_gps_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         "lat": deg_to_deg_e7(lat),
         "lon": deg_to_deg_e7(lon),
         "alt": round_half_away(alt * MM_PER_M),
-        "eph": _u16_or_unknown(est.h_acc_m, CM_PER_M),
+        "eph": _u16_or_unknown(est.h_acc_axis_m, CM_PER_M),
         "epv": _u16_or_unknown(v_acc, CM_PER_M),
         "vel": _ground_speed_cm_s(vn, ve, fix_type),
         "vn": _cm_s_int16(vn),
@@ -452,7 +454,10 @@ def global_position_sensor_fields(
 
     ``source`` ESTIMATOR (a fused GPS/INS solution), ``flags`` UNHEALTHY when the estimate
     cannot vouch for a 3D fix (dead reckoning). ``alt_ellipsoid`` NaN (the estimate carries
-    MSL only), ``eph``/``epv`` 1-sigma m (NaN unknown). ``processing_time`` is the age of the
+    MSL only; PX4's aux global position source does not use altitude at all,
+    aux_global_position.cpp), ``eph`` the per-axis horizontal 1-sigma m
+    (``h_acc_axis_m``: EKF2's ``pos_var = sq(max(eph, EKF2_AGP_NOISE))`` on each axis),
+    ``epv`` vertical 1-sigma m (NaN unknown). ``processing_time`` is the age of the
     estimate at transmission (the bridge passes it); ``time_usec`` the estimate's UTC plus it.
     """
     if not 0 <= sensor_id <= 255:
@@ -461,7 +466,7 @@ def global_position_sensor_fields(
     fix_type = _fix_type(est)
     processing_time_us = min(max(int(processing_time_us), 0), UINT32_MAX)
     t_us = _time_usec(est)
-    h_acc = est.h_acc_m
+    h_acc = est.h_acc_axis_m
     v_acc = est.v_acc_m
     return {
         "target_system": 0,

@@ -35,7 +35,7 @@ def test_hil_gps_every_field():
     assert f == {
         "time_usec": int(T0.timestamp()) * 1_000_000 + 250_000,
         "fix_type": 3, "lat": -338567844, "lon": 1512152967, "alt": 12250,
-        "eph": 150,  # h_acc = hypot(0.9, 1.2) = 1.5 m -> cm (PX4: eph * 1e-2 = m)
+        "eph": 120,  # per axis: max(0.9, 1.2) m -> cm (PX4: eph * 1e-2 = m, each axis's sigma)
         "epv": 200, "vel": 500, "vn": 300, "ve": 400, "vd": -50,
         "cog": 5313,  # atan2(4, 3) = 53.13 deg
         "satellites_visible": 12, "id": 1, "yaw": 13500,
@@ -62,7 +62,7 @@ def test_global_position_sensor_fields():
     assert f["id"] == 2 and f["source"] == 6 and f["flags"] == 0
     assert (f["lat"], f["lon"], f["alt"]) == (-338567844, 1512152967, 12.25)
     assert math.isnan(f["alt_ellipsoid"])
-    assert f["eph"] == pytest.approx(1.5) and f["epv"] == 2.0
+    assert f["eph"] == pytest.approx(1.2) and f["epv"] == 2.0  # per-axis sigma, as EKF2 reads it
     assert f["processing_time"] == 1500
     assert f["time_usec"] == int(T0.timestamp()) * 1_000_000 + 250_000 + 1500
     f = global_position_sensor_fields(make_est(fix_type=1, dead_reckoning=True))
