@@ -383,8 +383,7 @@ class MagFusion:
                 norms.append(n)
                 dips.append(dip)
         if norms:
-            self._mag_ref = (float(np.mean(norms)), float(np.mean(dips)))
-            self.mag.learn(*self._mag_ref)
+            self.mag.learn(float(np.mean(norms)), float(np.mean(dips)))
 
     def _fuse_mag(self, t_ns: int, m: np.ndarray) -> None:
         s = self.settings
@@ -395,7 +394,7 @@ class MagFusion:
         if self._att_needs_init:
             return
         ekf = self.ekf
-        if self._mag_ref is None:
+        if not self.mag.learned:
             self._mag_ref_acc.append(m)
             if len(self._mag_ref_acc) >= s.mag_learn_samples:
                 self._learn_mag_ref(self._mag_ref_acc)

@@ -516,7 +516,6 @@ class RobustNavigator(MagFusion, GpsFusion, NavigatorCounters):
         self._mag_cal_sum = np.zeros(3)
         self._mag_cal_n = 0
         self._mag_ref_acc: list = []
-        self._mag_ref: tuple[float, float] | None = None  # (|m| uT, dip rad) learned at start
         self.mag = MagDisturbance(s.mag_disturbance())  # reference field, disturbance state
         self._t_mag_judged_ns: int | None = None
         self._t_mag_in_ns: int | None = None
