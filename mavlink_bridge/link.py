@@ -688,6 +688,10 @@ _PROFILE_MESSAGES: dict[str, tuple[tuple[str, str | None, float], ...]] = {
 }
 
 # Health events the daemon reports (bridge.health_event(key)): text, severity.
+# px4 profile: STATUSTEXT carries the autopilot's system id (with component 191), so a
+# ground station's message view would show it as the autopilot's words; the text names
+# its origin (issue 18)
+PX4_TEXT_PREFIX = "companion: "
 HEALTH_TEXTS: dict[str, tuple[str, int]] = {
     "gps_lost": ("GPS lost", MavSeverity.WARNING),
     "gps_regained": ("GPS regained", MavSeverity.INFO),
@@ -990,6 +994,10 @@ class MavlinkBridge:
         of a condition that lasts); the same text already queued is always dropped. The
         queue keeps the newest 16.
         """
+        if self.profile == "px4":
+            # sent with the autopilot's system id (HIL_GPS needs it): a ground station
+            # shows it as the autopilot's words unless the text says whose it is
+            text = PX4_TEXT_PREFIX + text
         fields = statustext_fields(text, severity)
         key = _text_key(fields)
         now = t_mono_ns if t_mono_ns is not None else self._last_tick_ns
@@ -1020,7 +1028,10 @@ class MavlinkBridge:
         queued = self.statustext(text, severity, t_mono_ns, repeat=repeat)
         other = _OPPOSITE_EVENTS.get(event)
         if queued and other is not None:
-            self._text_seen.pop(_text_key(statustext_fields(*HEALTH_TEXTS[other])), None)
+            other_text, other_sev = HEALTH_TEXTS[other]
+            if self.profile == "px4":
+                other_text = PX4_TEXT_PREFIX + other_text
+            self._text_seen.pop(_text_key(statustext_fields(other_text, other_sev)), None)
         return queued
 
     def _due_statustext(self, t_mono_ns: int) -> dict | None:

@@ -368,3 +368,22 @@ def test_bad_profile_and_system_id_rejected():
         MavlinkBridge([], profile="inav")
     with pytest.raises(ValueError):
         MavlinkBridge([], system_id=0)
+
+
+def test_px4_statustext_says_it_comes_from_the_companion(peer):
+    """px4 profile: STATUSTEXT goes out with the autopilot's system id (HIL_GPS needs it),
+    so its text names the companion; the ardupilot profile is unchanged. Lost/regained
+    re-arming works with the prefix too; the listener receives the prefixed text."""
+    from mavlink_bridge.link import PX4_TEXT_PREFIX
+
+    sent, got = {}, {}
+    for name in ("px4", "ardupilot"):
+        rx, bridge = peer(profile=name, system_id=1, heartbeat_rate_hz=0.001)
+        texts = []
+        for i, event in enumerate(("gps_lost", "gps_regained", "gps_lost")):
+            assert bridge.health_event(event, t_mono_ns=i * 500 * MS)
+            texts += [f["text"] for n, f in bridge.tick(i * 500 * MS, None, i * 500) if n == "STATUSTEXT"]
+        sent[name] = texts
+        got[name] = [m.text for m in drain(rx, timeout_s=0.3) if m.get_type() == "STATUSTEXT"]
+    assert sent["ardupilot"] == got["ardupilot"] == ["GPS lost", "GPS regained", "GPS lost"]
+    assert sent["px4"] == got["px4"] == [PX4_TEXT_PREFIX + t for t in sent["ardupilot"]]
