@@ -95,7 +95,7 @@ def make_navigator(cfg: Config, calibration=None):
 
         line = check_navigation_core(cfg)  # ConfigError: "compiled" where it was not built
         (log.warning if navcore.falls_back(f.core) else log.info)(line)
-        accel_fitted = calibration is not None and getattr(calibration, "accel_rms_residual_m_s2", None) is not None
+        accel_fitted = calibration is not None and calibration.accel_rms_residual_m_s2 is not None
         extra = {"ekf": calibrated_accel_ekf()} if accel_fitted else {}
         return RobustNavigator(
             RobustSettings(calibration_s=f.calibration_s, declination_deg=f.declination_deg,

@@ -215,7 +215,7 @@ class GpsFusion:
             self._yaw_disagrees_gsf.clear()
             return
         if self._heading_source == "none":
-            if s.use_mag and not self._mag_inconsistent and self.mag.learned and not self._mag_disturbed:
+            if s.use_mag and not self._mag_inconsistent and self.mag.learned and not self.mag.disturbed:
                 return  # the magnetometer sets it at its next sample
             self._yaw_from_gsf("no heading")
             return

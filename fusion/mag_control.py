@@ -130,6 +130,24 @@ def _lp(x: float, y: float, k: float) -> float:
     return x + k * (y - x)
 
 
+def _follow(v: list[float], cur: list[float], dt_s: float, gyro_norm_rad_s: float,
+            s: "MagDisturbanceSettings", adopt_heading: bool) -> float:
+    """Move a [norm, dip, innovation] reference ``v`` toward ``cur``: norm and dip at
+    ``ref_tau_s``, the innovation also by rotation (``heading_ref_angle_rad``); an unknown
+    innovation takes ``cur``'s when ``adopt_heading``. Returns that heading rate (the
+    field vector's reference follows at it too)."""
+    kr = min(1.0, dt_s / s.ref_tau_s)
+    v[0] = _lp(v[0], cur[0], kr)
+    v[1] = _lp(v[1], cur[1], kr)
+    kh = min(1.0, dt_s / s.heading_ref_tau_s + gyro_norm_rad_s * dt_s / s.heading_ref_angle_rad)
+    if math.isfinite(cur[2]):
+        if math.isfinite(v[2]):
+            v[2] = _wrap(v[2] + kh * _wrap(cur[2] - v[2]))
+        elif adopt_heading:
+            v[2] = cur[2]
+    return kh
+
+
 class MagDisturbance:
     """Reference field and disturbance state (module doc). Pure: feed ``judge`` the
     sample's norm, dip and heading innovation with its time step."""
@@ -269,13 +287,7 @@ class MagDisturbance:
             self._undisturbed_s += min(dt_s, s.min_undisturbed_s * MAX_SAMPLE_GAP_FRACTION)
             if self._undisturbed_s >= s.min_undisturbed_s:
                 self.disturbed = False
-                kr = min(1.0, dt_s / s.ref_tau_s)
-                ref[0] = _lp(ref[0], cur[0], kr)
-                ref[1] = _lp(ref[1], cur[1], kr)
-                turn = gyro_norm_rad_s * dt_s
-                kh = min(1.0, dt_s / s.heading_ref_tau_s + turn / s.heading_ref_angle_rad)
-                if math.isfinite(cur[2]):
-                    ref[2] = _wrap(ref[2] + kh * _wrap(cur[2] - ref[2]))
+                kh = _follow(ref, cur, dt_s, gyro_norm_rad_s, s, adopt_heading=False)
                 vn, vr = self._vn, self._vn_ref
                 if vn is not None and vr is not None and not self._yaw_free:
                     for i in range(3):
@@ -345,12 +357,7 @@ class MagDisturbance:
             return
         if gyro_norm_rad_s >= s.new_min_gyro_rad_s:
             self._cand_s += dt_s
-        kr = min(1.0, dt_s / s.ref_tau_s)
-        c[0] = _lp(c[0], cur[0], kr)
-        c[1] = _lp(c[1], cur[1], kr)
-        if math.isfinite(cur[2]):
-            kh = min(1.0, dt_s / s.heading_ref_tau_s + gyro_norm_rad_s * dt_s / s.heading_ref_angle_rad)
-            c[2] = cur[2] if not math.isfinite(c[2]) else _wrap(c[2] + kh * _wrap(cur[2] - c[2]))
+        _follow(c, cur, dt_s, gyro_norm_rad_s, s, adopt_heading=True)
         if self.disturbed and self._cand_s >= s.new_time_s:
             self.ref = list(c)
             self._vn_ref = None if self._vn is None else list(self._vn)
@@ -417,9 +424,7 @@ class MagFusion:
                  rot[3] * mx + rot[4] * my + rot[5] * mz,
                  rot[6] * mx + rot[7] * my + rot[8] * mz)
         disturbed = self.mag.judge(dt, n, dip, innov, lambda: ekf.yaw_std_rad() ** 2, gyro_norm, f_ned)
-        self._mag_disturbed = disturbed
         if disturbed:
-            self._n_mag_dist += 1
             self._mag_rejected.clear()  # a run of gated updates must be undisturbed throughout
             if self.mag.ambiguous_rad() > 0.0 and math.isfinite(h) and \
                     (t_ns - self._t_last_mag_upd) * _NS >= s.mag_update_interval_s:

@@ -507,7 +507,6 @@ class RobustNavigator(MagFusion, GpsFusion, NavigatorCounters):
         self._heading_source = "none"
         self._at_rest = False
         self._accel_rejected = False
-        self._mag_disturbed = False
         self._gps_gated = False
         self._t_last_zupt = self._t_last_grav = self._t_last_mag_upd = -(1 << 62)
         self._t_last_nhc = -(1 << 62)
@@ -535,7 +534,7 @@ class RobustNavigator(MagFusion, GpsFusion, NavigatorCounters):
         self._n_imu = self._n_rej = self._n_fix = self._n_fix_rej = self._n_resets = 0
         self._n_gaps = self._n_cal_restarts = self._n_mag = self._n_mag_rej = 0
         self._n_pos_gated = self._n_vel_gated = self._n_gps_resets = self._n_late = 0
-        self._n_mag_gated = self._n_mag_dist = 0
+        self._n_mag_gated = 0
         self._n_grav = self._n_grav_rej = self._n_zupt = self._n_zupt_gated = 0
         self._n_zupt_resets = 0
         self._zupt_gated = _Persistence()  # every ZUPT gated at rest
@@ -581,7 +580,7 @@ class RobustNavigator(MagFusion, GpsFusion, NavigatorCounters):
         return RobustHealth(
             at_rest=self._at_rest,
             accel_rejected=self._accel_rejected,
-            mag_disturbed=self._mag_disturbed,
+            mag_disturbed=self.mag.disturbed,
             gps_gated=self._gps_gated,
             heading_aligned=self._heading_source != "none",
             heading_source=self._heading_source,
@@ -591,7 +590,7 @@ class RobustNavigator(MagFusion, GpsFusion, NavigatorCounters):
             gps_resets=self._n_gps_resets,
             gps_late=self._n_late,
             mag_gated=self._n_mag_gated,
-            mag_disturbed_count=self._n_mag_dist,
+            mag_disturbed_count=self.mag.status.disturbed_samples,
             gravity_updates=self._n_grav,
             gravity_rejected=self._n_grav_rej,
             zupt_updates=self._n_zupt,

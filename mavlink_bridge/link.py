@@ -994,11 +994,7 @@ class MavlinkBridge:
         of a condition that lasts); the same text already queued is always dropped. The
         queue keeps the newest 16.
         """
-        if self.profile == "px4":
-            # sent with the autopilot's system id (HIL_GPS needs it): a ground station
-            # shows it as the autopilot's words unless the text says whose it is
-            text = PX4_TEXT_PREFIX + text
-        fields = statustext_fields(text, severity)
+        fields = self._statustext_fields(text, severity)
         key = _text_key(fields)
         now = t_mono_ns if t_mono_ns is not None else self._last_tick_ns
         last = self._text_seen.get(key)
@@ -1017,6 +1013,12 @@ class MavlinkBridge:
         self.statustext_stats["queued"] += 1
         return True
 
+    def _statustext_fields(self, text: str, severity: int) -> dict:
+        """STATUSTEXT fields as this profile sends them: in the px4 profile the text is
+        sent with the autopilot's system id (HIL_GPS needs it), so a ground station shows
+        it as the autopilot's words unless it says whose it is (``PX4_TEXT_PREFIX``)."""
+        return statustext_fields(PX4_TEXT_PREFIX + text if self.profile == "px4" else text, severity)
+
     def health_event(self, event: str, t_mono_ns: int | None = None, *,
                      repeat: bool = False) -> bool:
         """Queue the STATUSTEXT of a health event (a key of ``HEALTH_TEXTS``). An event
@@ -1028,10 +1030,7 @@ class MavlinkBridge:
         queued = self.statustext(text, severity, t_mono_ns, repeat=repeat)
         other = _OPPOSITE_EVENTS.get(event)
         if queued and other is not None:
-            other_text, other_sev = HEALTH_TEXTS[other]
-            if self.profile == "px4":
-                other_text = PX4_TEXT_PREFIX + other_text
-            self._text_seen.pop(_text_key(statustext_fields(other_text, other_sev)), None)
+            self._text_seen.pop(_text_key(self._statustext_fields(*HEALTH_TEXTS[other])), None)
         return queued
 
     def _due_statustext(self, t_mono_ns: int) -> dict | None:
