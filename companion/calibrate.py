@@ -36,13 +36,13 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
+
+from companion.atomic import write_atomic  # re-exported (tests, older callers)
 
 DEFAULT_CALIBRATION_FILE = "/var/lib/gps-ins-companion/calibration.json"
 SIM_DEFAULT_OUT = "calibration-sim.json"
@@ -478,34 +478,6 @@ def merge(new, existing, part: str):
              "mag_sphere_coverage", "mag_octants_covered") if part == "imu" else
             ("accel_T", "accel_bias_m_s2", "gyro_bias_rad_s", "accel_rms_residual_m_s2", "accel_poses"))
     return dataclasses.replace(new, **{k: getattr(existing, k) for k in keep})
-
-
-def write_atomic(path: Path, data: dict) -> None:
-    """JSON to ``path`` via a temporary file in the same directory, fsync, rename; 0644."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:
-        dfd = os.open(str(path.parent), os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
 
 
 # ---------------------------------------------------------------- command

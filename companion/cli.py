@@ -31,6 +31,7 @@ from drivers.errors import DriverError
 
 EXIT_CONFIG = 2  # bad configuration or missing device: do not restart in a loop
 EXIT_RUNTIME = 1
+EXIT_RESTART = 75  # a MAVLink restart command (mavlink_bridge.commands): systemd restarts us
 
 
 def _parse_baud(text: str) -> int:
@@ -289,14 +290,15 @@ def _print_summary(s) -> None:
         print(f"log: {s.log_path} ({counts})")
 
 
-def _check(cfg: Config, path: str, sim) -> int:
+def _check(cfg: Config, path: str, sim, overrides=None) -> int:
     """``run --check``: the checklist on stdout (``companion.preflight``: every item, each
     failure among them); the first failure also as the one ``config error`` line on stderr
     naming its key, as for a bad config; exit 2 on a failure."""
     from companion.preflight import FAIL, WARN, Preflight
 
     print(f"companion run --check {path}", flush=True)
-    pf = Preflight(cfg, path, sim, on_item=lambda item: print(item.line(), flush=True))
+    pf = Preflight(cfg, path, sim, on_item=lambda item: print(item.line(), flush=True),
+                   overrides=overrides)
     try:
         items = pf.run()
     finally:
@@ -312,10 +314,10 @@ def _check(cfg: Config, path: str, sim) -> int:
     return 0
 
 
-def _run_daemon(cfg: Config, duration, sim=None, script=None) -> int:
+def _run_daemon(cfg: Config, duration, sim=None, script=None, overrides=None) -> int:
     from companion.daemon import Daemon
 
-    daemon = Daemon(cfg, sim_vehicle=sim, status_out=_print_status)
+    daemon = Daemon(cfg, sim_vehicle=sim, status_out=_print_status, overrides=overrides)
     if script is not None:
         script.nav_fault = daemon.inject_nav_fault
         script.disk_stall = daemon.inject_disk_stall
@@ -326,6 +328,10 @@ def _run_daemon(cfg: Config, duration, sim=None, script=None) -> int:
         _print_summary(summary)
     except BrokenPipeError:
         _quiet_stdout()
+    if summary.restart_requested:
+        print(f"companion: restart requested over MAVLink: exit status {EXIT_RESTART} "
+              "(systemd restarts the service)", file=sys.stderr)
+        return EXIT_RESTART
     return 0
 
 
@@ -362,6 +368,9 @@ def _main(argv: list[str] | None) -> int:
 
             faults = args.fault  # parsed (drivers.sim.faults.parse_fault) by argparse
             with tempfile.TemporaryDirectory(prefix="companion-sim-") as tmp:
+                # parameters set from a ground station last as long as the demo
+                cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(
+                    cfg.mavlink, params_file=os.path.join(tmp, "param-overrides.json")))
                 # a stable name for the receiver, as udev gives /dev/serial/by-id/...:
                 # the driver finds the receiver again after an unplug
                 sim = _make_sim(cfg, gps_link_path=os.path.join(tmp, "gps0"))
@@ -373,17 +382,20 @@ def _main(argv: list[str] | None) -> int:
                     script.stop()
                     sim.stop()
         if args.command == "run":
-            cfg = load_config(args.config)
+            from companion.params import apply_overrides
+
+            # the TOML plus the values set from a ground station (mavlink.params_file)
+            cfg, overrides = apply_overrides(load_config(args.config))
             # a simulated part beside a real one is allowed (bench-testing one real sensor):
             # the simulated vehicle then stands in for the part configured "sim" only
             sim = _make_sim(cfg) if "sim" in (cfg.imu.backend, cfg.gps.backend) else None
             if args.check:
-                return _check(cfg, args.config, sim)
+                return _check(cfg, args.config, sim, overrides)
             check_devices(cfg)  # the quick part of --check: the real parts' devices, the key
             if sim is not None:
                 sim.start()
             try:
-                return _run_daemon(cfg, args.duration, sim)
+                return _run_daemon(cfg, args.duration, sim, overrides=overrides)
             finally:
                 if sim is not None:
                     sim.stop()

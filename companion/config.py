@@ -106,6 +106,14 @@ class MavlinkConfig:
     attitude_rate_hz: float = 10.0
     gps_input_rate_hz: float = 10.0  # ArduPilot calls a GPS unhealthy beyond ~215 ms between updates
     heartbeat_rate_hz: float = 1.0
+    # the MAVLink parameter protocol on component 191 (companion.params): "read-write",
+    # "read-only" or "off"; an endpoint table's own params = ... overrides it there
+    params: str = "read-write"
+    # values set from a ground station, kept here (never in this file); applied over it
+    params_file: str = "/var/lib/gps-ins-companion/param-overrides.json"
+    # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (onboard computer: restart the service):
+    # "disarmed" (refused while the autopilot is armed or the vehicle moves), "always", "never"
+    reboot: str = "disarmed"
 
 
 @dataclass(frozen=True)
@@ -161,6 +169,8 @@ _CHOICES: dict[str, tuple] = {
     "fusion.declination_source": ("configured", "wmm"),
     "fusion.core": ("auto", "compiled", "reference"),
     "mavlink.profile": ("ardupilot", "px4", "standalone"),
+    "mavlink.params": ("off", "read-only", "read-write"),
+    "mavlink.reboot": ("disarmed", "always", "never"),
     "imu.accel_range_g": (2, 4, 8, 16),
     "imu.address": (0x68, 0x69),  # the MPU-9150's AD0 low / high
     "imu.gyro_range_dps": (250, 500, 1000, 2000),

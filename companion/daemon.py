@@ -73,6 +73,10 @@ GIL_SWITCH_INTERVAL_S = 0.001
 # single measurement triggered at a read is read at the next).
 FIFO_READ_PERIOD_S = 0.02
 UNTRUSTED_IMU_FLAGS = ImuFlags.ACCEL_SATURATED | ImuFlags.GYRO_SATURATED | ImuFlags.STUCK_AXIS
+# MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN under mavlink.reboot = "disarmed": refused above this
+# ground speed (a walking pace; the estimate's noise at rest is centimetres per second)
+REBOOT_MAX_SPEED_M_S = 0.5
+RESTART_GRACE_NS = 200_000_000  # after a restart command: the ACK and texts go out first
 
 
 CONFIG_METADATA = "companion.config"  # MCAP metadata: the run's configuration (for replay)
@@ -247,8 +251,15 @@ class Daemon:
         clock_ns: Callable[[], int] = time.monotonic_ns,
         status_out=None,
         notifier=None,
+        overrides=None,
     ):
+        """``overrides``: what ``companion.params.apply_overrides`` made of the parameter
+        overrides file for ``cfg`` (None: ``cfg`` is taken as the TOML's, without any)."""
+        from companion.params import Overrides
+
         self.cfg = cfg
+        self.overrides = overrides if overrides is not None else Overrides(cfg.mavlink.params_file, cfg)
+        self.param_table = None  # companion.params.ParamTable, once running
         self.sim = sim_vehicle
         self.clock_ns = clock_ns
         self.status_out = status_out
@@ -352,7 +363,77 @@ class Daemon:
         return GpsSerialSource(port, baudrate=g.baudrate, clock_ns=self.clock_ns, protocol=g.protocol,
                                ubx_rate_hz=g.ubx_rate_hz or None, latency_s=latency)
 
-    def _make_bridge(self):
+    def _make_params(self, nav):
+        """The parameter table component 191 serves (``companion.params``), with what
+        applies each live parameter to this run."""
+        from companion.params import ParamTable
+
+        def declination(v, cfg):
+            if cfg.fusion.declination_source != "configured":
+                return "FUS_DECL_SRC is 1: the World Magnetic Model's value stays in use"
+            nav.set_declination_deg(v)
+            return None
+
+        def heading_max(v, cfg):
+            if not hasattr(nav, "set_heading_max_std_deg"):
+                return "not used by the paper profile"
+            nav.set_heading_max_std_deg(v)
+            return None
+
+        def rate(arg):
+            return lambda v, cfg: self._bridge.set_rate(arg, v)
+
+        def gps_id(v, cfg):
+            self._bridge.gps_id = int(v)
+
+        def imu_stale(v, cfg):
+            self.health.set_stale(imu_stale_s=v)
+
+        def gps_stale(v, cfg):
+            self.health.set_stale(gps_stale_s=v)
+            self.session.gps_stale_s = v
+
+        live = {"fusion.declination_deg": declination, "fusion.heading_max_std_deg": heading_max,
+                "mavlink.attitude_rate_hz": rate("attitude"),
+                "mavlink.gps_input_rate_hz": rate("gps"),
+                "mavlink.heartbeat_rate_hz": rate("heartbeat"), "mavlink.gps_id": gps_id,
+                "health.imu_stale_s": imu_stale, "health.gps_stale_s": gps_stale}
+        return ParamTable(self.cfg, self.overrides.base, self.overrides.path, live=live,
+                          overrides=self.overrides.applied, on_set=self._param_set)
+
+    def _param_set(self, name: str, outcome) -> None:
+        """A PARAM_SET, taken or refused: in the service's log and the MCAP log."""
+        text = outcome.text or f"{name} = {outcome.value:g}"
+        (log.info if outcome.accepted else log.warning)("parameter %s", text)
+        session = self.session
+        if session is not None and session.rec is not None:
+            session.rec.write_log("info" if outcome.accepted else "warning", f"parameter {text}",
+                                  self.clock_ns())
+
+    def _reboot(self, cmd, bridge):
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (restart the service) under ``mavlink.reboot``:
+        (MAV_RESULT, text)."""
+        from mavlink_bridge.commands import (
+            MAV_RESULT_ACCEPTED,
+            MAV_RESULT_DENIED,
+            MAV_RESULT_TEMPORARILY_REJECTED,
+        )
+
+        policy = self.cfg.mavlink.reboot
+        if policy == "never":
+            return MAV_RESULT_DENIED, "restart refused: mavlink.reboot is never"
+        if policy == "disarmed":
+            if any(ep.autopilot_armed for ep in bridge.endpoints):
+                return MAV_RESULT_TEMPORARILY_REJECTED, "restart refused: the autopilot is armed"
+            est = self.session.last_est if self.session is not None else None
+            if est is not None:
+                speed = math.hypot(est.vel_ned_m_s[0], est.vel_ned_m_s[1])
+                if speed > REBOOT_MAX_SPEED_M_S:
+                    return MAV_RESULT_TEMPORARILY_REJECTED, f"restart refused: moving at {speed:.1f} m/s"
+        log.warning("restart requested by MAVLink command from %d:%d", cmd.src_system, cmd.src_component)
+        return MAV_RESULT_ACCEPTED, "restarting the service"
+
+    def _make_bridge(self, params=None):
         from mavlink_bridge.link import MavlinkBridge, MavlinkEndpoint, SigningConfig
 
         m = self.cfg.mavlink
@@ -379,6 +460,10 @@ class Daemon:
             vehicle_type=m.vehicle_type,
             signing=signing,
             aux_global_position_id=m.px4_aux_global_position_id,
+            param_provider=params,
+            params_mode=m.params,
+            reboot_handler=self._reboot,
+            software_version=__version__,
         )
 
     def _make_recorder(self):
@@ -481,7 +566,10 @@ class Daemon:
             imu.open()
         gps = self._gps_source = self._make_gps()
         nav = make_navigator(self.cfg, self.calibration)
-        bridge = self._make_bridge()
+        params = self.param_table = self._make_params(nav)
+        bridge = self._bridge = self._make_bridge(params)
+        for line in self.overrides.lines():
+            log.info("parameter override: %s", line)
         self.position_message = bridge.position_message  # the status line counts it
         rec = self._make_recorder()
         if rec is not None:
@@ -489,6 +577,9 @@ class Daemon:
         self.summary.log_path = rec.final_path if rec is not None else None
         if rec is not None and self.live_problem:
             rec.write_log("error", self.live_problem, self.clock_ns())
+        if rec is not None:
+            for line in self.overrides.lines():
+                rec.write_log("info", f"parameter override: {line}", self.clock_ns())
 
         t_start = self.clock_ns()
         t_end = None if duration_s is None else t_start + int(duration_s * 1e9)
@@ -512,6 +603,7 @@ class Daemon:
             imu_expected=imu is not None)
         self.links = session.links
         session.reopen_requested = self.reopen_requested
+        restart_at = None
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
@@ -526,6 +618,12 @@ class Daemon:
                 while pending:
                     session.on_sample(pending.popleft(), self.clock_ns())
                 session.tick(self.clock_ns())
+                if bridge.restart_requested is not None:
+                    if restart_at is None:  # the ACK went out this tick; texts follow
+                        restart_at = self.clock_ns() + RESTART_GRACE_NS
+                        self.summary.restart_requested = True
+                    elif self.clock_ns() >= restart_at:
+                        break
         finally:
             self.notifier.stopping()
             self.stop_event.set()

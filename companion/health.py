@@ -74,6 +74,13 @@ class HealthMonitor:
         self._reset_ns: int | None = None  # last filter reset, while not yet recovered
         self._good_since_reset = True
 
+    def set_stale(self, *, imu_stale_s: float | None = None, gps_stale_s: float | None = None) -> None:
+        """Change the staleness limits while running (HLT_IMU_STALE, HLT_GPS_STALE)."""
+        if imu_stale_s is not None:
+            self._imu_stale_ns = int(imu_stale_s * NS_PER_S)
+        if gps_stale_s is not None:
+            self._gps_stale_ns = int(gps_stale_s * NS_PER_S)
+
     def announced(self, event: str, now_ns: int) -> None:
         """``event`` was just sent (raised by ``check`` or by the daemon itself, e.g.
         ``calibration_missing`` at start): its next re-announcement is REANNOUNCE_S on."""

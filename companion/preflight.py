@@ -110,9 +110,12 @@ class Preflight:
     (not started) when the backends are "sim"."""
 
     def __init__(self, cfg: Config, config_path: str, sim=None, gps_probe_s: float = GPS_PROBE_S,
-                 on_item=None):
-        """``on_item(item)`` is called as each item is decided (to print it at once)."""
+                 on_item=None, overrides=None):
+        """``on_item(item)`` is called as each item is decided (to print it at once);
+        ``overrides``: what ``companion.params.apply_overrides`` made of the parameter
+        overrides file (``cfg`` is then the TOML's plus them)."""
         self.on_item = on_item
+        self.overrides = overrides
         self.cfg = cfg
         self.config_path = config_path
         self.sim = sim
@@ -133,7 +136,8 @@ class Preflight:
     def run(self) -> list[CheckItem]:
         self._add(OK, "config", f"{self.config_path} (version {self.cfg.version})")
         for check in (self.check_imu, self.check_gps, self.check_endpoints, self.check_log_dir,
-                      self.check_calibration, self.check_signing, self.check_live, self.check_core):
+                      self.check_calibration, self.check_signing, self.check_live, self.check_core,
+                      self.check_params):
             try:
                 check()
             except ConfigError as exc:
@@ -368,6 +372,39 @@ class Preflight:
                                               "will stop when it is full)")
         else:
             self._add(OK, "log.dir", text)
+
+    # -- parameters ----------------------------------------------------------------------
+    def check_params(self) -> None:
+        """The parameter protocol's mode, the overrides applied over the TOML (each with
+        the TOML's value), the ones skipped, and whether a set could be saved."""
+        m = self.cfg.mavlink
+        if m.params == "off":
+            self._add(SKIP, "mavlink.params", "parameter protocol off (mavlink.params = \"off\")")
+        else:
+            self._add(OK, "mavlink.params", f"component {m.component_id} serves its parameters "
+                                            f"({m.params})")
+        ov = self.overrides
+        if ov is None:
+            from companion.params import apply_overrides
+
+            _, ov = apply_overrides(self.cfg)
+        for problem in ov.problems:
+            self._add(WARN, "mavlink.params_file", problem)
+        for line in ov.lines()[len(ov.problems):]:
+            status = WARN if "override skipped" in line else OK
+            self._add(status, "mavlink.params_file", f"override {line}")
+        if m.params == "read-write":
+            path = Path(m.params_file)
+            try:
+                _writable_dir("mavlink.params_file", path.parent)
+            except ConfigError as exc:
+                self._add(WARN, exc.key, f"{exc.reason}: a value set from a ground station "
+                                         "will be refused (it could not be kept)")
+                return
+            n = len(ov.applied)
+            self._add(OK, "mavlink.params_file",
+                      f"{path}: {n} override{'s' if n != 1 else ''} in force" if n
+                      else f"{path}: no overrides; sets from a ground station are kept here")
 
     # -- live view -----------------------------------------------------------------------
     def check_live(self) -> None:

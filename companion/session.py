@@ -88,6 +88,7 @@ class RunSummary:
     endpoints: list[str] = field(default_factory=list)  # MAVLink endpoint names
     # endpoint name -> (why it was down at the end, failed open attempts)
     endpoint_problems: dict[str, tuple[str, int]] = field(default_factory=dict)
+    restart_requested: bool = False  # a MAVLink restart command ended the run
 
 
 def quat_angle_deg(q1, q2) -> float:

@@ -57,7 +57,7 @@ step over ``yaw_gsf_cover_sigma`` meanwhile (``MagDisturbance.ambiguous_rad``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -203,6 +203,13 @@ class MagDisturbance:
         for v in (self._vn, self._vn_ref):
             if v is not None:
                 v[0], v[1] = c * v[0] - sn * v[1], sn * v[0] + c * v[1]
+
+    def shift_declination(self, delta_rad: float) -> None:
+        """The declination changed by ``delta_rad``: every magnetometer true heading, and
+        so every heading innovation, moves by ``+delta_rad``; the field (``R m``) did not."""
+        for v in (self.ref, self._cur, self._cand):
+            if v is not None and math.isfinite(v[2]):
+                v[2] = wrap_pi(v[2] + delta_rad)
 
     def forget_heading(self) -> None:
         """The state's yaw is unknown (``heading_source = "none"``): the innovation's
@@ -502,6 +509,22 @@ class MagFusion:
                 self._t_mag_agree_ns = t_ns
             if self._mag_inconsistent and (t_ns - self._t_mag_agree_ns) * _NS >= s.mag_consistent_after_s:
                 self._mag_inconsistent = False
+
+    def set_declination_deg(self, declination_deg: float) -> None:
+        """Replace the magnetic declination (east positive, degrees; eq 6's true heading =
+        magnetic heading + declination), e.g. from the World Magnetic Model at the first
+        fix or a ground station's FUS_DECL_DEG. A change moves every magnetometer heading
+        by the same amount: the learned heading innovation moves with it (not a heading
+        step, so not a disturbance), and a yaw that came from the magnetometer moves too
+        (it was the magnetic heading plus the old declination)."""
+        new = float(declination_deg)
+        delta = math.radians(new - self.settings.declination_deg)
+        self.settings = replace(self.settings, declination_deg=new)  # validated
+        if delta == 0.0:
+            return
+        self.mag.shift_declination(delta)
+        if self._heading_source == "mag" and not self._att_needs_init:
+            self._reset_yaw(wrap_pi(self.ekf.yaw_rad + delta), self.ekf.yaw_std_rad() ** 2)
 
     def _reset_yaw(self, yaw_rad: float, var_rad2: float) -> None:
         """Every yaw reset goes through here: the magnetometer's heading innovations move

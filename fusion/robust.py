@@ -1212,6 +1212,12 @@ class RobustNavigator(MagFusion, GpsFusion, NavigatorCounters):
             yaw_std_rad=yaw_std,
         )
 
+    def set_heading_max_std_deg(self, max_std_deg: float) -> None:
+        """Replace the largest yaw 1-sigma at which the yaw is reported
+        (``heading_valid_max_std_rad``; a ground station's FUS_HDG_MAX); validated like
+        the settings. It changes what is reported, never the filter."""
+        self.settings = dataclasses.replace(self.settings, heading_valid_max_std_rad=math.radians(float(max_std_deg)))
+
     def perturb_yaw(self, delta_rad: float) -> None:
         """Test hook (fault injection): turn the nominal attitude about the vertical by
         ``delta_rad`` without telling the covariance: a wrong state the filter must find

@@ -11,7 +11,9 @@ Entries (TOML tables or dicts; keys are case-insensitive, so mavlink-router's ``
 
 each with optional ``messages=["GPS_INPUT", "HEARTBEAT", ...]`` (allow-list: only these are
 sent there) and ``rates={ATTITUDE=20}`` (Hz, overriding the bridge's rate for this endpoint;
-0 disables the message there), and ``name`` (for stats/logs). mavlink-router's UDP
+0 disables the message there), ``params`` ("off", "read-only" or "read-write": the
+parameter protocol on this link, overriding ``mavlink.params``) and ``name`` (for
+stats/logs). mavlink-router's UDP
 ``mode="normal"`` is accepted as "client"; a ``baud`` list (``"57600,115200"``) uses the first.
 
 Connection strings (``parse_endpoint_url``), as ``pymavlink.mavutil.mavlink_connection``
@@ -35,6 +37,8 @@ from dataclasses import dataclass, field
 
 # the package __init__ (run before this module) has set MAVLINK20=1 for pymavlink
 from pymavlink import mavutil
+
+from mavlink_bridge.params import PARAM_MODES
 
 DEFAULT_SERIAL_BAUD = 115_200
 MAX_SERIAL_BAUD = 12_000_000
@@ -111,6 +115,7 @@ class EndpointConfig:
     name: str
     messages: frozenset[str] | None = None  # None: every message the profile sends
     rates: dict[str, float] = field(default_factory=dict)
+    params: str | None = None  # parameter protocol here: off, read-only, read-write (None: the bridge's)
 
 
 def known_message(name: str) -> bool:
@@ -159,7 +164,8 @@ def parse_endpoint_config(entry: dict) -> EndpointConfig:
     if not isinstance(entry, dict):
         raise ValueError(f"endpoint entry must be a table, got {type(entry).__name__}")
     d = {str(k).lower(): v for k, v in entry.items()}
-    allowed = {"type", "mode", "device", "baud", "address", "port", "messages", "rates", "name"}
+    allowed = {"type", "mode", "device", "baud", "address", "port", "messages", "rates", "name",
+               "params"}
     unknown = set(d) - allowed
     if unknown:
         raise ValueError(f"unknown endpoint key(s): {sorted(unknown)}")
@@ -210,5 +216,8 @@ def parse_endpoint_config(entry: dict) -> EndpointConfig:
     name = d.get("name")
     if name is not None and not isinstance(name, str):
         raise ValueError("name must be a string")
+    params = d.get("params")
+    if params is not None and params not in PARAM_MODES:
+        raise ValueError(f"params must be one of {', '.join(PARAM_MODES)}, got {params!r}")
     parse_endpoint_url(url)  # the same rules as a connection string (port, device path)
-    return EndpointConfig(url=url, name=name or url, messages=messages, rates=rates)
+    return EndpointConfig(url=url, name=name or url, messages=messages, rates=rates, params=params)

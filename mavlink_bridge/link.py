@@ -47,6 +47,7 @@ from mavlink_bridge.messages import (
     MavSeverity,
     MavState,
     attitude_fields,
+    autopilot_version_fields,
     global_position_int_fields,
     global_position_sensor_fields,
     gps_input_fields,
@@ -56,6 +57,18 @@ from mavlink_bridge.messages import (
     statustext_fields,
     sys_status_fields,
 )
+from mavlink_bridge.commands import (
+    COMMAND_MESSAGES,
+    MAX_MESSAGE_RATE_HZ,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_RESULT_UNSUPPORTED,
+    Command,
+    CommandServer,
+    ack_fields,
+)
+from mavlink_bridge.params import PARAM_MESSAGES, PARAM_MODES, ParamProvider, ParamServer
 from mavlink_bridge.signing import (
     PERSIST_INTERVAL_S,
     PERSIST_LEAD_S,
@@ -79,6 +92,11 @@ SERIAL_TX_BUFFER_MAX_BYTES = 8 * 1024  # ~0.7 s at 115200 baud: older data is no
 POLL_MAX_MESSAGES = 256  # per poll() call, so a flood cannot stall the caller
 
 _WOULD_BLOCK = (errno.EAGAIN, errno.EWOULDBLOCK)
+MAV_MODE_FLAG_SAFETY_ARMED = 128  # HEARTBEAT.base_mode: the autopilot is armed
+# with signing on, these are accepted only signed (issue 18): they change the component
+SIGNED_ONLY_MESSAGE_IDS = frozenset({mavutil.mavlink.MAVLINK_MSG_ID_PARAM_SET,
+                                     mavutil.mavlink.MAVLINK_MSG_ID_COMMAND_LONG,
+                                     mavutil.mavlink.MAVLINK_MSG_ID_COMMAND_INT})
 
 
 class _NoPeer(Exception):
@@ -312,6 +330,7 @@ class MavlinkEndpoint:
         messages: Iterable[str] | None = None,
         rates: dict[str, float] | None = None,
         name: str | None = None,
+        params: str | None = None,
     ) -> None:
         self.url = url
         self.name = name or url
@@ -327,6 +346,11 @@ class MavlinkEndpoint:
             None if messages is None else frozenset(m.upper() for m in messages)
         )
         self.rates: dict[str, float] = {k.upper(): float(v) for k, v in (rates or {}).items()}
+        self.configured_rates = dict(self.rates)  # as configured (SET_MESSAGE_INTERVAL's "default")
+        if params is not None and params not in PARAM_MODES:
+            raise ValueError(f"params must be one of {PARAM_MODES}, got {params!r}")
+        self.params: str | None = params  # parameter protocol here (None: the bridge's mode)
+        self.autopilot_armed = False  # from the autopilot's HEARTBEAT.base_mode on this link
         self._clock_ns = clock_ns
         self.stats = EndpointStats()
         self._signing_key: bytes | None = None
@@ -348,10 +372,16 @@ class MavlinkEndpoint:
     def from_config(cls, entry: dict | EndpointConfig, **kwargs) -> "MavlinkEndpoint":
         """An endpoint from a mavlink-router-style dict (or a parsed ``EndpointConfig``)."""
         cfg = entry if isinstance(entry, EndpointConfig) else parse_endpoint_config(entry)
-        return cls(cfg.url, messages=cfg.messages, rates=cfg.rates, name=cfg.name, **kwargs)
+        return cls(cfg.url, messages=cfg.messages, rates=cfg.rates, name=cfg.name,
+                   params=cfg.params, **kwargs)
 
     def allows(self, name: str) -> bool:
         return self.messages is None or name in self.messages
+
+    def asked_for(self, name: str) -> bool:
+        """``name`` is named for this link: in its allow-list or its rates (configured, or
+        set by MAV_CMD_SET_MESSAGE_INTERVAL)."""
+        return (self.messages is not None and name in self.messages) or self.rates.get(name, 0.0) > 0.0
 
     def set_source(self, system: int | None = None, component: int | None = None) -> None:
         """Change the (system, component) of outgoing messages, now and after reopens."""
@@ -379,7 +409,10 @@ class MavlinkEndpoint:
             self._apply_signing(self.conn)
 
     def _allow_unsigned(self, mav, msg_id) -> bool:
-        return not self._require_signed
+        """pymavlink's question for an unsigned frame while signing is on: refused with
+        ``require_signed``, and always for what changes us (PARAM_SET, COMMAND_LONG,
+        COMMAND_INT): with signing on, only a holder of the key may do that."""
+        return not self._require_signed and msg_id not in SIGNED_ONLY_MESSAGE_IDS
 
     def _apply_signing(self, conn) -> None:
         if self._signing_key is None:
@@ -652,6 +685,7 @@ class MavlinkEndpoint:
             return
         self.autopilot_system_id = msg.get_srcSystem()
         self.autopilot_component_id = msg.get_srcComponent()
+        self.autopilot_armed = bool(int(msg.base_mode) & MAV_MODE_FLAG_SAFETY_ARMED)
 
     def __repr__(self) -> str:
         return f"MavlinkEndpoint({self.name!r}, connected={self.connected})"
@@ -730,6 +764,9 @@ INCOMING_TYPES = frozenset(
 
 
 _MESSAGES_WITHOUT_ESTIMATE = frozenset({"HEARTBEAT"})
+# what MAV_CMD_REQUEST_MESSAGE / SET_MESSAGE_INTERVAL may ask for: what _build builds
+REQUESTABLE_MESSAGES = frozenset({"HEARTBEAT", "SYS_STATUS", "GPS_INPUT", "HIL_GPS", "ATTITUDE",
+                                  "GLOBAL_POSITION_SENSOR", "GLOBAL_POSITION_INT", "GPS_RAW_INT"})
 
 
 def _text_key(fields: dict) -> tuple:
@@ -743,6 +780,7 @@ class _Schedule:
     def __init__(self, rate_hz: float) -> None:
         if not rate_hz > 0.0:
             raise ValueError(f"rate must be > 0 Hz, got {rate_hz}")
+        self.rate_hz = rate_hz
         self.period_ns = max(1, round(NS_PER_S / rate_hz))
         self.next_due_ns: int | None = None
 
@@ -850,6 +888,10 @@ class MavlinkBridge:
         statustext_min_interval_s: float = STATUSTEXT_MIN_INTERVAL_S,
         gps_time_resync_s: float | None = GPS_TIME_RESYNC_S,
         incoming_types: Iterable[str] = INCOMING_TYPES,
+        param_provider: ParamProvider | None = None,
+        params_mode: str = "read-write",
+        reboot_handler: Callable[[Command, "MavlinkBridge"], tuple[int, str | None]] | None = None,
+        software_version: str = "",
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"profile must be one of {PROFILES}, got {profile!r}")
@@ -878,17 +920,18 @@ class MavlinkBridge:
             self.rates[name] = float(by_arg[arg]) if arg is not None else default
         for name, hz in (rates or {}).items():
             self.rates[name.upper()] = float(hz)
+        self._rate_args = {name: arg for name, arg, _ in _PROFILE_MESSAGES[profile]}
         self.message_order = [n for n, _, _ in _PROFILE_MESSAGES[profile]]
         self.message_order += [n for n in self.rates if n not in self.message_order]
         # per endpoint (same order as self.endpoints): its (name, schedule), in message_order
-        self._schedules: list[list[tuple[str, _Schedule]]] = []
-        for ep in self.endpoints:
-            scheds = []
-            for name in self.message_order:
-                hz = ep.rates.get(name, self.rates.get(name, 0.0))
-                if hz > 0.0 and ep.allows(name):
-                    scheds.append((name, _Schedule(hz)))
-            self._schedules.append(scheds)
+        self._schedules: list[list[tuple[str, _Schedule]]] = [[] for _ in self.endpoints]
+        for i in range(len(self.endpoints)):
+            self._reschedule(i)
+        # ardupilot: ArduPilot does not use ATTITUDE from a companion, and forwards it to its
+        # other links, where a ground station would get a second attitude for the vehicle;
+        # so it goes only where no autopilot is heard, or where it is asked for (issue 18)
+        self._not_to_autopilot = frozenset({"ATTITUDE"} if profile == "ardupilot" else ())
+        self.withheld: Counter[str] = Counter()  # messages not sent to an autopilot's link
 
         if profile == "standalone":
             for ep in self.endpoints:
@@ -903,6 +946,18 @@ class MavlinkBridge:
         self.last_endpoint_counts: dict[str, int] = {}  # endpoints reached, last tick
         self.received: list = []  # every message polled in the last tick
         self.incoming: list[IncomingMessage] = []  # the last tick's messages of interest
+
+        # the parameter and command microservices of our component
+        if params_mode not in PARAM_MODES:
+            raise ValueError(f"params_mode must be one of {PARAM_MODES}, got {params_mode!r}")
+        self.params_mode = params_mode
+        self.params: ParamServer | None = None if param_provider is None else ParamServer(param_provider)
+        self.commands = CommandServer()
+        self.reboot_handler = reboot_handler
+        self.restart_requested: Command | None = None  # a restart command accepted
+        self.software_version = software_version
+        self._commands: list[tuple[int, Command]] = []  # (endpoint index, command) this tick
+        self._replies: list[tuple[int, str, dict]] = []  # (endpoint index, name, fields)
         self.incoming_types = frozenset(incoming_types)
         self.home_alt_msl_m: float | None = None  # first 3D fix (GLOBAL_POSITION_INT)
         self._time_guards = {n: _MonotonicGpsTime(gps_time_resync_s)
@@ -1069,11 +1124,11 @@ class MavlinkBridge:
         self._last_tick_ns = t_mono_ns
         self.received = []
         self.incoming = []
-        for ep in self.endpoints:
+        for i, ep in enumerate(self.endpoints):
             msgs = ep.poll()
             self.received.extend(msgs)
             for m in msgs:
-                self._handle_incoming(ep, m, t_mono_ns)
+                self._handle_incoming(ep, m, t_mono_ns, i)
         self._adopt_system_id()
         self._signing_tick(t_mono_ns)
         due_by_ep = [{n for n, sched in scheds  # a held message is not asked (stays due)
@@ -1082,7 +1137,7 @@ class MavlinkBridge:
                      for scheds in self._schedules]
         wanted = set().union(*due_by_ep)
         if callable(est):
-            est = est() if wanted - _MESSAGES_WITHOUT_ESTIMATE else None
+            est = est() if (wanted - _MESSAGES_WITHOUT_ESTIMATE or self._commands) else None
         if est is not None and self.home_alt_msl_m is None and est.fix_type >= GPS_FIX_TYPE_3D:
             self._set_home_alt(est)
 
@@ -1094,12 +1149,21 @@ class MavlinkBridge:
             fields = self._build(name, est, t_mono_ns, time_boot_ms)  # once, for all endpoints
             if fields is None:
                 continue
-            n = sum(1 for ep, due in zip(self.endpoints, due_by_ep)
-                    if name in due and ep.send(name, fields))
+            n = 0
+            for ep, due in zip(self.endpoints, due_by_ep):
+                if name not in due:
+                    continue
+                if (name in self._not_to_autopilot and ep.autopilot_system_id is not None
+                        and not ep.asked_for(name)):
+                    self.withheld[name] += 1
+                    continue
+                n += ep.send(name, fields)
             self.last_endpoint_counts[name] = n
             if n:
                 self.counts[name] += 1
                 sent.append((name, fields))
+
+        self._serve(est, t_mono_ns, time_boot_ms, sent)
 
         text = self._due_statustext(t_mono_ns)
         if text is not None:
@@ -1162,10 +1226,129 @@ class MavlinkBridge:
         self.last_build_error = f"{name}: no builder for this message"
         return None
 
+    # -- rates ----------------------------------------------------------------------------------
+    def _reschedule(self, i: int) -> None:
+        """Endpoint ``i``'s schedules from the rates now in force (its own, then the
+        bridge's); a message whose rate did not change keeps its phase."""
+        ep = self.endpoints[i]
+        old = dict(self._schedules[i])
+        scheds = []
+        for name in self.message_order:
+            hz = ep.rates.get(name, self.rates.get(name, 0.0))
+            if hz > 0.0 and ep.allows(name):
+                keep = old.get(name)
+                scheds.append((name, keep if keep is not None and keep.rate_hz == hz
+                               else _Schedule(hz)))
+        self._schedules[i] = scheds
+
+    def set_rate(self, arg: str, rate_hz: float) -> None:
+        """Change a bridge-wide rate while running: ``arg`` is "attitude", "gps" or
+        "heartbeat", as the constructor's ``*_rate_hz`` (endpoints' own rates still win)."""
+        if arg not in ("attitude", "gps", "heartbeat"):
+            raise ValueError(f"unknown rate {arg!r}")
+        for name, a in self._rate_args.items():
+            if a == arg or (arg == "gps" and a == "aux" and self.aux_global_position_id >= 1):
+                self.rates[name] = float(rate_hz)
+        for i in range(len(self.endpoints)):
+            self._reschedule(i)
+
+    # -- services: parameters and commands ---------------------------------------------------------
+    def _serve(self, est, t_mono_ns: int, time_boot_ms: int, sent: list) -> None:
+        """This tick's commands carried out and answered, parameter replies and the next
+        part of any parameter list, each on the link it was asked on."""
+        commands, self._commands = self._commands, []
+        for i, cmd in commands:
+            self._command(i, cmd, est, t_mono_ns, time_boot_ms)
+        if self.params is not None:
+            for i in range(len(self.endpoints)):
+                for name, fields in self.params.pending(i):
+                    self._replies.append((i, name, fields))
+        replies, self._replies = self._replies, []
+        for i, name, fields in replies:
+            if self.endpoints[i].send(name, fields):
+                self.counts[name] += 1
+                sent.append((name, fields))
+
+    def _command(self, i: int, cmd: Command, est, t_mono_ns: int, time_boot_ms: int) -> None:
+        message = None
+        if cmd.action == "request_message":
+            result, message = self._requested(cmd.message_id, est, t_mono_ns, time_boot_ms)
+        elif cmd.action == "set_interval":
+            result = self._set_interval(i, cmd.message_id, cmd.interval_us)
+        elif cmd.action == "reboot":
+            if self.restart_requested is not None:
+                result, text = MAV_RESULT_ACCEPTED, None  # a retry: already under way
+            elif self.reboot_handler is None:
+                result, text = MAV_RESULT_UNSUPPORTED, None
+            else:
+                result, text = self.reboot_handler(cmd, self)
+            if result == MAV_RESULT_ACCEPTED:
+                self.restart_requested = cmd
+            if text:
+                self.statustext(text, MavSeverity.NOTICE if result == MAV_RESULT_ACCEPTED
+                                else MavSeverity.WARNING, t_mono_ns)
+        else:
+            result = cmd.result
+        if cmd.broadcast and result in (MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED):
+            return  # not ours to answer: the addressed component does
+        self.commands.count(result)
+        self._replies.append((i, "COMMAND_ACK", ack_fields(cmd, result)))
+        if message is not None:
+            self._replies.append((i, *message))
+
+    def _requested(self, message_id: int, est, t_mono_ns: int, time_boot_ms: int):
+        """(result, (name, fields) or None) for MAV_CMD_REQUEST_MESSAGE."""
+        entry = mavutil.mavlink.mavlink_map.get(int(message_id))
+        name = getattr(entry, "msgname", None)
+        if name == "AUTOPILOT_VERSION":
+            return MAV_RESULT_ACCEPTED, (name, autopilot_version_fields(self.software_version))
+        if name not in REQUESTABLE_MESSAGES:
+            return MAV_RESULT_DENIED, None
+        fields = self._build(name, est, t_mono_ns, time_boot_ms)
+        if fields is None:  # no estimate yet, attitude not valid, GPS time going back
+            return MAV_RESULT_TEMPORARILY_REJECTED, None
+        return MAV_RESULT_ACCEPTED, (name, fields)
+
+    def _set_interval(self, i: int, message_id: int, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for endpoint ``i``: the result."""
+        entry = mavutil.mavlink.mavlink_map.get(int(message_id))
+        name = getattr(entry, "msgname", None)
+        ep = self.endpoints[i]
+        if name not in REQUESTABLE_MESSAGES or not ep.allows(name):
+            return MAV_RESULT_DENIED
+        if interval_us == -1:
+            ep.rates[name] = 0.0
+        elif interval_us == 0:
+            if name in ep.configured_rates:
+                ep.rates[name] = ep.configured_rates[name]
+            else:
+                ep.rates.pop(name, None)
+        elif interval_us > 0 and 1e6 / interval_us <= MAX_MESSAGE_RATE_HZ:
+            ep.rates[name] = 1e6 / interval_us
+        else:
+            return MAV_RESULT_DENIED
+        if name not in self.message_order:
+            self.message_order.append(name)
+        self._reschedule(i)
+        return MAV_RESULT_ACCEPTED
+
     # -- incoming --------------------------------------------------------------------------------
-    def _handle_incoming(self, ep: MavlinkEndpoint, msg, t_mono_ns: int) -> None:
+    def _handle_incoming(self, ep: MavlinkEndpoint, msg, t_mono_ns: int, i: int = 0) -> None:
         name = msg.get_type()
         if ep.is_own(msg):
+            return
+        if name in PARAM_MESSAGES:
+            if self.params is not None:
+                own = (ep.source_system, ep.source_component)
+                replies, texts = self.params.handle(i, msg, ep.params or self.params_mode, own)
+                self._replies.extend((i, n, f) for n, f in replies)
+                for text, severity in texts:
+                    self.statustext(text, severity, t_mono_ns)
+            return
+        if name in COMMAND_MESSAGES:
+            cmd = self.commands.handle(msg, (ep.source_system, ep.source_component))
+            if cmd is not None:
+                self._commands.append((i, cmd))
             return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if (name == "HEARTBEAT" and self._autopilot_system_id is None

@@ -327,6 +327,38 @@ def heartbeat_fields(
     }
 
 
+# AUTOPILOT_VERSION.capabilities (MAV_PROTOCOL_CAPABILITY): what component 191 does
+MAV_PROTOCOL_CAPABILITY_COMMAND_INT = 8
+MAV_PROTOCOL_CAPABILITY_MAVLINK2 = 8192
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST = 131072  # integer params as their float value
+COMPANION_CAPABILITIES = (MAV_PROTOCOL_CAPABILITY_COMMAND_INT | MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                          | MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+FIRMWARE_VERSION_TYPE_DEV = 0
+
+
+def software_version_int(version: str) -> int:
+    """"MAJOR.MINOR.PATCH" as AUTOPILOT_VERSION packs it: major << 24 | minor << 16 |
+    patch << 8 | FIRMWARE_VERSION_TYPE (0 when the string is not of that form)."""
+    parts = version.split("+")[0].split(".")[:3]
+    try:
+        nums = [int(p) for p in parts] + [0] * (3 - len(parts))
+    except ValueError:
+        return 0
+    if any(not 0 <= n <= 255 for n in nums):
+        return 0
+    return nums[0] << 24 | nums[1] << 16 | nums[2] << 8 | FIRMWARE_VERSION_TYPE_DEV
+
+
+def autopilot_version_fields(version: str = "") -> dict:
+    """AUTOPILOT_VERSION of component 191 (on MAV_CMD_REQUEST_MESSAGE): its capabilities,
+    above all C-cast parameter encoding (``mavlink_bridge.params``), and its version."""
+    return {"capabilities": COMPANION_CAPABILITIES, "flight_sw_version": software_version_int(version),
+            "middleware_sw_version": 0, "os_sw_version": 0, "board_version": 0,
+            "flight_custom_version": [0] * 8, "middleware_custom_version": [0] * 8,
+            "os_custom_version": [0] * 8, "vendor_id": 0, "product_id": 0, "uid": 0,
+            "uid2": [0] * 18}
+
+
 def statustext_fields(text: str, severity: int = MavSeverity.WARNING) -> dict:
     """STATUSTEXT fields; ``text`` is made ASCII and cut to the 50-character field.
 
