@@ -366,19 +366,15 @@ class Daemon:
     def _make_params(self, nav):
         """The parameter table component 191 serves (``companion.params``), with what
         applies each live parameter to this run."""
-        from companion.params import ParamTable
+        from companion.params import NAVIGATOR_KEYS, ParamTable, apply_to_navigator
 
-        def declination(v, cfg):
-            if cfg.fusion.declination_source != "configured":
-                return "FUS_DECL_SRC is 1: the World Magnetic Model's value stays in use"
-            nav.set_declination_deg(v)
-            return None
-
-        def heading_max(v, cfg):
-            if not hasattr(nav, "set_heading_max_std_deg"):
-                return "not used by the paper profile"
-            nav.set_heading_max_std_deg(v)
-            return None
+        def navigator(key):
+            def apply(v, cfg):
+                note = apply_to_navigator(nav, key, v, cfg)
+                if note is None and self.session is not None:  # replay changes it there too
+                    self.session.record_param(key, v)
+                return note
+            return apply
 
         def rate(arg):
             return lambda v, cfg: self._bridge.set_rate(arg, v)
@@ -393,8 +389,8 @@ class Daemon:
             self.health.set_stale(gps_stale_s=v)
             self.session.gps_stale_s = v
 
-        live = {"fusion.declination_deg": declination, "fusion.heading_max_std_deg": heading_max,
-                "mavlink.attitude_rate_hz": rate("attitude"),
+        live = {key: navigator(key) for key in NAVIGATOR_KEYS}
+        live |= {"mavlink.attitude_rate_hz": rate("attitude"),
                 "mavlink.gps_input_rate_hz": rate("gps"),
                 "mavlink.heartbeat_rate_hz": rate("heartbeat"), "mavlink.gps_id": gps_id,
                 "health.imu_stale_s": imu_stale, "health.gps_stale_s": gps_stale}

@@ -234,6 +234,28 @@ def apply_overrides(cfg: Config, path: str | None = None) -> tuple[Config, Overr
     return current, report
 
 
+# -- what a live set changes in the navigator (the daemon, and companion replay) -----------------
+def apply_to_navigator(nav, key: str, value, cfg: Config) -> str | None:
+    """Apply a live parameter that changes the navigator's output (the declination, the
+    heading limit) to ``nav``; a note when it is not used. One place for both the daemon
+    and ``companion replay`` (which reads the set from the log's ``/params``), so a replay
+    changes the navigator at the same point as the run did."""
+    if key == "fusion.declination_deg":
+        if cfg.fusion.declination_source != "configured":
+            return "FUS_DECL_SRC is 1: the World Magnetic Model's value stays in use"
+        nav.set_declination_deg(value)
+        return None
+    if key == "fusion.heading_max_std_deg":
+        if not hasattr(nav, "set_heading_max_std_deg"):
+            return "not used by the paper profile"
+        nav.set_heading_max_std_deg(value)
+        return None
+    raise KeyError(key)
+
+
+NAVIGATOR_KEYS = frozenset({"fusion.declination_deg", "fusion.heading_max_std_deg"})
+
+
 # -- the provider the parameter server asks ----------------------------------------------------
 LiveApply = Callable[[object, Config], "str | None"]
 

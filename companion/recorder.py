@@ -67,6 +67,7 @@ TOPIC_NAV = "/nav/state"
 TOPIC_MAVLINK = "/mavlink/out"
 TOPIC_TRUTH = "/sim/truth"
 TOPIC_LOG = "/log"
+TOPIC_PARAMS = "/params"  # a live parameter the navigator runs with from here (replay applies it)
 TOPIC_NAV_HEALTH = "/nav/health"
 TOPIC_NAV_NONE = "/nav/none"  # estimate() computed and None (so replay calls it too)
 TOPIC_GPS_LOCATION = "/gps/location"  # foxglove.LocationFix of each fix with a position
@@ -279,6 +280,19 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
                 "level": {"type": "string", "description": "e.g. INFO, WARNING, ERROR"},
                 "text": {"type": "string", "description": "message"},
             },
+        ),
+    ),
+    TOPIC_PARAMS: (
+        "companion.ParamSet",
+        _object(
+            "ParamSet",
+            "a parameter set from a ground station that changes the navigator from this "
+            "point of the log on (companion replay applies it here)",
+            {
+                "key": {"type": "string", "description": "configuration key, e.g. fusion.declination_deg"},
+                "value": {"description": "the value, in the configuration's units"},
+            },
+            ["key", "value"],
         ),
     ),
     TOPIC_NAV_HEALTH: (
@@ -699,6 +713,10 @@ class ChannelEncoder:
         return self._write(TOPIC_LOG, {"level": str(level), "text": str(text)}, log_time_ns,
                            log_time_ns)
 
+    def write_param(self, change: dict, log_time_ns: int) -> bool:
+        """``/params``: {"key", "value"} of a live parameter set (``companion.params``)."""
+        return self._write(TOPIC_PARAMS, change, log_time_ns, log_time_ns)
+
 
 
 # --- recorder ------------------------------------------------------------------------------
@@ -1110,6 +1128,9 @@ class RotatingRecorder:
 
     def write_log(self, level: str, text: str, log_time_ns: int) -> bool:
         return self._call("write_log", level, text, log_time_ns)
+
+    def write_param(self, change: dict, log_time_ns: int) -> bool:
+        return self._call("write_param", change, log_time_ns)
 
     def flush(self) -> bool:
         with self._lock:

@@ -59,6 +59,7 @@ from companion.recorder import (
     TOPIC_MAG,
     TOPIC_NAV,
     TOPIC_NAV_NONE,
+    TOPIC_PARAMS,
     TOPIC_TRUTH,
     CLOCK_METADATA,
     McapRecorder,
@@ -74,6 +75,7 @@ from companion.daemon import (
     make_navigator,
     sensor_to_body_maps,
 )
+from companion.params import apply_to_navigator
 from companion.session import NavSession, NoBridge
 from fusion.calibration_fit import CalibrationSet
 from fusion.frames import mounting_matrix
@@ -109,6 +111,7 @@ class ReplayReport:
     first_difference: str | None = None  # "state #i (log_time t): field a != b"
     raw_reencode_mismatches: int = 0  # raw records whose rebuilt sample encodes differently
     undecodable: int = 0  # raw/state records whose JSON could not be rebuilt (skipped)
+    params_applied: int = 0  # /params records: live parameter sets applied at their place
     complete: bool = True  # every input had its footer
     stop_reasons: list[str] = field(default_factory=list)  # why a truncated input ended
     # "N records dropped between ..." /log records: the live log's queue overflowed
@@ -142,6 +145,8 @@ class ReplayReport:
         if self.states_passthrough:
             out.append(f"{self.states_passthrough} gps-only states (IMU lost live) "
                        "replayed from the fixes")
+        if self.params_applied:
+            out.append(f"{self.params_applied} live parameter set(s) applied where the run applied them")
         out.append(f"states: {self.states_written} written at {self.states_recorded} recorded "
                    f"positions ({self.states_none} None)"
                    + (f"; {self.nones_recorded} recorded None calls "
@@ -313,7 +318,7 @@ def replay(
 
     recorded_cfg: Config | None = None
     recorded_json: str | None = None
-    nav = feed = rec = session = checked = None
+    nav = feed = rec = session = checked = run_cfg = None
     calibration = None  # the recorded installation calibration (metadata), if any
     # the recorded clock anchor (metadata companion.clock): the output is anchored the same
     # way, so it has the recorded log and publish times (UTC); 0 for logs before anchors
@@ -321,7 +326,7 @@ def replay(
     off = 0  # recorded log_time - monotonic
 
     def start() -> None:
-        nonlocal nav, feed, rec, session, checked
+        nonlocal nav, feed, rec, session, checked, run_cfg
         if config is not None:
             cfg, report.config_source = config, config_source or "argument"
         elif recorded_cfg is not None:
@@ -331,6 +336,7 @@ def replay(
         if profile is not None:
             cfg = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion,
                                                                       profile=profile))
+        run_cfg = cfg
         report.profile = cfg.fusion.profile
         report.recorded_profile = recorded_cfg.fusion.profile if recorded_cfg else None
         used_json = _config_json(cfg)
@@ -384,7 +390,7 @@ def replay(
             topic, msg = payload
             lt = msg.log_time - off  # the monotonic receive time
             if topic not in _REBUILD and topic not in (TOPIC_NAV, TOPIC_NAV_NONE,
-                                                       TOPIC_TRUTH):
+                                                       TOPIC_TRUTH, TOPIC_PARAMS):
                 if topic == TOPIC_LOG and GAP_MARK in msg.data:
                     try:
                         report.log_gaps.append(json.loads(msg.data)["text"])
@@ -445,6 +451,17 @@ def replay(
                     if report.first_difference is None:
                         report.first_difference = (f"/nav/none (log_time {msg.log_time}): "
                                                    "replayed an estimate")
+            elif topic == TOPIC_PARAMS:  # a live parameter set: the navigator changes here
+                try:
+                    change = json.loads(msg.data)
+                    apply_to_navigator(nav, change["key"], change["value"], run_cfg)
+                except (ValueError, KeyError, TypeError) as e:
+                    report.undecodable += 1
+                    if report.first_difference is None:
+                        report.first_difference = f"/params (log_time {msg.log_time}) not applied: {e}"
+                    continue
+                report.params_applied += 1
+                rec.write_encoded(TOPIC_PARAMS, msg.data, lt, lt)
             else:  # /sim/truth, copied as recorded (the bytes, not decoded)
                 rec.write_encoded(TOPIC_TRUTH, msg.data, lt, msg.publish_time - off)
         if nav is None:

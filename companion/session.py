@@ -361,6 +361,14 @@ class NavSession:
         if s.imu_samples != n_imu:
             health.on_imu(recv_ns)
 
+    def record_param(self, key: str, value) -> None:
+        """A live parameter the navigator now runs with: recorded in the order of the
+        calls (after the samples fed before it, before the estimate computed after it),
+        so ``companion replay`` applies it at the same point (``/params``)."""
+        if self.rec:
+            self._to_record.append((self.rec.write_param, {"key": key, "value": value},
+                                    self.clock_ns()))
+
     def write_fed(self) -> None:
         """The raw samples fed since the last tick, into the log in the order fed."""
         for write, x, t_ns in self._to_record:

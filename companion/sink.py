@@ -166,6 +166,9 @@ class SinkThread:
     def write_log(self, level: str, text: str, log_time_ns: int) -> bool:
         return self._put("write_log", (level, text, log_time_ns), log_time_ns)
 
+    def write_param(self, change: dict, log_time_ns: int) -> bool:
+        return self._put("write_param", (change, log_time_ns), log_time_ns)
+
     def write_metadata(self, name: str, data: dict[str, str]) -> bool:
         self._command("write_metadata", (name, dict(data)))
         return True
@@ -277,7 +280,7 @@ class SinkThread:
 
 
 _WRITES = ("write_imu", "write_mag", "write_gps", "write_state", "write_no_state",
-           "write_mavlink", "write_truth", "write_health", "write_log")
+           "write_mavlink", "write_truth", "write_health", "write_log", "write_param")
 
 
 class Sinks:

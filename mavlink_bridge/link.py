@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import logging
 import math
 import os
 import select
@@ -57,6 +58,7 @@ from mavlink_bridge.messages import (
     statustext_fields,
     sys_status_fields,
 )
+from mavlink_bridge.autopilot_check import AutopilotCheck
 from mavlink_bridge.commands import (
     COMMAND_MESSAGES,
     MAX_MESSAGE_RATE_HZ,
@@ -68,6 +70,7 @@ from mavlink_bridge.commands import (
     CommandServer,
     ack_fields,
 )
+from mavlink_bridge.lag import gps_delay_ms
 from mavlink_bridge.params import PARAM_MESSAGES, PARAM_MODES, ParamProvider, ParamServer
 from mavlink_bridge.signing import (
     PERSIST_INTERVAL_S,
@@ -82,6 +85,8 @@ from pymavlink import mavutil  # noqa: E402
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
     # pymavlink was imported before this package set MAVLINK20: reload as MAVLink 2.
     mavutil.set_dialect(mavutil.current_dialect)
+
+log = logging.getLogger("companion.mavlink")
 
 NS_PER_S = 1_000_000_000
 REOPEN_BACKOFF_MIN_S = 0.5
@@ -892,6 +897,7 @@ class MavlinkBridge:
         params_mode: str = "read-write",
         reboot_handler: Callable[[Command, "MavlinkBridge"], tuple[int, str | None]] | None = None,
         software_version: str = "",
+        check_autopilot: bool = True,
     ) -> None:
         if profile not in PROFILES:
             raise ValueError(f"profile must be one of {PROFILES}, got {profile!r}")
@@ -956,6 +962,10 @@ class MavlinkBridge:
         self.reboot_handler = reboot_handler
         self.restart_requested: Command | None = None  # a restart command accepted
         self.software_version = software_version
+        # the autopilot's parameters that decide whether it uses what we send, read once
+        # it is heard, a likely mismatch announced (mavlink_bridge.autopilot_check)
+        self.autopilot_check = AutopilotCheck(profile, aux_global_position_id=self.aux_global_position_id) \
+            if check_autopilot else None
         self._commands: list[tuple[int, Command]] = []  # (endpoint index, command) this tick
         self._replies: list[tuple[int, str, dict]] = []  # (endpoint index, name, fields)
         self.incoming_types = frozenset(incoming_types)
@@ -1263,11 +1273,27 @@ class MavlinkBridge:
             for i in range(len(self.endpoints)):
                 for name, fields in self.params.pending(i):
                     self._replies.append((i, name, fields))
+        check = self.autopilot_check
+        if check is not None and check.enabled:
+            for i in range(len(self.endpoints)):
+                requests, texts = check.poll(i, t_mono_ns, self._gps_delay_ms(i))
+                self._replies.extend((i, n, f) for n, f in requests)
+                self._announce(texts, t_mono_ns)
         replies, self._replies = self._replies, []
         for i, name, fields in replies:
             if self.endpoints[i].send(name, fields):
                 self.counts[name] += 1
                 sent.append((name, fields))
+
+    def _gps_delay_ms(self, i: int) -> int:
+        ep = self.endpoints[i]
+        return gps_delay_ms(ep.baud, signed=self.signing is not None)
+
+    def _announce(self, texts: list[tuple[str, int]], t_mono_ns: int) -> None:
+        """The autopilot check's findings: a STATUSTEXT each, and the daemon's log."""
+        for text, severity in texts:
+            log.warning("autopilot parameters: %s", text)
+            self.statustext(text, severity, t_mono_ns)
 
     def _command(self, i: int, cmd: Command, est, t_mono_ns: int, time_boot_ms: int) -> None:
         message = None
@@ -1351,6 +1377,13 @@ class MavlinkBridge:
                 self._commands.append((i, cmd))
             return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
+        check = self.autopilot_check
+        if check is not None and check.enabled:
+            if name == "HEARTBEAT" and ep.autopilot_system_id is not None and src == (
+                    ep.autopilot_system_id, ep.autopilot_component_id):
+                check.start(i, src, t_mono_ns)
+            elif name == "PARAM_VALUE":
+                self._announce(check.on_param_value(i, msg, self._gps_delay_ms(i)), t_mono_ns)
         if (name == "HEARTBEAT" and self._autopilot_system_id is None
                 and getattr(msg, "autopilot", MAV_AUTOPILOT_INVALID) != MAV_AUTOPILOT_INVALID):
             self._autopilot_system_id, self.autopilot_component_id = src

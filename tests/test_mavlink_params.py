@@ -446,3 +446,18 @@ def test_param_keys_are_unique_config_fields():
     for key in BY_KEY:
         section, name = key.split(".")
         assert hasattr(getattr(cfg, section), name), key
+
+
+def test_docs_table_matches_the_parameters():
+    """docs/mavlink.md's table lists every parameter with its key, type and live/restart."""
+    from conftest import REPO
+
+    names = {1: "UINT8", 6: "INT32", 9: "REAL32"}
+    rows = {}
+    for line in (REPO / "docs" / "mavlink.md").read_text().splitlines():
+        cells = [c.strip().strip("`") for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[0] in BY_NAME:
+            rows[cells[0]] = cells[1:4]
+    assert set(rows) == set(BY_NAME)
+    for p in PARAMS:
+        assert rows[p.name] == [p.key, names[p.mav_type], "live" if p.live else "restart"], p.name

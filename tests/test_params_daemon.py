@@ -95,7 +95,9 @@ def test_set_persists_restart_command_and_next_start(tmp_path):
             wait_for_heartbeat(gcs, proc)
             values, count, _ = fetch_all(gcs)
             assert count == len(PARAMS) and values[0][0] == PARAMS[0].name
+            time.sleep(4.0)  # navigating: the live sets below change the estimates sent
             assert set_with_retry(gcs, "FUS_HDG_MAX", 7.5, REAL32).param_value == 7.5  # live
+            assert set_with_retry(gcs, "FUS_DECL_DEG", 3.0, REAL32).param_value == 3.0  # live
             assert set_with_retry(gcs, "FUS_UPD_HZ", 50.0, REAL32).param_value == 50.0  # restart
             assert set_with_retry(gcs, "IMU_ACC_RNG", 3.0, 6).param_value == 2.0  # refused
             texts = []
@@ -117,8 +119,22 @@ def test_set_persists_restart_command_and_next_start(tmp_path):
         assert proc.returncode == EXIT_RESTART, err
         assert "restart requested over MAVLink" in err
         data = json.loads((tmp_path / "state" / "param-overrides.json").read_text())
-        assert data["overrides"] == {"fusion.heading_max_std_deg": 7.5, "fusion.update_rate_hz": 50.0}
+        assert data["overrides"] == {"fusion.heading_max_std_deg": 7.5, "fusion.update_rate_hz": 50.0,
+                                     "fusion.declination_deg": 3.0}
         (path, meta, texts), = mcap_logs(tmp_path / "logs")  # closed whole (not .tmp)
+        # the live sets are in the log where the navigator took them: a replay is identical
+        from companion.replay import replay
+
+        rep = replay(path, tmp_path / "replayed.mcap")
+        assert rep.params_applied == 2 and rep.identical, rep.lines()
+        import companion.replay as replay_module  # and the record is what makes it so:
+
+        real = replay_module.apply_to_navigator
+        replay_module.apply_to_navigator = lambda *a: None  # the sets ignored
+        try:
+            assert not replay(path, tmp_path / "ignored.mcap").identical
+        finally:
+            replay_module.apply_to_navigator = real
         assert "parameter FUS_HDG_MAX = 7.5" in texts
         assert any(t.startswith("parameter IMU_ACC_RNG not set") for t in texts)
         assert json.loads(meta["companion.config"]["config_json"])["fusion"]["update_rate_hz"] == 100.0
@@ -127,7 +143,7 @@ def test_set_persists_restart_command_and_next_start(tmp_path):
         r = subprocess.run(companion_cmd("run", "--config", str(cfg), "--check"), cwd=REPO,
                            capture_output=True, text=True, timeout=120)
         assert "FUS_UPD_HZ = 50 (fusion.update_rate_hz = 50.0; the config has 100.0)" in r.stdout, r.stdout
-        assert "FUS_HDG_MAX = 7.5" in r.stdout and "2 overrides in force" in r.stdout
+        assert "FUS_HDG_MAX = 7.5" in r.stdout and "3 overrides in force" in r.stdout
 
         # the next start runs with them, and says so
         proc = start(cfg, "--duration", "6")
