@@ -10,10 +10,15 @@ horiz/vert/speed_accuracy, HIL_GPS eph/epv, the /nav/state std and the LocationF
 covariance. So scoring ``estimate()`` scores all of them.
 
 Per epoch (every ``estimate()`` the run scores, 20 Hz), after ``--settle`` s of navigation:
-- horizontal: ``|error NE|`` against ``h_acc_m`` (radial 1-sigma);
+- horizontal: ``|error NE|`` against ``h_acc_m`` (radial 1-sigma: GPS_RAW_INT.h_acc);
 - vertical: ``|error D|`` against ``v_acc_m``;
-- speed: ``|error v NED|`` against ``s_acc_m_s`` (the 3-D norm of the velocity std, as
-  GPS_INPUT.speed_accuracy).
+- speed: ``|error v NED|`` against ``s_acc_m_s`` (the 3-D norm of the velocity std);
+- hx (per axis): ``|error N|`` and ``|error E|`` against ``h_acc_axis_m``, the larger of
+  the two 1-sigma, which GPS_INPUT.horiz_accuracy and HIL_GPS.eph carry (EKF3 and EKF2
+  take it as each axis's 1-sigma); honest: 68 % (1x), 95 % (2x) for a Gaussian;
+- vx (per axis): each velocity axis's error against ``s_acc_axis_m_s``, the per-axis
+  speed accuracy EKF3 takes GPS_INPUT.speed_accuracy for (sent as the 3-D norm while
+  this column is short of 95 %: mavlink_bridge.messages.gps_input_fields).
 
 Printed per scenario: the fraction of epochs with error <= 1x and <= 2x the reported
 accuracy, the median reported accuracy, the RMS error and their ratio. For a Gaussian
@@ -63,8 +68,16 @@ class Epochs:
         self.acc_v: list[float] = []
         self.err_s: list[float] = []
         self.acc_s: list[float] = []
+        # per axis, as EKF3 and EKF2 read GPS_INPUT / HIL_GPS (NavEstimate.h_acc_axis_m,
+        # s_acc_axis_m_s): |error N|, |error E| against the horizontal per-axis 1-sigma,
+        # each velocity axis against the per-axis speed accuracy
+        self.err_n: list[float] = []
+        self.err_e: list[float] = []
+        self.acc_hax: list[float] = []
+        self.err_vel_axes: list[tuple] = []
+        self.acc_sax: list[float] = []
 
-    def add(self, t, e_ned, acc_h, acc_v, e_vel=None, acc_s=None) -> None:
+    def add(self, t, e_ned, acc_h, acc_v, e_vel=None, acc_s=None, est=None) -> None:
         self.t.append(float(t))
         self.err_h.append(math.hypot(e_ned[0], e_ned[1]))
         self.acc_h.append(float(acc_h))
@@ -72,6 +85,12 @@ class Epochs:
         self.acc_v.append(float(acc_v))
         self.err_s.append(float(np.linalg.norm(e_vel)) if e_vel is not None else math.nan)
         self.acc_s.append(float(acc_s) if acc_s is not None else math.nan)
+        self.err_n.append(abs(float(e_ned[0])))
+        self.err_e.append(abs(float(e_ned[1])))
+        self.acc_hax.append(float(est.h_acc_axis_m) if est is not None else math.nan)
+        self.err_vel_axes.append(tuple(abs(float(x)) for x in e_vel) if e_vel is not None
+                                 else (math.nan,) * 3)
+        self.acc_sax.append(float(est.s_acc_axis_m_s) if est is not None else math.nan)
 
     def extend(self, other: "Epochs") -> None:
         for k in vars(self):
@@ -105,16 +124,27 @@ def axis_stats(err, acc) -> dict | None:
 
 
 def summarize(ep: Epochs) -> dict:
+    vel_axes = [e for row in ep.err_vel_axes for e in row]
     return {
         "horizontal": axis_stats(ep.err_h, ep.acc_h),
         "vertical": axis_stats(ep.err_v, ep.acc_v),
         "speed": axis_stats(ep.err_s, ep.acc_s),
+        # what GPS_INPUT.horiz_accuracy, HIL_GPS.eph and GPS_INPUT.speed_accuracy carry
+        "horizontal_axis": axis_stats(ep.err_n + ep.err_e, ep.acc_hax + ep.acc_hax),
+        "velocity_axis": axis_stats(vel_axes, [a for a in ep.acc_sax for _ in range(3)]),
     }
 
 
 def passes(summary: dict) -> bool:
-    h = summary["horizontal"]
-    return bool(h and h["within_2x"] >= H_2X_TARGET and (h["median_over_rms"] or 0) <= MEDIAN_OVER_RMS_MAX)
+    """Horizontal, radial and per axis (what the autopilots get): within 2x >= 95 % and
+    not uselessly pessimistic."""
+    for key in ("horizontal", "horizontal_axis"):
+        h = summary.get(key)
+        if key == "horizontal_axis" and h is None:
+            continue  # epochs without the per-axis figures
+        if not (h and h["within_2x"] >= H_2X_TARGET and (h["median_over_rms"] or 0) <= MEDIAN_OVER_RMS_MAX):
+            return False
+    return True
 
 
 # ---------------------------------------------------------------- simulator
@@ -131,7 +161,7 @@ def sim_epochs(scenario: str, seed: int, duration_s: float, settings: RobustSett
             t_nav.append(tr.t_s)
         e = geodetic_to_ned(est.lat_deg, est.lon_deg, est.alt_msl_m, tr.lat_deg, tr.lon_deg, tr.alt_msl_m)
         ev = np.subtract(est.vel_ned_m_s, tr.vel_ned_m_s)
-        ep.add(tr.t_s - t_nav[0], e, est.h_acc_m, est.v_acc_m, ev, est.s_acc_m_s)
+        ep.add(tr.t_s - t_nav[0], e, est.h_acc_m, est.v_acc_m, ev, est.s_acc_m_s, est=est)
 
     run_sim(RobustNavigator(settings or RobustSettings()), duration_s, seed, on_estimate=on_estimate,
             scenario=scenario)
@@ -176,7 +206,7 @@ def comma_epochs(d: str, outage_s: float = 0.0, outage_start_s: float = 20.0,
             n, e, dd = geodetic_to_ned(est.lat_deg, est.lon_deg, est.alt_msl_m, *origin)
             err = (n - ref_ned[ri, 0], e - ref_ned[ri, 1], dd - ref_ned[ri, 2] - d_off)
             ev = np.subtract(est.vel_ned_m_s, ref_vned[ri])
-            ep.add(ref_t[ri] - t_first, err, est.h_acc_m, est.v_acc_m, ev, est.s_acc_m_s)
+            ep.add(ref_t[ri] - t_first, err, est.h_acc_m, est.v_acc_m, ev, est.s_acc_m_s, est=est)
     return ep
 
 
@@ -188,13 +218,14 @@ def comma_settings() -> RobustSettings:
 # ---------------------------------------------------------------- report
 def _line(name: str, s: dict) -> str:
     parts = [f"{name:<26}"]
-    for ax in ("horizontal", "vertical", "speed"):
-        a = s[ax]
+    for ax in ("horizontal", "vertical", "speed", "horizontal_axis", "velocity_axis"):
+        a = s.get(ax)
+        label = {"horizontal_axis": "hx", "velocity_axis": "vx"}.get(ax, ax[0])
         if a is None:
-            parts.append(f"{ax[0]}: -")
+            parts.append(f"{label}: -")
         else:
             parts.append(
-                f"{ax[0]}: <=1x {a['within_1x']:5.3f} <=2x {a['within_2x']:5.3f} "
+                f"{label}: <=1x {a['within_1x']:5.3f} <=2x {a['within_2x']:5.3f} "
                 f"med {a['median_reported']:6.3f} rms {a['rms_error']:6.3f} ({a['median_over_rms']}x)"
             )
     return " | ".join(parts) + ("" if passes(s) else "  <- FAIL")
@@ -235,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     pooled = [r for r in rows if r["seed"] in ("all", "-") and "outage" not in r["scenario"]]
     ok = all(passes(r) for r in pooled)
     print(json.dumps({"verdict": "PASS" if ok else "FAIL",
-                      "target": f"horizontal <=2x in >= {H_2X_TARGET:.0%} and median <= {MEDIAN_OVER_RMS_MAX}x RMS"}))
+                      "target": f"horizontal (radial and per axis) <=2x in >= {H_2X_TARGET:.0%} and median <= {MEDIAN_OVER_RMS_MAX}x RMS"}))
     return 0
 
 

@@ -48,8 +48,10 @@ class NavEstimate:
     def h_acc_axis_m(self) -> float:
         """The larger of the north and east 1-sigma: the per-axis horizontal accuracy that
         PX4's EKF2 takes ``eph`` to be (``pos_var = sq(max(eph, noise))`` on each axis,
-        aux_global_position.cpp; the GPS path alike). ``h_acc_m`` is the radial figure
-        (sqrt of the sum), about sqrt(2) x this for equal axes."""
+        aux_global_position.cpp; the GPS path alike) and ArduPilot's EKF3 takes
+        GPS_INPUT.horiz_accuracy to be (``R_OBS[3] = sq(gpsPosAccuracy)``, ``R_OBS[4] =
+        R_OBS[3]``: north and east, AP_NavEKF3_PosVelFusion.cpp). ``h_acc_m`` is the
+        radial figure (sqrt of the sum), about sqrt(2) x this for equal axes."""
         n, e, _ = self.pos_std_ned_m
         return float(max(n, e))
 
@@ -61,3 +63,12 @@ class NavEstimate:
     def s_acc_m_s(self) -> float:
         n, e, d = self.vel_std_ned_m_s
         return float((n * n + e * e + d * d) ** 0.5)
+
+    @property
+    def s_acc_axis_m_s(self) -> float:
+        """The largest of the north, east and down velocity 1-sigma: the per-axis speed
+        accuracy ArduPilot's EKF3 takes GPS_INPUT.speed_accuracy to be (the variance of
+        each velocity axis, ``AP_NavEKF3_PosVelFusion.cpp``: ``R_OBS[0] = R_OBS[1] =
+        sq(gpsSpdAccuracy)``, ``R_OBS[2]`` likewise); scored by ``benchmarks.consistency``
+        ("vx"). ``s_acc_m_s`` is the 3-D norm (what GPS_INPUT carries)."""
+        return float(max(self.vel_std_ned_m_s))

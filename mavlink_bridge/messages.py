@@ -6,7 +6,9 @@ with ``conn.mav.<name>_encode(**fields)`` and the recorder can log exactly what 
 No pymavlink import: this module is testable without any link.
 
 Units on the wire (GPS_INPUT): lat/lon degE7 (int32), alt m MSL, hdop/vdop unitless,
-vn/ve/vd m/s NED, accuracies m and m/s (1-sigma), yaw cdeg (0 = unknown, 36000 = north).
+vn/ve/vd m/s NED, accuracies m and m/s (1-sigma; ``horiz_accuracy`` per axis, the larger
+of north and east, as EKF3 reads it; ``speed_accuracy`` the 3-D norm, see
+``gps_input_fields``), yaw cdeg (0 = unknown, 36000 = north).
 
 HDOP policy (ArduPilot multiplies ``hdop`` by 100 into a uint16, and EKF3 needs a known
 HDOP <= 2.5 to align; with the HDOP ignore bit set it never aligns):
@@ -208,7 +210,12 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
     if not 0 <= gps_id <= 255:
         raise ValueError(f"gps_id must be 0..255, got {gps_id}")
     lat_deg, lon_deg, alt_msl_m, (vn, ve, vd) = _checked_position(est)
-    h_acc_m = est.h_acc_m
+    # EKF3 takes horiz_accuracy as each of north and east's 1-sigma (R_OBS[3] = R_OBS[4] =
+    # sq(gpsPosAccuracy), AP_NavEKF3_PosVelFusion.cpp): the per-axis figure is sent (the
+    # radial one was sqrt 2 x cautious). speed_accuracy is also per axis there, but the
+    # per-axis velocity 1-sigma covers only 93-95 % of the errors at 2x in
+    # benchmarks.consistency (honest: 95.4 %), so the 3-D norm, which covers them, stays
+    h_acc_m = est.h_acc_axis_m
     v_acc_m = est.v_acc_m
     s_acc_m_s = est.s_acc_m_s
 
@@ -228,8 +235,8 @@ def gps_input_fields(est: NavEstimate, gps_id: int = 0) -> dict:
         hdop = DOP_UNKNOWN
     elif est.hdop is not None:
         hdop = _clamp_dop(_finite("hdop", est.hdop))
-    elif h_acc_m > 0.0:
-        hdop = _clamp_dop(h_acc_m / HDOP_DERIVATION_UERE_M)
+    elif est.h_acc_m > 0.0:  # the radial 1-sigma: the derivation's unchanged basis
+        hdop = _clamp_dop(est.h_acc_m / HDOP_DERIVATION_UERE_M)
     else:
         hdop = DOP_UNKNOWN
         flags |= GpsInputIgnoreFlags.HDOP

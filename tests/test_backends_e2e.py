@@ -120,8 +120,9 @@ def test_no_imu_passes_the_fix_through_with_honest_fields(tmp_path):
         assert m.yaw == 0  # no heading without an IMU (0 = unknown)
         assert m.alt == pytest.approx(f["alt_msl_m"], abs=1e-3)
         assert m.satellites_visible == f["satellites"] and m.hdop == pytest.approx(f["hdop"], abs=1e-3)
-        # the simulated receiver sends GST: its 1-sigma, not a made-up default
-        assert m.horiz_accuracy == pytest.approx(f["h_acc_m"], rel=1e-3)
+        # the simulated receiver sends GST: its 1-sigma, not a made-up default, per axis
+        # as EKF3 reads it (the fix's radial hypot(stdLat, stdLong) over sqrt 2)
+        assert m.horiz_accuracy == pytest.approx(f["h_acc_m"] / math.sqrt(2.0), rel=1e-3)
         assert m.vert_accuracy == pytest.approx(f["v_acc_m"], rel=1e-3)
         assert m.ignore_flags & 32  # NMEA has no speed accuracy: SPEED_ACCURACY ignored, not invented
         assert m.ignore_flags & 16  # nor a vertical velocity: VEL_VERT ignored, vd is no measurement

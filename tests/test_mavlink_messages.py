@@ -68,8 +68,11 @@ def test_gps_input_every_field():
         "vn": 1.5,
         "ve": -0.25,
         "vd": 0.125,
+        # the 3-D norm of the velocity 1-sigma (the per-axis one under-covers: messages.py)
         "speed_accuracy": pytest.approx(math.sqrt(0.01 + 0.04 + 0.04)),
-        "horiz_accuracy": pytest.approx(1.0),
+        # per axis, as EKF3 reads it (R_OBS[3] = R_OBS[4] = sq(horiz_accuracy)): the larger
+        # of the north and east 1-sigma
+        "horiz_accuracy": pytest.approx(0.8),
         "vert_accuracy": 1.5,
         "satellites_visible": 11,
         "yaw": 9000,

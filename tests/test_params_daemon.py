@@ -169,9 +169,10 @@ MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 
 
 @pytest.mark.skipif(not MAVPROXY.exists(), reason=f"MAVProxy not installed in this venv ({MAVPROXY} missing)")
-def test_mavproxy_param_module_fetches_component_191(tmp_path):
+def test_mavproxy_param_module_fetches_and_sets_component_191(tmp_path):
     """MAVProxy's own param module (not our ground-station code): `param fetch` of
-    1:191, with its own retries of missed indices, then `param save` of all of them."""
+    1:191, with its own retries of missed indices, `param save` of all of them, then
+    `param set` (its PARAM_SET, retried until the PARAM_VALUE echo matches)."""
     port = free_udp_port()
     cfg = Config()
     t = ParamTable(cfg, cfg, str(tmp_path / "ov.json"))
@@ -182,7 +183,7 @@ def test_mavproxy_param_module_fetches_component_191(tmp_path):
         [sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}", "--target-system=1",
          "--target-component=191", "--daemon", "--non-interactive", "--nowait", "--no-state",
          "--default-modules=param,misc", "--cmd=set param_ftp false",
-         f"--cmd=repeat add 2 param save {saved}"],
+         f"--cmd=repeat add 2 param save {saved}", "--cmd=repeat add 3 param set FUS_HDG_MAX 7.5"],
         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=tmp_path)
     try:
         deadline = time.monotonic() + 40
@@ -194,7 +195,12 @@ def test_mavproxy_param_module_fetches_component_191(tmp_path):
             assert proc.poll() is None, proc.stdout.read()
         assert names == {p.name for p in PARAMS}, names
         lines = dict(line.split()[:2] for line in saved.read_text().splitlines() if line.strip())
-        assert float(lines["FUS_HDG_MAX"]) == 5.0 and float(lines["GPS_BAUD"]) == 9600.0
+        assert float(lines["GPS_BAUD"]) == 9600.0
+        # MAVProxy's `param set` (once it has the name from the fetch): taken and kept
+        while time.monotonic() < deadline and t.value("FUS_HDG_MAX") != 7.5:
+            time.sleep(0.2)
+        assert t.value("FUS_HDG_MAX") == 7.5
+        assert t.overrides == {"fusion.heading_max_std_deg": 7.5}
     finally:
         proc.terminate()
         try:
