@@ -45,6 +45,7 @@ from mavlink_bridge.messages import (
     MAV_COMP_ID_AUTOPILOT1,
     MAV_TYPE_GROUND_ROVER,
     SENSORS_GPS_INS,
+    STATUSTEXT_MAX_CHARS,
     MavSeverity,
     MavState,
     attitude_fields,
@@ -55,6 +56,7 @@ from mavlink_bridge.messages import (
     gps_raw_int_fields,
     heartbeat_fields,
     hil_gps_fields,
+    statustext_chunks,
     statustext_fields,
     sys_status_fields,
 )
@@ -855,7 +857,7 @@ class IncomingMessage:
 
 @dataclass
 class _Text:
-    fields: dict
+    chunks: list[dict]  # one STATUSTEXT, or a long text's chunks
     key: tuple
 
 
@@ -987,6 +989,7 @@ class MavlinkBridge:
         self._text_dedup_ns = int(statustext_dedup_s * NS_PER_S)
         self._text_interval_ns = int(statustext_min_interval_s * NS_PER_S)
         self._text_next_ns: int | None = None
+        self._text_id = 0  # the last long text's STATUSTEXT.id (1..65535, cycling)
         self.statustext_stats: Counter[str] = Counter()  # queued, sent, deduplicated, dropped
 
         # signing
@@ -1061,6 +1064,7 @@ class MavlinkBridge:
         """
         fields = self._statustext_fields(text, severity)
         key = _text_key(fields)
+        chunks = self._statustext_chunks(text, severity)
         now = t_mono_ns if t_mono_ns is not None else self._last_tick_ns
         last = self._text_seen.get(key)
         if any(t.key == key for t in self._texts) or (
@@ -1074,15 +1078,27 @@ class MavlinkBridge:
         if len(self._texts) >= STATUSTEXT_QUEUE_MAX:
             self._texts.popleft()
             self.statustext_stats["dropped"] += 1
-        self._texts.append(_Text(fields, key))
+        self._texts.append(_Text(chunks, key))
         self.statustext_stats["queued"] += 1
         return True
 
+    def _profile_text(self, text: str) -> str:
+        """The text as this profile sends it: in the px4 profile it goes out with the
+        autopilot's system id (HIL_GPS needs it), so a ground station shows it as the
+        autopilot's words unless it says whose it is (``PX4_TEXT_PREFIX``)."""
+        return PX4_TEXT_PREFIX + text if self.profile == "px4" else text
+
     def _statustext_fields(self, text: str, severity: int) -> dict:
-        """STATUSTEXT fields as this profile sends them: in the px4 profile the text is
-        sent with the autopilot's system id (HIL_GPS needs it), so a ground station shows
-        it as the autopilot's words unless it says whose it is (``PX4_TEXT_PREFIX``)."""
-        return statustext_fields(PX4_TEXT_PREFIX + text if self.profile == "px4" else text, severity)
+        """The first (or only) STATUSTEXT of ``text``: what de-duplication compares."""
+        return statustext_fields(self._profile_text(text), severity)
+
+    def _statustext_chunks(self, text: str, severity: int) -> list[dict]:
+        """All STATUSTEXT of ``text``: chunks of one text id when it is longer than one
+        (``messages.statustext_chunks``)."""
+        full = self._profile_text(text)
+        if len(full) > STATUSTEXT_MAX_CHARS:
+            self._text_id = self._text_id % 65535 + 1
+        return statustext_chunks(full, severity, self._text_id)
 
     def health_event(self, event: str, t_mono_ns: int | None = None, *,
                      repeat: bool = False) -> bool:
@@ -1098,7 +1114,7 @@ class MavlinkBridge:
             self._text_seen.pop(_text_key(self._statustext_fields(*HEALTH_TEXTS[other])), None)
         return queued
 
-    def _due_statustext(self, t_mono_ns: int) -> dict | None:
+    def _due_statustext(self, t_mono_ns: int) -> list[dict] | None:
         if not self._texts:
             return None
         if self._text_next_ns is not None and t_mono_ns < self._text_next_ns:
@@ -1106,7 +1122,7 @@ class MavlinkBridge:
         self._text_next_ns = t_mono_ns + self._text_interval_ns
         text = self._texts.popleft()
         self._text_seen[text.key] = t_mono_ns
-        return text.fields
+        return text.chunks
 
     # -- I/O -----------------------------------------------------------------------------------
     def send_now(self, name: str, fields: dict) -> int:
@@ -1175,13 +1191,16 @@ class MavlinkBridge:
 
         self._serve(est, t_mono_ns, time_boot_ms, sent)
 
-        text = self._due_statustext(t_mono_ns)
-        if text is not None:
-            n = self.send_now("STATUSTEXT", text)
+        chunks = self._due_statustext(t_mono_ns)
+        if chunks is not None:  # a long text's chunks back to back, for reassembly
+            n = 0
+            for fields in chunks:
+                n = self.send_now("STATUSTEXT", fields)
+                if n:
+                    sent.append(("STATUSTEXT", fields))
             self.last_endpoint_counts["STATUSTEXT"] = n
             if n:
                 self.statustext_stats["sent"] += 1
-                sent.append(("STATUSTEXT", text))
         return sent
 
     def _set_home_alt(self, est: NavEstimate) -> None:

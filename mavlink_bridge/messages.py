@@ -143,6 +143,7 @@ COG_MIN_SPEED_M_S = 0.5  # below this ground speed the course is noise: sent as 
 MM_PER_M = 1000
 CM_PER_M = 100
 STATUSTEXT_MAX_CHARS = 50
+STATUSTEXT_MAX_CHUNKS = 4  # a long text: at most 200 characters, in chunks
 
 
 def _finite(name: str, value: float) -> float:
@@ -373,6 +374,30 @@ def statustext_fields(text: str, severity: int = MavSeverity.WARNING) -> dict:
     """
     ascii_text = text.encode("ascii", "replace").decode("ascii")[:STATUSTEXT_MAX_CHARS]
     return {"severity": int(severity), "text": ascii_text, "id": 0, "chunk_seq": 0}
+
+
+def statustext_chunks(text: str, severity: int, text_id: int) -> list[dict]:
+    """A text longer than one STATUSTEXT as MAVLink 2's chunks (common.xml STATUSTEXT
+    ``id``: "may be used to reassemble a logical long-statustext message from a sequence
+    of chunks. A value of zero indicates this is the only chunk"; ``chunk_seq`` from 0; "any
+    null character in the text field is taken to mean this was the last chunk"): a text
+    that fits is one chunk with id 0; a longer one is cut in 50-character chunks with
+    ``text_id`` (1..65535), at most ``STATUSTEXT_MAX_CHUNKS`` (what is beyond is dropped),
+    and when the last chunk is exactly full an empty one follows, so the end is always
+    marked (MAVProxy's reassembly waits for a chunk shorter than 50). Ground stations that
+    do not reassemble show the chunks as lines."""
+    ascii_text = text.encode("ascii", "replace").decode("ascii")
+    if len(ascii_text) <= STATUSTEXT_MAX_CHARS:
+        return [statustext_fields(ascii_text, severity)]
+    if not 1 <= text_id <= 65535:
+        raise ValueError(f"text_id must be 1..65535, got {text_id}")
+    ascii_text = ascii_text[:STATUSTEXT_MAX_CHARS * STATUSTEXT_MAX_CHUNKS]
+    parts = [ascii_text[i:i + STATUSTEXT_MAX_CHARS]
+             for i in range(0, len(ascii_text), STATUSTEXT_MAX_CHARS)]
+    if len(parts[-1]) == STATUSTEXT_MAX_CHARS:
+        parts.append("")
+    return [{"severity": int(severity), "text": part, "id": int(text_id), "chunk_seq": k}
+            for k, part in enumerate(parts)]
 
 
 # --- shared helpers of the integer-unit messages ----------------------------------------

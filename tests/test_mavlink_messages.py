@@ -14,6 +14,7 @@ from mavlink_bridge.messages import (
     attitude_fields,
     gps_input_fields,
     heartbeat_fields,
+    statustext_chunks,
     statustext_fields,
 )
 
@@ -235,6 +236,23 @@ def test_heartbeat_fields():
 def test_statustext_fields():
     f = statustext_fields("recorder failed: disk full " * 5, severity=3)
     assert f["severity"] == 3 and len(f["text"]) == 50
+
+
+def test_long_statustext_in_chunks():
+    """common.xml STATUSTEXT: id 0 = the only chunk; else chunks 0.. of one id, the last
+    marked by a text shorter than the field (an empty chunk after an exactly full one)."""
+    short = statustext_chunks("GPS lost", 4, 7)
+    assert short == [{"severity": 4, "text": "GPS lost", "id": 0, "chunk_seq": 0}]
+    text = "IMU_RATE_HZ not set: 300.0 is not 1000 Hz / (1 + n), n in 0..255 (DLPF_CFG 3)"
+    chunks = statustext_chunks(text, 4, 7)
+    assert [c["chunk_seq"] for c in chunks] == [0, 1] and {c["id"] for c in chunks} == {7}
+    assert "".join(c["text"] for c in chunks) == text and len(chunks[0]["text"]) == 50
+    full = statustext_chunks("x" * 100, 4, 9)
+    assert [len(c["text"]) for c in full] == [50, 50, 0]  # the end is marked
+    capped = statustext_chunks("y" * 1000, 4, 9)
+    assert len(capped) == 5 and capped[-1]["text"] == ""  # 4 x 50 characters, then the end
+    with pytest.raises(ValueError):
+        statustext_chunks(text, 4, 0)
 
 
 def test_builder_is_pure():

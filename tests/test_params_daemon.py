@@ -183,7 +183,8 @@ def test_mavproxy_param_module_fetches_and_sets_component_191(tmp_path):
         [sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}", "--target-system=1",
          "--target-component=191", "--daemon", "--non-interactive", "--nowait", "--no-state",
          "--default-modules=param,misc", "--cmd=set param_ftp false",
-         f"--cmd=repeat add 2 param save {saved}", "--cmd=repeat add 3 param set FUS_HDG_MAX 7.5"],
+         f"--cmd=repeat add 2 param save {saved}", "--cmd=repeat add 3 param set FUS_HDG_MAX 7.5",
+         "--cmd=repeat add 3 param set IMU_RATE_HZ 300"],
         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=tmp_path)
     try:
         deadline = time.monotonic() + 40
@@ -201,14 +202,21 @@ def test_mavproxy_param_module_fetches_and_sets_component_191(tmp_path):
             time.sleep(0.2)
         assert t.value("FUS_HDG_MAX") == 7.5
         assert t.overrides == {"fusion.heading_max_std_deg": 7.5}
+        assert t.value("IMU_RATE_HZ") == 100.0  # refused, and the reason, longer than one
+        # STATUSTEXT, reassembled by MAVProxy from its chunks:
+        time.sleep(1.0)
     finally:
         proc.terminate()
         try:
-            proc.wait(timeout=10)
+            out, _ = proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+            out, _ = proc.communicate()
         ticker.close()
         bridge.close()
+    text = out.decode(errors="replace")
+    assert ("IMU_RATE_HZ not set: 300.0 is not 1000 Hz / (1 + n), n in 0..255 (DLPF_CFG 3); "
+            "nearest: 250 or 333.333 Hz") in text, text[-3000:]
 
 
 def test_unit_restarts_the_restart_status():
