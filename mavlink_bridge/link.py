@@ -45,7 +45,6 @@ from mavlink_bridge.messages import (
     MAV_COMP_ID_AUTOPILOT1,
     MAV_TYPE_GROUND_ROVER,
     SENSORS_GPS_INS,
-    STATUSTEXT_MAX_CHARS,
     MavSeverity,
     MavState,
     attitude_fields,
@@ -57,7 +56,6 @@ from mavlink_bridge.messages import (
     heartbeat_fields,
     hil_gps_fields,
     statustext_chunks,
-    statustext_fields,
     sys_status_fields,
 )
 from mavlink_bridge.autopilot_check import AutopilotCheck
@@ -776,9 +774,10 @@ REQUESTABLE_MESSAGES = frozenset({"HEARTBEAT", "SYS_STATUS", "GPS_INPUT", "HIL_G
                                   "GLOBAL_POSITION_SENSOR", "GLOBAL_POSITION_INT", "GPS_RAW_INT"})
 
 
-def _text_key(fields: dict) -> tuple:
-    """What de-duplication compares: the STATUSTEXT as sent (text, severity)."""
-    return fields["text"], fields["severity"]
+def _text_key(chunks: list[dict]) -> tuple:
+    """What de-duplication compares: the STATUSTEXT as sent (the whole text, every chunk's,
+    and the severity)."""
+    return "".join(c["text"] for c in chunks), chunks[0]["severity"]
 
 
 class _Schedule:
@@ -1062,9 +1061,8 @@ class MavlinkBridge:
         of a condition that lasts); the same text already queued is always dropped. The
         queue keeps the newest 16.
         """
-        fields = self._statustext_fields(text, severity)
-        key = _text_key(fields)
         chunks = self._statustext_chunks(text, severity)
+        key = _text_key(chunks)
         now = t_mono_ns if t_mono_ns is not None else self._last_tick_ns
         last = self._text_seen.get(key)
         if any(t.key == key for t in self._texts) or (
@@ -1078,6 +1076,10 @@ class MavlinkBridge:
         if len(self._texts) >= STATUSTEXT_QUEUE_MAX:
             self._texts.popleft()
             self.statustext_stats["dropped"] += 1
+        if len(chunks) > 1:  # a new id for each long text (common.xml: "unique (opaque)")
+            self._text_id = self._text_id % 65535 + 1
+            for c in chunks:
+                c["id"] = self._text_id
         self._texts.append(_Text(chunks, key))
         self.statustext_stats["queued"] += 1
         return True
@@ -1088,17 +1090,10 @@ class MavlinkBridge:
         autopilot's words unless it says whose it is (``PX4_TEXT_PREFIX``)."""
         return PX4_TEXT_PREFIX + text if self.profile == "px4" else text
 
-    def _statustext_fields(self, text: str, severity: int) -> dict:
-        """The first (or only) STATUSTEXT of ``text``: what de-duplication compares."""
-        return statustext_fields(self._profile_text(text), severity)
-
     def _statustext_chunks(self, text: str, severity: int) -> list[dict]:
-        """All STATUSTEXT of ``text``: chunks of one text id when it is longer than one
-        (``messages.statustext_chunks``)."""
-        full = self._profile_text(text)
-        if len(full) > STATUSTEXT_MAX_CHARS:
-            self._text_id = self._text_id % 65535 + 1
-        return statustext_chunks(full, severity, self._text_id)
+        """All STATUSTEXT of ``text`` as this profile sends it: chunks when it is longer
+        than one (``messages.statustext_chunks``; their id is set when queued)."""
+        return statustext_chunks(self._profile_text(text), severity, 1)
 
     def health_event(self, event: str, t_mono_ns: int | None = None, *,
                      repeat: bool = False) -> bool:
@@ -1111,7 +1106,7 @@ class MavlinkBridge:
         queued = self.statustext(text, severity, t_mono_ns, repeat=repeat)
         other = _OPPOSITE_EVENTS.get(event)
         if queued and other is not None:
-            self._text_seen.pop(_text_key(self._statustext_fields(*HEALTH_TEXTS[other])), None)
+            self._text_seen.pop(_text_key(self._statustext_chunks(*HEALTH_TEXTS[other])), None)
         return queued
 
     def _due_statustext(self, t_mono_ns: int) -> list[dict] | None:

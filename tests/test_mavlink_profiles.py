@@ -237,6 +237,25 @@ def test_hil_gps_time_guard_and_optional_resync(peer):
 
 
 # --- STATUSTEXT ------------------------------------------------------------------------------
+def test_long_statustexts_go_out_whole_in_chunks_each_with_its_id(peer):
+    rx, bridge = peer(heartbeat_rate_hz=0.001)
+    bridge.tick(0, None, 0)
+    drain(rx, timeout_s=0.1)
+    head = "FUS_UPD_HZ not set: fusion.update_rate_hz makes groups of "  # > 50 characters
+    a, b = head + "20 IMU samples at 1000 Hz", head + "40 IMU samples at 1000 Hz"
+    assert bridge.statustext(a, 4) and bridge.statustext(b, 4)  # same first chunk: both kept
+    for i in range(1, 60):
+        bridge.tick(i * 10 * MS, None, i * 10)
+    got = [m for m in drain(rx) if m.get_type() == "STATUSTEXT"]
+    by_id: dict[int, list] = {}
+    for m in got:
+        by_id.setdefault(m.id, []).append(m)
+    assert len(by_id) == 2 and 0 not in by_id
+    texts = sorted("".join(m.text for m in sorted(ms, key=lambda m: m.chunk_seq))
+                   for ms in by_id.values())
+    assert texts == sorted([a, b])
+
+
 def test_statustext_queue_dedup_and_rate_limit(peer):
     rx, bridge = peer(heartbeat_rate_hz=0.001)
     bridge.tick(0, None, 0)
