@@ -59,7 +59,11 @@ from fusion.imu_integrator import ImuIntegrator, group_size
 log = logging.getLogger("companion")
 
 QUEUE_MAX_SAMPLES = 20_000  # items (a sample, or an IMU FIFO read): the loop never falls that far behind
-LOOP_WAIT_S = 0.01  # longest wait for a sample before the loop ticks the bridge anyway
+# The loop sleeps until a sample arrives or the next tick has something due
+# (``NavSession.next_wake_ns``: a message's schedule, a timer, a reopen), never on a fixed
+# period; at most this long, which bounds how late an incoming MAVLink message (a
+# parameter request, a command) and a source's event are seen when nothing else wakes it.
+LOOP_WAIT_MAX_S = 0.05
 # CPython hands the GIL to a waiting thread only every switch interval (default 5 ms): the
 # fusion loop, woken by an IMU read, waited up to that long for the log writer or a driver
 # thread, which set the p99 of GPS_INPUT at 1 kHz (benchmarks.latency: 5.3-7.1 ms at 5 ms,
@@ -609,7 +613,11 @@ class Daemon:
                     break
                 pending = self.queue
                 if not pending:
-                    self._arrived.wait(LOOP_WAIT_S)
+                    wake = session.next_wake_ns(now)
+                    if t_end is not None:
+                        wake = t_end if wake is None else min(wake, t_end)
+                    timeout = LOOP_WAIT_MAX_S if wake is None else (wake - now) * 1e-9
+                    self._arrived.wait(min(LOOP_WAIT_MAX_S, max(0.0, timeout)))
                 self._arrived.clear()  # before draining: a later arrival sets it again
                 while pending:
                     session.on_sample(pending.popleft(), self.clock_ns())

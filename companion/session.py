@@ -298,6 +298,7 @@ class NavSession:
         self._ready_sent = False
         self._steps_at_tick = 0  # feed.imu_steps at the last bridge tick
         self._last_step_ns: int | None = None  # when the navigator last took an IMU step
+        self._held = False  # the last tick held the estimate messages for a fresher step
         self._to_record: list = []  # raw samples fed since the last tick: (write, sample, recv_ns)
         self._computed: list = []  # (estimate or None, when, from the navigator?)
         self._last_sent: dict[str, int] = {}
@@ -433,6 +434,7 @@ class NavSession:
         # between IMU reads, estimate messages wait for the next (fresher) step
         hold = (not fresh and self._last_step_ns is not None
                 and now - self._last_step_ns < HOLD_FOR_IMU_MAX_NS)
+        self._held = hold
         if (not self._ready_sent and (not self.imu_expected or s.imu_samples > 0)
                 and s.gps_fixes > 0):
             self._ready_sent = True
@@ -448,6 +450,20 @@ class NavSession:
                 rec.write_mavlink(name, fields, now)
         self.scheduler.run_due(now)
         return sent
+
+    def next_wake_ns(self, now: int) -> int | None:
+        """When the next tick has something to do, without a new sample: the earliest of
+        the timers (health, status, watchdog, truth) and the bridge's due time. Estimate
+        messages held for a fresher IMU step stay due: for them the wake is the hold's end
+        (``HOLD_FOR_IMU_MAX_NS``), not now (a sample wakes the loop before that)."""
+        due = [t.next_ns for t in self.scheduler.tasks.values() if t.period_ns > 0]
+        next_due = getattr(self.bridge, "next_due_ns", None)
+        b = next_due() if next_due is not None else None
+        if b is not None:
+            if b <= now and self._held and self._last_step_ns is not None:
+                b = max(b, self._last_step_ns + HOLD_FOR_IMU_MAX_NS)
+            due.append(b)
+        return min(due) if due else None
 
     def failed_sources(self) -> list[str]:
         """Sources whose supervisor gave up (the service needs a restart)."""

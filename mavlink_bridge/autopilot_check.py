@@ -88,6 +88,11 @@ class AutopilotCheck:
         if self.enabled and key not in self._links:
             self._links[key] = _LinkCheck(target, t_ns, t_ns)
 
+    def next_poll_ns(self) -> int | None:
+        """When ``poll`` next has something to do on any link (None: nothing pending)."""
+        due = [lc.next_ns for lc in self._links.values() if not lc.done]
+        return min(due) if due else None
+
     def _missing(self, lc: _LinkCheck) -> list[str]:
         return [n for g in self.groups if not any(x in lc.values for x in g) for n in g]
 

@@ -452,6 +452,14 @@ class MavlinkEndpoint:
         return self._address
 
     @property
+    def reopen_due_ns(self) -> int | None:
+        """When the next attempt to open this link is due (None: open, closed, or a TCP
+        connect pending: checked at every poll)."""
+        if self.conn is not None or self._closed or self._pending_sock is not None:
+            return None
+        return self._next_open_ns
+
+    @property
     def baud(self) -> int | None:
         """A serial endpoint's rate (None for network links)."""
         return self._baud
@@ -1249,6 +1257,32 @@ class MavlinkBridge:
         self.build_errors[name] += 1
         self.last_build_error = f"{name}: no builder for this message"
         return None
+
+    def next_due_ns(self) -> int | None:
+        """The earliest monotonic time at which a tick has something to do: a message's
+        schedule, a queued text's turn, a reply or a parameter list to stream (now: 0), an
+        autopilot parameter read, a link's reopen; None when nothing is scheduled. The
+        daemon sleeps until then (or a sample), instead of ticking on a fixed period."""
+        if self._replies or self._commands or (self.params is not None and self.params.streaming):
+            return 0
+        due: list[int] = []
+        for scheds in self._schedules:
+            for _, sched in scheds:
+                if sched.next_due_ns is None:
+                    return 0
+                due.append(sched.next_due_ns)
+        if self._texts:
+            due.append(self._text_next_ns or 0)
+        check = self.autopilot_check
+        if check is not None and check.enabled:
+            t = check.next_poll_ns()
+            if t is not None:
+                due.append(t)
+        for ep in self.endpoints:
+            t = ep.reopen_due_ns
+            if t is not None:
+                due.append(t)
+        return min(due) if due else None
 
     # -- rates ----------------------------------------------------------------------------------
     def _reschedule(self, i: int) -> None:

@@ -103,6 +103,11 @@ class ParamServer:
     def count(self) -> int:
         return len(self._names)
 
+    @property
+    def streaming(self) -> bool:
+        """A list is being streamed on some link (more values due at the next tick)."""
+        return bool(self._streams)
+
     @staticmethod
     def _for_us(msg, own: tuple[int, int], *, allow_all: bool) -> bool:
         ts, tc = int(msg.target_system), int(msg.target_component)

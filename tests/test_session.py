@@ -244,6 +244,45 @@ def test_timer_cadence_and_rates(rig):
     assert "err pos=" in rig.notes.calls[-1][1]
 
 
+def test_the_loop_wakes_only_for_a_sample_or_something_due(rig):
+    """The daemon's loop sleeps until the next IMU read or ``next_wake_ns`` (issue 16
+    item 4): every timer and message keeps its rate, a tick never finds nothing due but
+    then says "now" again (no busy loop), and the loop ticks far less than a fixed 10 ms
+    period would (100 a second)."""
+    clock, s, g = rig.clock, rig.session, rig.v.gps
+    rig.run(3.0)  # navigating first
+    before = {k: rig.sent(k) for k in ("GPS_INPUT", "ATTITUDE", "HEARTBEAT")}
+    runs0 = {k: t.runs for k, t in s.scheduler.tasks.items()}
+    t_end, ticks, timer_wakes = clock() + 10 * NS_PER_S, 0, 0
+    while clock() < t_end:
+        now = clock()
+        items = rig.drv.poll()
+        while True:
+            t_ep, utc = g.epoch_time_ns(rig.k_gps)
+            if t_ep > now:
+                break
+            items.extend(rig.gps_src.feed_bytes(g.epoch_bytes(t_ep, utc), t_ep))
+            rig.k_gps += 1
+        if items:
+            s.on_sample(sorted(items, key=lambda it: it.t_mono_ns), now)
+        s.tick(now)
+        ticks += 1
+        wake = s.next_wake_ns(now)
+        assert wake is not None and wake > now, (wake, now)  # nothing is left due "now"
+        t_imu = now + int(rig.drv.next_wait_s() * NS_PER_S)
+        t_gps = g.epoch_time_ns(rig.k_gps)[0]
+        timer_wakes += wake < min(t_imu, t_gps)
+        clock.sleep(max(1, min(wake, t_imu, t_gps) - now) / NS_PER_S)
+    assert 98 <= rig.sent("GPS_INPUT") - before["GPS_INPUT"] <= 101
+    assert 98 <= rig.sent("ATTITUDE") - before["ATTITUDE"] <= 101
+    assert 9 <= rig.sent("HEARTBEAT") - before["HEARTBEAT"] <= 11
+    assert s.scheduler.tasks["health"].runs - runs0["health"] >= 99
+    assert s.scheduler.tasks["status"].runs - runs0["status"] == 10
+    # the timers' own wakes: health 10 Hz, truth 20 Hz, status, watchdog, heartbeat 1 Hz,
+    # the messages that are not held for an IMU read: well under a 10 ms tick's 100 a second
+    assert timer_wakes <= 10 * (10 + 20 + 1 + 1 + 1 + 10)
+
+
 def test_record_order_is_feed_order(rig):
     """Raw samples, then the estimate computed from them, then the MAVLink sent."""
     rig.run(8.0)
