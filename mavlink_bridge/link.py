@@ -659,6 +659,8 @@ class MavlinkEndpoint:
         if conn is None:
             return out
         for _ in range(max_messages):
+            if not self._worth_reading(conn):
+                break
             try:
                 msg = conn.recv_match(blocking=False)
             except Exception as e:  # noqa: BLE001
@@ -685,6 +687,25 @@ class MavlinkEndpoint:
         if getattr(conn, "peer_closed", False) and self.conn is conn:
             self._drop_connection("TCP peer closed")
         return out
+
+    @staticmethod
+    def _worth_reading(conn) -> bool:
+        """Bytes wait in the kernel (``select`` with no timeout), or the parser already
+        holds a whole frame (a datagram of several messages): only then is pymavlink's
+        ``recv_match`` called. On an empty non-blocking socket it raises and catches
+        EAGAIN and parses nothing, 30-35 us a call (``benchmarks.profile``: mavudp.recv),
+        at every tick of every endpoint; the check costs a few."""
+        mav = conn.mav
+        if mav.buf_len() >= mav.expected_length:
+            return True
+        fd = getattr(conn, "fd", None)
+        if fd is None:
+            return True
+        try:
+            readable, _, _ = select.select((fd,), (), (), 0)
+        except (OSError, ValueError):  # a closed fd: let recv report it
+            return True
+        return bool(readable)
 
     def is_own(self, msg) -> bool:
         """``msg`` carries this endpoint's own (system, component): an echo of ours."""

@@ -426,6 +426,8 @@ def test_a_serial_read_error_reopens_the_port_and_the_link_works_again():
             raise serial.SerialException("device reports readiness to read but returned no data")
 
         ep.conn.recv_match = fail_once
+        os.write(master, b"\x00")  # the port reports readiness, as an unplugged adapter's does
+        time.sleep(0.05)
         assert ep.poll() == []
         assert (ep.stats.recv_errors, ep.stats.disconnects, ep.connected) == (1, 1, False)
         assert "returned no data" in ep.last_error
@@ -615,3 +617,24 @@ def test_serial_table_form_with_baud_over_a_pty():
         ep.close()
         os.close(master)
         os.close(slave)
+
+
+def test_poll_reads_only_when_worth_it_and_every_frame_of_one_datagram():
+    """``poll`` calls pymavlink's recv only when the socket is readable or a whole frame
+    is buffered: nothing readable, no call; one datagram of three frames, all three."""
+    port = free_udp_port()
+    ep = MavlinkEndpoint(f"udpin:127.0.0.1:{port}")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        calls = []
+        real = ep.conn.recv_match
+        ep.conn.recv_match = lambda *a, **k: calls.append(1) or real(*a, **k)
+        assert ep.poll() == [] and calls == []  # idle: not even asked
+        tx.sendto(b"".join(_valid_frames()), ("127.0.0.1", port))
+        time.sleep(0.05)
+        got = ep.poll()
+        assert [m.get_type() for m in got] == ["HEARTBEAT", "SYSTEM_TIME", "ATTITUDE"]
+        assert ep.poll() == []
+    finally:
+        tx.close()
+        ep.close()
