@@ -31,6 +31,7 @@ Pure: ``CommandServer.handle`` returns what to do; the bridge does it.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -92,6 +93,9 @@ class CommandServer:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         kw = {"broadcast": tc != own[1]}
         p1, p2 = float(msg.param1), float(msg.param2)
+        if cmd_id in OUR_COMMANDS and not (math.isfinite(p1) and math.isfinite(p2)):
+            # NaN or infinity where an id or an action is expected: not a valid command
+            return Command(cmd_id, "none", *src, result=MAV_RESULT_DENIED, **kw)
         if cmd_id == MAV_CMD_REQUEST_MESSAGE:
             return Command(cmd_id, "request_message", *src, message_id=int(p1), **kw)
         if cmd_id == MAV_CMD_SET_MESSAGE_INTERVAL:

@@ -989,6 +989,7 @@ class MavlinkBridge:
         self.params_mode = params_mode
         self.params: ParamServer | None = None if param_provider is None else ParamServer(param_provider)
         self.commands = CommandServer()
+        self.service_errors = 0  # parameter/command messages that raised (logged, not fatal)
         self.reboot_handler = reboot_handler
         self.restart_requested: Command | None = None  # a restart command accepted
         self.software_version = software_version
@@ -1337,7 +1338,12 @@ class MavlinkBridge:
         part of any parameter list, each on the link it was asked on."""
         commands, self._commands = self._commands, []
         for i, cmd in commands:
-            self._command(i, cmd, est, t_mono_ns, time_boot_ms)
+            try:
+                self._command(i, cmd, est, t_mono_ns, time_boot_ms)
+            except Exception as e:  # noqa: BLE001 - a command must never stop the tick
+                self.service_errors += 1
+                log.warning("MAVLink command %d not carried out: %s: %s", cmd.command,
+                            type(e).__name__, e)
         if self.params is not None:
             for i in range(len(self.endpoints)):
                 for name, fields in self.params.pending(i):
@@ -1428,22 +1434,31 @@ class MavlinkBridge:
         return MAV_RESULT_ACCEPTED
 
     # -- incoming --------------------------------------------------------------------------------
-    def _handle_incoming(self, ep: MavlinkEndpoint, msg, t_mono_ns: int, i: int = 0) -> None:
-        name = msg.get_type()
-        if ep.is_own(msg):
-            return
+    def _service(self, ep: MavlinkEndpoint, msg, name: str, t_mono_ns: int, i: int) -> None:
+        """A parameter request or a command for the parameter and command services."""
+        own = (ep.source_system, ep.source_component)
         if name in PARAM_MESSAGES:
             if self.params is not None:
-                own = (ep.source_system, ep.source_component)
                 replies, texts = self.params.handle(i, msg, ep.params or self.params_mode, own)
                 self._replies.extend((i, n, f) for n, f in replies)
                 for text, severity in texts:
                     self.statustext(text, severity, t_mono_ns)
             return
-        if name in COMMAND_MESSAGES:
-            cmd = self.commands.handle(msg, (ep.source_system, ep.source_component))
-            if cmd is not None:
-                self._commands.append((i, cmd))
+        cmd = self.commands.handle(msg, own)
+        if cmd is not None:
+            self._commands.append((i, cmd))
+
+    def _handle_incoming(self, ep: MavlinkEndpoint, msg, t_mono_ns: int, i: int = 0) -> None:
+        name = msg.get_type()
+        if ep.is_own(msg):
+            return
+        if name in PARAM_MESSAGES or name in COMMAND_MESSAGES:
+            try:
+                self._service(ep, msg, name, t_mono_ns, i)
+            except Exception as e:  # noqa: BLE001 - a message must never stop the tick
+                self.service_errors += 1
+                log.warning("MAVLink %s from %d:%d not handled: %s: %s", name, msg.get_srcSystem(),
+                            msg.get_srcComponent(), type(e).__name__, e)
             return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         check = self.autopilot_check

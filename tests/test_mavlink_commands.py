@@ -263,3 +263,15 @@ def test_configured_attitude_rate_counts_as_asked(rig):
     finally:
         bridge.close()
         ap.close()
+
+
+def test_nan_or_infinite_parameters_are_denied_not_a_crash(rig):
+    """A NaN message id or onboard action (found by the fuzz test in test_mavlink_params)
+    once raised out of the tick; now the command is DENIED."""
+    r = rig()
+    nan, inf = float("nan"), float("inf")
+    r.command(MAV_CMD_REQUEST_MESSAGE, nan)
+    r.command(MAV_CMD_SET_MESSAGE_INTERVAL, ID.MAVLINK_MSG_ID_ATTITUDE, inf)
+    r.command(MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, nan)
+    assert [a.result for a in r.replies()] == [MAV_RESULT_DENIED] * 3
+    assert r.bridge.service_errors == 0 and r.bridge.restart_requested is None

@@ -461,3 +461,56 @@ def test_docs_table_matches_the_parameters():
     assert set(rows) == set(BY_NAME)
     for p in PARAMS:
         assert rows[p.name] == [p.key, names[p.mav_type], "live" if p.live else "restart"], p.name
+
+
+# -- bad input: whatever a link sends, the services answer or ignore, never raise ------------------
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_NAMES = st.one_of(st.sampled_from([p.name for p in PARAMS]),
+                   st.binary(min_size=0, max_size=16).map(lambda b: b.decode("latin-1")))
+_REQUESTS = st.one_of(
+    st.builds(lambda t, c: ("param_request_list", (t, c)), st.integers(0, 255), st.sampled_from([0, 1, 191, 255])),
+    st.builds(lambda n, i: ("param_request_read", (1, 191, n.encode("latin-1")[:16], i)), _NAMES,
+              st.integers(-32768, 32767)),
+    st.builds(lambda n, v, ty: ("param_set", (1, 191, n.encode("latin-1")[:16], v, ty)), _NAMES, _FLOATS,
+              st.integers(0, 255)),
+    st.builds(lambda c, p: ("command_long", (1, 191, c, 0, *p)),
+              st.one_of(st.sampled_from([246, 511, 512]), st.integers(0, 65535)),
+              st.lists(_FLOATS, min_size=7, max_size=7)),
+)
+
+
+def test_fuzzed_parameter_and_command_messages_never_raise(tmp_path):
+    import dataclasses as dc
+
+    t = table(tmp_path)
+    bridge = MavlinkBridge([MavlinkEndpoint(f"udpin:127.0.0.1:{free_udp_port()}")], param_provider=t,
+                           reboot_handler=lambda cmd, b: (1, "refused in the test"))
+    gcs = mavutil.mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    rx = mavutil.mavlink.MAVLink(None)
+    now = [0]
+
+    @settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(st.lists(_REQUESTS, min_size=1, max_size=6))
+    def run(requests):
+        ep = bridge.endpoints[0]
+        for kind, args in requests:
+            msg = rx.parse_buffer(getattr(gcs, kind + "_encode")(*args).pack(gcs))[0]
+            bridge._handle_incoming(ep, msg, now[0], 0)  # noqa: SLF001 - as a poll would
+        now[0] += 10 * MS
+        sent = bridge.tick(now[0], None, now[0] // MS)
+        for name, fields in sent:  # every reply encodes on the wire
+            getattr(gcs, name.lower() + "_encode")(**{k: (v.encode() if isinstance(v, str) else v)
+                                                    for k, v in fields.items()}).pack(gcs)
+        # the configuration in force is still one the TOML rules accept
+        from companion.config import config_from_dict
+        config_from_dict(dc.asdict(t.cfg))
+        assert bridge.restart_requested is None
+        assert bridge.service_errors == 0  # nothing raised (a raise is caught and counted)
+
+    try:
+        run()
+    finally:
+        bridge.close()
