@@ -461,6 +461,7 @@ def test_docs_table_matches_the_parameters():
     assert set(rows) == set(BY_NAME)
     for p in PARAMS:
         assert rows[p.name] == [p.key, names[p.mav_type], "live" if p.live else "restart"], p.name
+    assert f"protocol: {len(PARAMS)} parameters" in (REPO / "README.md").read_text()
 
 
 # -- bad input: whatever a link sends, the services answer or ignore, never raise ------------------
