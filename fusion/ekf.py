@@ -118,6 +118,14 @@ class EkfSettings:
     """
 
     gyro_noise_rad_s_rthz: float = 1.0e-3  # angle random walk, rad/s/sqrt(Hz)
+    # Attitude noise that grows with how fast the angular rate changes between samples
+    # (taps, impacts, vibration): the gyro's samples are band-limited and sampled, so the
+    # integrated attitude errs most where the rate moves fastest. Q_theta += (this *
+    # |w_k - w_k-1|)^2 * dt on each axis. 0.014 /sqrt(Hz): on BROAD's 11 trials every value
+    # from 0.005 to 0.04 lowers the inclination mean (0.593 -> 0.583..0.563 deg) and 0.005
+    # to 0.02 the total too; 0.014 is the middle of that range (docs/robust.md, "Tilt").
+    # 0 turns it off.
+    gyro_rate_change_noise_rthz: float = 0.014
     accel_noise_m_s2_rthz: float = 2.0e-2  # velocity random walk, m/s^2/sqrt(Hz)
     gyro_bias_rw_rad_s2_rthz: float = 1.0e-4  # gyro bias random walk, rad/s^2/sqrt(Hz)
     accel_bias_rw_m_s3_rthz: float = 1.0e-3  # accel bias random walk, m/s^3/sqrt(Hz)
@@ -166,6 +174,8 @@ class EkfSettings:
                 raise ValueError(f"{name} must be finite and > 0")
         if not (isinstance(self.cov_predict_every_n, int) and self.cov_predict_every_n >= 1):
             raise ValueError("cov_predict_every_n must be an int >= 1")
+        if not (math.isfinite(self.gyro_rate_change_noise_rthz) and self.gyro_rate_change_noise_rthz >= 0):
+            raise ValueError("gyro_rate_change_noise_rthz must be finite and >= 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -299,6 +309,8 @@ class ErrorStateEkf:
         self._k_healthy = None if mod is None else mod.healthy
         self._keep_cache: dict = {}
         self._sg2 = s.gyro_noise_rad_s_rthz**2
+        self._sdw2 = s.gyro_rate_change_noise_rthz**2
+        self._w_prev: tuple[float, float, float] | None = None  # the last bias-corrected rate
         self._sa2 = s.accel_noise_m_s2_rthz**2
         self._swg2 = s.gyro_bias_rw_rad_s2_rthz**2
         self._swa2 = s.accel_bias_rw_m_s3_rthz**2
@@ -341,6 +353,7 @@ class ErrorStateEkf:
         self._acc_n = 0
         self._acc_dt = 0.0
         self._acc_f = [0.0, 0.0, 0.0]
+        self._acc_qdw = 0.0  # pending rate-change attitude variance (gyro_rate_change_noise)
         self.last: dict[str, UpdateResult] = {}
         self._H_last: tuple[int, object] | None = None  # (rows, H) of the last update
 
@@ -414,6 +427,12 @@ class ErrorStateEkf:
         fy = accel_body_m_s2[1] - ba[1]
         fz = accel_body_m_s2[2] - ba[2]
         fn, fe, fd = self.integrate_nominal(self.p, self.v, self.q, wx, wy, wz, fx, fy, fz, self.g, dt_s)
+        if self._sdw2 > 0.0:
+            wp = self._w_prev
+            if wp is not None:  # bias-corrected rates: a bias update between steps is tiny
+                dx, dy, dz = wx - wp[0], wy - wp[1], wz - wp[2]
+                self._acc_qdw += self._sdw2 * (dx * dx + dy * dy + dz * dz) * dt_s
+            self._w_prev = (wx, wy, wz)
         acc = self._acc_f
         acc[0] += fn * dt_s
         acc[1] += fe * dt_s
@@ -431,10 +450,16 @@ class ErrorStateEkf:
             return
         acc = self._acc_f
         fn, fe, fd = acc[0] / dt, acc[1] / dt, acc[2] / dt
+        # the attitude noise density of this step: the angle random walk plus the pending
+        # rate-change variance (gyro_rate_change_noise_rthz) spread over the step
+        sg2 = self._sg2
+        if self._acc_qdw > 0.0:
+            sg2 += self._acc_qdw / dt
+            self._acc_qdw = 0.0
         if self._k_cov is not None:
             P = np.empty_like(self.P)
             self._k_cov(self.P, P, self.n, self.q, fn, fe, fd, dt,
-                        self._sa2, self._sg2, self._swg2, self._swa2, self._swm2)
+                        self._sa2, sg2, self._swg2, self._swa2, self._swm2)
             self.P = P
             self._acc_n = 0
             self._acc_dt = 0.0
@@ -463,7 +488,7 @@ class ErrorStateEkf:
         for i in range(3, 6):
             qd[i * n + i] += self._sa2 * dt
         for i in range(6, 9):
-            qd[i * n + i] += self._sg2 * dt
+            qd[i * n + i] += sg2 * dt
         for i in range(9, 12):
             qd[i * n + i] += self._swg2 * dt
         for i in range(12, 15):

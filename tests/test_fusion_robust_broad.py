@@ -7,10 +7,10 @@ reading it needs h5py (in the dev extra). Without either the test is skipped, sa
 VQF numbers are computed in the same run if the ``vqf`` package is importable, else the
 VQF totals measured with vqf 2.x on these files are used.
 
-Four representative trials (~25 s): the two slow translations (10, 14: the tilt used to be
-"explained" as accelerometer bias there, 30 deg / 20 deg total), tapping (24: shocks) and
-fast rotation with breaks (09: the rotation-compensated low-pass at high rates). The whole
-set runs with ``python -m benchmarks.attitude_broad --only robust,vqf --markdown``.
+All 11 trials, evaluated once for the module (~30 s of CPU): each within its bound, and
+issue 17's means: the robust total, heading and inclination means each <= VQF's on the
+same trials. The same numbers print with ``python -m benchmarks.attitude_broad --only
+robust,vqf --markdown``.
 """
 
 from __future__ import annotations
@@ -22,26 +22,22 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BROAD = ROOT.parent / "shared" / "datasets" / "broad"
-TRIALS = (
-    "09_undisturbed_fast_rotation_with_breaks_B",
-    "10_undisturbed_slow_translation_A",
-    "14_undisturbed_slow_translation_with_breaks_B",
-    "24_disturbed_tapping_A",
-)
-# VQF (default parameters, 9D) total RMSE in deg on these files, measured with vqf 2.x.
-VQF_TOTAL_DEG = {
-    "02_undisturbed_slow_rotation_B": 1.38,
-    "03_undisturbed_slow_rotation_C": 1.93,
-    "05_undisturbed_slow_rotation_with_breaks_B": 0.99,
-    "09_undisturbed_fast_rotation_with_breaks_B": 1.49,
-    "10_undisturbed_slow_translation_A": 1.80,
-    "14_undisturbed_slow_translation_with_breaks_B": 0.73,
-    "16_undisturbed_fast_translation_B": 0.74,
-    "24_disturbed_tapping_A": 1.55,
-    "30_disturbed_stationary_magnet_C": 2.57,
-    "32_disturbed_attached_magnet_1cm": 7.67,
-    "34_disturbed_attached_magnet_3cm": 3.35,
+# VQF (default parameters, 9D) total / heading / inclination RMSE in deg on these files,
+# measured with vqf 2.x (benchmarks.attitude_broad): used when vqf is not installed.
+VQF_DEG = {
+    "02_undisturbed_slow_rotation_B": (1.38, 1.31, 0.43),
+    "03_undisturbed_slow_rotation_C": (1.93, 1.88, 0.42),
+    "05_undisturbed_slow_rotation_with_breaks_B": (0.99, 0.92, 0.35),
+    "09_undisturbed_fast_rotation_with_breaks_B": (1.49, 1.20, 0.87),
+    "10_undisturbed_slow_translation_A": (1.80, 1.78, 0.30),
+    "14_undisturbed_slow_translation_with_breaks_B": (0.73, 0.61, 0.41),
+    "16_undisturbed_fast_translation_B": (0.74, 0.51, 0.54),
+    "24_disturbed_tapping_A": (1.55, 1.42, 0.61),
+    "30_disturbed_stationary_magnet_C": (2.57, 2.25, 1.25),
+    "32_disturbed_attached_magnet_1cm": (7.67, 7.65, 0.56),
+    "34_disturbed_attached_magnet_3cm": (3.35, 3.29, 0.65),
 }
+TRIALS = tuple(VQF_DEG)
 
 
 def _skip_reason() -> str | None:
@@ -59,18 +55,42 @@ _REASON = _skip_reason()
 pytestmark = pytest.mark.skipif(_REASON is not None, reason=_REASON or "")
 
 
-@pytest.mark.timeout(120)
-@pytest.mark.parametrize("trial", TRIALS)
-def test_robust_attitude_without_gps_within_vqf_bound(trial):
-    from benchmarks.attitude_broad import evaluate_trial, vqf_bound_deg
+KEYS = ("total_deg", "heading_deg", "inclination_deg")
+
+
+@pytest.fixture(scope="module")
+def broad():
+    """{trial: (robust result, VQF (total, heading, inclination))} for all 11 trials."""
+    from benchmarks.attitude_broad import evaluate_trial
 
     have_vqf = importlib.util.find_spec("vqf") is not None
-    res = evaluate_trial(str(BROAD / f"{trial}.hdf5"), ("robust", "vqf") if have_vqf else ("robust",))
-    vqf_total = res["vqf"]["total_deg"] if have_vqf else VQF_TOTAL_DEG[trial]
-    robust = res["robust"]
-    bound = vqf_bound_deg(vqf_total)
+    out = {}
+    for trial in TRIALS:
+        res = evaluate_trial(str(BROAD / f"{trial}.hdf5"), ("robust", "vqf") if have_vqf else ("robust",))
+        vqf = tuple(res["vqf"][k] for k in KEYS) if have_vqf else VQF_DEG[trial]
+        out[trial] = (res["robust"], vqf)
+    return out
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("trial", TRIALS)
+def test_robust_attitude_without_gps_within_vqf_bound(broad, trial):
+    from benchmarks.attitude_broad import vqf_bound_deg
+
+    robust, vqf = broad[trial]
+    bound = vqf_bound_deg(vqf[0])
     assert robust["total_deg"] <= bound, (
         f"{trial}: robust total {robust['total_deg']:.2f} deg (heading {robust['heading_deg']:.2f}, "
-        f"inclination {robust['inclination_deg']:.2f}) > bound {bound:.2f} (VQF {vqf_total:.2f})"
+        f"inclination {robust['inclination_deg']:.2f}) > bound {bound:.2f} (VQF {vqf[0]:.2f})"
     )
     assert robust["resets"] == 0
+
+
+def test_means_at_most_vqfs(broad):
+    """Issue 17: the robust total, heading and inclination means over the 11 trials are each
+    at most online VQF's on the same trials."""
+    n = len(broad)
+    rob = [sum(r[k] for r, _ in broad.values()) / n for k in KEYS]
+    vqf = [sum(v[i] for _, v in broad.values()) / n for i in range(3)]
+    for name, r, v in zip(("total", "heading", "inclination"), rob, vqf):
+        assert r <= v, f"robust {name} mean {r:.3f} deg > VQF's {v:.3f}"
