@@ -202,16 +202,22 @@ class Overrides:
     skipped: dict[str, str] = dataclasses.field(default_factory=dict)
     problems: list[str] = dataclasses.field(default_factory=list)
 
-    def lines(self) -> list[str]:
-        """One line per override or problem, for ``run --check`` and the log."""
-        out = list(self.problems)
+    def applied_lines(self) -> list[str]:
+        """One line per override in force, beside the TOML's value."""
+        out = []
         for key, value in self.applied.items():
             p = BY_KEY[key]
             out.append(f"{p.name} = {p.to_wire(value):g} ({key} = {value!r}; "
                        f"the config has {config_value(self.base, key)!r})")
-        for key, reason in self.skipped.items():
-            out.append(f"{key}: override skipped: {reason}")
         return out
+
+    def skipped_lines(self) -> list[str]:
+        """One line per override that could not be used, with why."""
+        return [f"{key}: override skipped: {reason}" for key, reason in self.skipped.items()]
+
+    def lines(self) -> list[str]:
+        """Every problem, override and skipped override, for the log."""
+        return self.problems + self.applied_lines() + self.skipped_lines()
 
 
 def apply_overrides(cfg: Config, path: str | None = None) -> tuple[Config, Overrides]:

@@ -390,9 +390,10 @@ class Preflight:
             _, ov = apply_overrides(self.cfg)
         for problem in ov.problems:
             self._add(WARN, "mavlink.params_file", problem)
-        for line in ov.lines()[len(ov.problems):]:
-            status = WARN if "override skipped" in line else OK
-            self._add(status, "mavlink.params_file", f"override {line}")
+        for line in ov.applied_lines():
+            self._add(OK, "mavlink.params_file", f"override {line}")
+        for line in ov.skipped_lines():
+            self._add(WARN, "mavlink.params_file", f"override {line}")
         if m.params == "read-write":
             path = Path(m.params_file)
             try:

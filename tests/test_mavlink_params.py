@@ -515,3 +515,28 @@ def test_fuzzed_parameter_and_command_messages_never_raise(tmp_path):
         run()
     finally:
         bridge.close()
+
+
+def test_run_check_lists_overrides_and_warns_of_skipped_ones(tmp_path):
+    from companion.preflight import OK, WARN, Preflight
+
+    path = tmp_path / "state" / "ov.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps({"version": 1, "overrides": {
+        "fusion.heading_max_std_deg": 8.0, "imu.accel_range_g": 3}}))
+    base = dataclasses.replace(Config(), mavlink=dataclasses.replace(Config().mavlink,
+                                                                     params_file=str(path)))
+    cfg, report = apply_overrides(base)
+    pf = Preflight(cfg, "config.toml", overrides=report)
+    pf.check_params()
+    items = [(i.status, i.text) for i in pf.items if i.key == "mavlink.params_file"]
+    assert (OK, "override FUS_HDG_MAX = 8 (fusion.heading_max_std_deg = 8.0; the config has 5.0)") in items
+    assert any(st == WARN and "imu.accel_range_g: override skipped" in t for st, t in items)
+    assert any(st == OK and "1 override in force" in t for st, t in items)
+    # a state directory that cannot be written: sets would be refused, and it says so
+    blocked = dataclasses.replace(cfg, mavlink=dataclasses.replace(
+        cfg.mavlink, params_file=str(tmp_path / "a-file" / "ov.json")))
+    (tmp_path / "a-file").write_text("")
+    pf = Preflight(blocked, "config.toml", overrides=report)
+    pf.check_params()
+    assert any(i.status == WARN and "will be refused" in i.text for i in pf.items)
