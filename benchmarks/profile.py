@@ -82,8 +82,8 @@ recorded caller, and a thread's unaccounted CPU, go to the thread's stage
   ``on_mag``, ``on_gps``, ``_push``, ``_track_gps_accel`` (the delayed-horizon buffers);
 * **navigator predict**: ``RobustNavigator._process_imu``, ``ErrorStateEkf.predict``,
   ``flush_covariance``, ``integrate_nominal``, ``is_healthy``;
-* **GPS, magnetometer and gravity updates**: ``RobustNavigator._aiding`` (rest detection,
-  ZUPT, gravity), ``_lowpass_accel``, ``_RestDetector``, ``_gravity_recovery``,
+* **GPS, magnetometer and gravity updates**: ``fusion.gravity_control`` (``_aiding``: rest
+  detection, ZUPT, gravity, NHC; ``_lowpass_accel``, ``_RestDetector``, ``_gravity_recovery``),
   ``_fuse_due``, ``_fuse_mag``, ``_fuse_gps``, ``ErrorStateEkf.update``, ``_inject``,
   ``fuse_*``, ``reset_*``;
 * **the GPS yaw estimator**: ``fusion.yaw_gsf`` (``YawGsf.predict``, ``_predict_models``,
@@ -210,10 +210,7 @@ RULES: list[tuple[str, str]] = [
     ("fusion.gps_control:GpsFusion._yaw_from_gsf", "gsf"),
     ("fusion.gps_control:GpsFusion._gsf_restart", "gsf"),
     # GPS, magnetometer and gravity updates
-    ("fusion.robust:RobustNavigator._aiding", "updates"),
-    ("fusion.robust:RobustNavigator._lowpass_accel", "updates"),
-    ("fusion.robust:_RestDetector.*", "updates"),
-    ("fusion.robust:RobustNavigator._gravity_recovery", "updates"),
+    ("fusion.gravity_control:*", "updates"),
     ("fusion.robust:RobustNavigator._fuse_due", "updates"),
     ("fusion.mag_control:MagFusion._fuse_mag", "updates"),
     ("fusion.mag_control:MagFusion._learn_mag_ref", "updates"),

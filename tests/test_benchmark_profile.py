@@ -72,6 +72,7 @@ def test_real_functions_map_to_their_stages():
     from drivers.sim.mpu9150_model import SimI2CBus
     from fusion.ekf import ErrorStateEkf
     from fusion.gps_control import GpsFusion
+    from fusion.gravity_control import GravityFusion
     from fusion.mag_control import MagDisturbance, MagFusion
     from fusion.robust import RobustNavigator
     from fusion.yaw_gsf import YawGsf
@@ -82,7 +83,7 @@ def test_real_functions_map_to_their_stages():
         Daemon._emit: "queue",
         NavSession.on_sample: "feed", NavigatorFeed.feed: "feed", RobustNavigator.on_imu: "feed",
         RobustNavigator._process_imu: "predict", ErrorStateEkf.predict: "predict",
-        RobustNavigator._aiding: "updates", GpsFusion._fuse_gps: "updates",
+        GravityFusion._aiding: "updates", GpsFusion._fuse_gps: "updates",
         MagFusion._fuse_mag: "updates", MagDisturbance.judge: "updates", ErrorStateEkf.fuse_gravity: "updates",
         YawGsf.predict: "gsf", YawGsf.fuse_velocity: "gsf",
         RobustNavigator.estimate: "estimate", NavSession.estimate: "estimate",
