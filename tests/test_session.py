@@ -155,20 +155,24 @@ class Rig:
             calibration_missing=None if calibrated else "no calibration file configured")
         self.imu_on = True
 
+    def due_gps(self, now: int) -> list:
+        """The fixes of the GPS epochs due by ``now``."""
+        g, items = self.v.gps, []
+        while True:
+            t_ep, utc = g.epoch_time_ns(self.k_gps)
+            if t_ep > now:
+                return items
+            items.extend(self.gps_src.feed_bytes(g.epoch_bytes(t_ep, utc), t_ep))
+            self.k_gps += 1
+
     def run(self, seconds: float) -> None:
         """The soak's loop: poll the IMU (unless silenced), feed due GPS epochs, tick."""
         clock, s = self.clock, self.session
         t_end = clock() + int(seconds * NS_PER_S)
-        g = self.v.gps
         while clock() < t_end:
             now = clock()
             items = self.drv.poll() if self.imu_on else []
-            while True:
-                t_ep, utc = g.epoch_time_ns(self.k_gps)
-                if t_ep > now:
-                    break
-                items.extend(self.gps_src.feed_bytes(g.epoch_bytes(t_ep, utc), t_ep))
-                self.k_gps += 1
+            items += self.due_gps(now)
             if items:
                 items.sort(key=lambda it: it.t_mono_ns)
                 s.on_sample(items, now)
@@ -256,13 +260,7 @@ def test_the_loop_wakes_only_for_a_sample_or_something_due(rig):
     t_end, ticks, timer_wakes = clock() + 10 * NS_PER_S, 0, 0
     while clock() < t_end:
         now = clock()
-        items = rig.drv.poll()
-        while True:
-            t_ep, utc = g.epoch_time_ns(rig.k_gps)
-            if t_ep > now:
-                break
-            items.extend(rig.gps_src.feed_bytes(g.epoch_bytes(t_ep, utc), t_ep))
-            rig.k_gps += 1
+        items = rig.drv.poll() + rig.due_gps(now)
         if items:
             s.on_sample(sorted(items, key=lambda it: it.t_mono_ns), now)
         s.tick(now)
