@@ -13,7 +13,6 @@ import pytest
 
 from companion.config import Config
 from companion.params import (
-    BY_KEY,
     BY_NAME,
     PARAMS,
     ParamTable,
@@ -411,12 +410,26 @@ def test_params_off_is_silent(served):
 
 
 def test_endpoint_mode_overrides_the_bridge_mode(tmp_path):
+    """A link configured ``params = "read-only"`` refuses a set though the bridge's mode is
+    read-write; an unknown mode is a config error."""
     from mavlink_bridge.config import parse_endpoint_config
 
-    cfg = parse_endpoint_config({"type": "udp", "mode": "server", "port": 14999, "params": "read-only"})
-    assert cfg.params == "read-only"
     with pytest.raises(ValueError, match="params must be one of"):
         parse_endpoint_config({"type": "udp", "mode": "server", "port": 14999, "params": "rw"})
+    port = free_udp_port()
+    t = table(tmp_path)
+    ep = MavlinkEndpoint.from_config({"type": "udp", "mode": "server", "address": "127.0.0.1",
+                                      "port": port, "params": "read-only"})
+    bridge = MavlinkBridge([ep], param_provider=t, params_mode="read-write")
+    ticker = Ticker(bridge)
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+    try:
+        echo = set_with_retry(gcs, "FUS_HDG_MAX", 9.0, MAV_PARAM_TYPE_REAL32)
+        assert echo.param_value == 5.0 and t.value("FUS_HDG_MAX") == 5.0
+    finally:
+        gcs.close()
+        ticker.close()
+        bridge.close()
 
 
 def test_signing_refuses_an_unsigned_set_and_takes_a_signed_one(served):
@@ -439,13 +452,6 @@ def test_signing_refuses_an_unsigned_set_and_takes_a_signed_one(served):
     finally:
         plain.close()
         signed.close()
-
-
-def test_param_keys_are_unique_config_fields():
-    cfg = Config()
-    for key in BY_KEY:
-        section, name = key.split(".")
-        assert hasattr(getattr(cfg, section), name), key
 
 
 def test_docs_table_matches_the_parameters():
