@@ -263,7 +263,6 @@ class Daemon:
 
         self.cfg = cfg
         self.overrides = overrides if overrides is not None else Overrides(cfg.mavlink.params_file, cfg)
-        self.param_table = None  # companion.params.ParamTable, once running
         self.sim = sim_vehicle
         self.clock_ns = clock_ns
         self.status_out = status_out
@@ -566,7 +565,7 @@ class Daemon:
             imu.open()
         gps = self._gps_source = self._make_gps()
         nav = make_navigator(self.cfg, self.calibration)
-        params = self.param_table = self._make_params(nav)
+        params = self._make_params(nav)
         bridge = self._bridge = self._make_bridge(params)
         for line in self.overrides.lines():
             log.info("parameter override: %s", line)

@@ -1050,6 +1050,10 @@ class MavlinkBridge:
             "gps_time_skipped": {n: g.skipped for n, g in self._time_guards.items()},
             "gps_time_resyncs": {n: g.resyncs for n, g in self._time_guards.items()},
             "statustext": dict(self.statustext_stats),
+            "withheld": dict(self.withheld),  # not sent to an autopilot's link (ATTITUDE)
+            "params": dict(self.params.stats) if self.params is not None else {},
+            "commands": dict(self.commands.stats),  # COMMAND_ACKs by result
+            "service_errors": self.service_errors,
         }
 
     @property

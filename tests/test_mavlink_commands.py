@@ -132,6 +132,7 @@ def test_unknown_command_unsupported_and_command_int_answered_too(rig):
         (MAV_CMD_COMPONENT_ARM_DISARM, MAV_RESULT_UNSUPPORTED),
         (MAV_CMD_DO_SET_MODE, MAV_RESULT_UNSUPPORTED),
         (MAV_CMD_REQUEST_MESSAGE, MAV_RESULT_ACCEPTED)]
+    assert r.bridge.stats["commands"] == {"unsupported": 2, "accepted": 1}
 
 
 def test_commands_to_others_are_not_answered(rig):
@@ -237,6 +238,7 @@ def test_ardupilot_attitude_not_handed_to_the_autopilot_unless_asked(rig):
         names = [n for n, _ in r.sent]
         assert "GPS_INPUT" in names and "ATTITUDE" not in names
         assert r.bridge.withheld["ATTITUDE"] >= 4
+        assert r.bridge.stats["withheld"] == dict(r.bridge.withheld)
         # asked for, on that link (a ground station behind the autopilot): sent
         r.command(MAV_CMD_SET_MESSAGE_INTERVAL, ID.MAVLINK_MSG_ID_ATTITUDE, 100_000, est=est)
         r.sent.clear()
